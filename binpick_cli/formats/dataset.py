@@ -1,0 +1,232 @@
+"""Dataset folder: `coco.json` + `rgb/NNNNNN.png` + `frames/NNNNNN.npz` (+ `objects/`, `preview/`,
+`meta.json`). Written by render-dataset and annotate-convert; see FORMATS.md for every field.
+
+COCO records carry binpick extensions (camera K, T_world_from_cam, T_cam_from_obj, npz row...) so
+that a COCO-only reader loses nothing it needs. Frames are written as deterministic npz files (zip
+entries with a fixed timestamp), so the same render gives byte-identical files.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import io
+import json
+import shutil
+import zipfile
+from pathlib import Path
+from typing import Any, Iterable
+
+import numpy as np
+
+from binpick_cli.errors import InputError
+from binpick_cli.formats.atomic import atomic_dir, write_json
+
+SCHEMA = "binpick.dataset"
+SCHEMA_VERSION = 1
+FRAME_SCHEMA_VERSION = 1
+ZIP_DATE = (1980, 1, 1, 0, 0, 0)
+
+
+@dataclasses.dataclass(eq=False)
+class Frame:
+    """One rendered or imported frame, as stored in frames/NNNNNN.npz. N instances, image (H,W)."""
+
+    depth_m: np.ndarray  # (H,W) float32, sensor-like depth, 0 = no measurement
+    depth_clean_m: np.ndarray  # (H,W) float32, exact rendered depth, 0 = nothing rendered
+    inst_mask: np.ndarray  # (H,W) uint16, 0 = background, i + 1 = instance row i
+    K: np.ndarray  # (3,3) float64
+    T_world_from_cam: np.ndarray  # (4,4) float64
+    T_cam_from_obj: np.ndarray  # (N,4,4) float64
+    object_names: np.ndarray  # (N,) str
+    class_names: np.ndarray  # (N,) str
+    category_ids: np.ndarray  # (N,) int32, COCO category id
+    visib_fract: np.ndarray  # (N,) float32
+    px_count_visib: np.ndarray  # (N,) int32
+    px_count_all: np.ndarray  # (N,) int32, unoccluded silhouette pixels inside the image
+    ann_ids: np.ndarray  # (N,) int64, COCO annotation id, -1 = no annotation (no visible pixel)
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        out = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
+        out["schema_version"] = np.array(FRAME_SCHEMA_VERSION, dtype=np.int32)
+        return out
+
+
+FRAME_SPEC: dict[str, tuple[tuple, tuple[str, ...]]] = {
+    # name: (shape with None for free dims / "H","W","N", accepted dtype kinds)
+    "depth_m": (("H", "W"), ("f",)),
+    "depth_clean_m": (("H", "W"), ("f",)),
+    "inst_mask": (("H", "W"), ("u", "i")),
+    "K": ((3, 3), ("f",)),
+    "T_world_from_cam": ((4, 4), ("f",)),
+    "T_cam_from_obj": (("N", 4, 4), ("f",)),
+    "object_names": (("N",), ("U",)),
+    "class_names": (("N",), ("U",)),
+    "category_ids": (("N",), ("i", "u")),
+    "visib_fract": (("N",), ("f",)),
+    "px_count_visib": (("N",), ("i", "u")),
+    "px_count_all": (("N",), ("i", "u")),
+    "ann_ids": (("N",), ("i",)),
+}
+
+
+def save_frame(path: str | Path, frame: Frame) -> None:
+    """Write a frame npz deterministically (fixed zip timestamps, sorted entry names)."""
+    arrays = frame.arrays()
+    with zipfile.ZipFile(path, "w", compression=zipfile.ZIP_STORED) as zf:
+        for name in sorted(arrays):
+            buf = io.BytesIO()
+            np.lib.format.write_array(buf, np.ascontiguousarray(arrays[name]), allow_pickle=False)
+            info = zipfile.ZipInfo(f"{name}.npy", date_time=ZIP_DATE)
+            info.external_attr = 0o644 << 16
+            zf.writestr(info, buf.getvalue())
+
+
+def validate_frame(arrays: dict[str, np.ndarray], source: str | Path) -> None:
+    version = arrays.get("schema_version")
+    if version is None:
+        raise InputError("missing", file=source, field="schema_version")
+    if int(version) != FRAME_SCHEMA_VERSION:
+        raise InputError(f"expected {FRAME_SCHEMA_VERSION}, got {int(version)}", file=source, field="schema_version")
+    dims: dict[str, int] = {}
+    for name, (shape, kinds) in FRAME_SPEC.items():
+        if name not in arrays:
+            raise InputError("missing", file=source, field=name)
+        a = arrays[name]
+        if a.dtype.kind not in kinds:
+            raise InputError(f"expected dtype kind {'/'.join(kinds)}, got {a.dtype}", file=source, field=name)
+        if a.ndim != len(shape):
+            raise InputError(f"expected shape {shape}, got {a.shape}", file=source, field=name)
+        for want, got in zip(shape, a.shape):
+            if isinstance(want, str):
+                if dims.setdefault(want, got) != got:
+                    raise InputError(f"expected {want}={dims[want]} (shape {shape}), got {a.shape}", file=source, field=name)
+            elif want != got:
+                raise InputError(f"expected shape {shape}, got {a.shape}", file=source, field=name)
+
+
+def load_frame(path: str | Path) -> Frame:
+    try:
+        with np.load(path, allow_pickle=False) as data:
+            arrays = {k: data[k] for k in data.files}
+    except (OSError, ValueError, zipfile.BadZipFile) as exc:
+        raise InputError(f"not a readable npz file ({exc})", file=path) from None
+    validate_frame(arrays, path)
+    return Frame(**{f.name: arrays[f.name] for f in dataclasses.fields(Frame)})
+
+
+def empty_coco(categories: list[dict], info: dict | None = None) -> dict:
+    return {"schema": SCHEMA, "schema_version": SCHEMA_VERSION,
+            "info": {"description": "binpick dataset", **(info or {})}, "licenses": [],
+            "images": [], "annotations": [], "categories": categories}
+
+
+def validate_coco(doc: Any, source: str | Path) -> dict:
+    """Check a dataset coco.json; raise InputError naming the first bad field."""
+    if not isinstance(doc, dict):
+        raise InputError("expected a JSON object", file=source)
+    if doc.get("schema") != SCHEMA:
+        raise InputError(f"expected '{SCHEMA}', got {doc.get('schema')!r}", file=source, field="schema")
+    if doc.get("schema_version") != SCHEMA_VERSION:
+        raise InputError(f"expected {SCHEMA_VERSION}, got {doc.get('schema_version')!r}", file=source, field="schema_version")
+    for key in ("images", "annotations", "categories"):
+        if not isinstance(doc.get(key), list):
+            raise InputError("expected a list", file=source, field=key)
+    cats = {}
+    for i, c in enumerate(doc["categories"]):
+        for key in ("id", "name"):
+            if key not in c:
+                raise InputError("missing", file=source, field=f"categories[{i}].{key}")
+        cats[c["id"]] = c
+    images = {}
+    for i, im in enumerate(doc["images"]):
+        for key in ("id", "file_name", "width", "height"):
+            if key not in im:
+                raise InputError("missing", file=source, field=f"images[{i}].{key}")
+        if im["id"] in images:
+            raise InputError(f"duplicate image id {im['id']}", file=source, field=f"images[{i}].id")
+        images[im["id"]] = im
+        if "K" in im and np.asarray(im["K"]).shape != (3, 3):
+            raise InputError(f"expected shape (3, 3), got {np.asarray(im['K']).shape}", file=source, field=f"images[{i}].K")
+        if "T_world_from_cam" in im and np.asarray(im["T_world_from_cam"]).shape != (4, 4):
+            raise InputError("expected shape (4, 4)", file=source, field=f"images[{i}].T_world_from_cam")
+    seen = set()
+    for i, a in enumerate(doc["annotations"]):
+        pre = f"annotations[{i}]"
+        for key in ("id", "image_id", "category_id", "bbox", "area", "iscrowd"):
+            if key not in a:
+                raise InputError("missing", file=source, field=f"{pre}.{key}")
+        if a["id"] in seen:
+            raise InputError(f"duplicate annotation id {a['id']}", file=source, field=f"{pre}.id")
+        seen.add(a["id"])
+        if a["image_id"] not in images:
+            raise InputError(f"unknown image id {a['image_id']}", file=source, field=f"{pre}.image_id")
+        if a["category_id"] not in cats:
+            raise InputError(f"unknown category id {a['category_id']}", file=source, field=f"{pre}.category_id")
+        if len(a["bbox"]) != 4:
+            raise InputError(f"expected [x, y, w, h], got {a['bbox']!r}", file=source, field=f"{pre}.bbox")
+        nk = len(cats[a["category_id"]].get("keypoints", []))
+        if "keypoints" in a and len(a["keypoints"]) != 3 * nk:
+            raise InputError(f"expected {3 * nk} values (x, y, v per keypoint of the category), got {len(a['keypoints'])}",
+                             file=source, field=f"{pre}.keypoints")
+        if "T_cam_from_obj" in a and np.asarray(a["T_cam_from_obj"]).shape != (4, 4):
+            raise InputError("expected shape (4, 4)", file=source, field=f"{pre}.T_cam_from_obj")
+    return doc
+
+
+def load_coco(path: str | Path) -> dict:
+    path = Path(path)
+    if path.is_dir():
+        path = path / "coco.json"
+    try:
+        doc = json.loads(path.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise InputError("file not found", file=path) from None
+    except json.JSONDecodeError as exc:
+        raise InputError(f"not valid JSON ({exc})", file=path) from None
+    return validate_coco(doc, path)
+
+
+def save_coco(path: str | Path, doc: dict) -> None:
+    validate_coco(doc, path)
+    write_json(path, doc)
+
+
+def merge(shard_dirs: Iterable[str | Path], out: str | Path, meta: dict | None = None) -> Path:
+    """Reunite shard folders (same categories, disjoint image ids) into one dataset folder."""
+    shard_dirs = [Path(d) for d in shard_dirs]
+    if not shard_dirs:
+        raise InputError("expected at least one shard folder", field="inputs")
+    docs = [load_coco(d / "coco.json") for d in shard_dirs]
+    base = docs[0]
+    for d, doc in zip(shard_dirs[1:], docs[1:]):
+        if doc["categories"] != base["categories"]:
+            raise InputError("categories differ from the first shard's", file=d / "coco.json", field="categories")
+    ids: dict[int, Path] = {}
+    for d, doc in zip(shard_dirs, docs):
+        for im in doc["images"]:
+            if im["id"] in ids:
+                raise InputError(f"image id {im['id']} is also in {ids[im['id']]}", file=d / "coco.json", field="images.id")
+            ids[im["id"]] = d
+    merged = {k: v for k, v in base.items() if k not in ("images", "annotations")}
+    merged["info"] = dict(base.get("info", {}))
+    if "shard" in merged["info"]:
+        merged["info"]["shard"] = None
+    merged["images"] = sorted((im for doc in docs for im in doc["images"]), key=lambda im: im["id"])
+    merged["annotations"] = sorted((a for doc in docs for a in doc["annotations"]), key=lambda a: a["id"])
+    with atomic_dir(out) as tmp:
+        for d in shard_dirs:
+            for sub in sorted(p for p in d.rglob("*") if p.is_file()):
+                rel = sub.relative_to(d)
+                if rel.parts[0] in ("coco.json", "meta.json"):
+                    continue
+                dst = tmp / rel
+                if dst.exists():
+                    if rel.parts[0] == "objects":
+                        continue  # every shard carries the same object models
+                    raise InputError(f"{rel} is in two shards", file=sub, field="inputs")
+                dst.parent.mkdir(parents=True, exist_ok=True)
+                shutil.copyfile(sub, dst)
+        save_coco(tmp / "coco.json", merged)
+        if meta is not None:
+            write_json(tmp / "meta.json", meta)
+    return Path(out)

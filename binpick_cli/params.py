@@ -1,0 +1,150 @@
+"""Parameter resolution shared by every stage: defaults < --params FILE.yaml < --set key=value.
+
+A stage's parameters are a frozen dataclass. Values from YAML or --set are coerced to the field's
+annotated type; unknown keys are rejected with the closest known key suggested.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import difflib
+import typing
+from pathlib import Path
+from typing import Any, Iterable
+
+import yaml
+
+from binpick_cli.errors import InputError
+
+
+def _type_name(tp: Any) -> str:
+    return getattr(tp, "__name__", None) or str(tp).replace("typing.", "")
+
+
+def _coerce(value: Any, tp: Any, where: str, source: str | None) -> Any:
+    """Coerce a YAML-parsed value to annotation `tp` or raise InputError naming `where`."""
+    origin = typing.get_origin(tp)
+    args = typing.get_args(tp)
+
+    def fail(expected: str) -> InputError:
+        return InputError(f"expected {expected}, got {value!r}", file=source, field=where)
+
+    if tp is Any:
+        return value
+    if origin is typing.Union or (origin is not None and str(origin) == "<class 'types.UnionType'>"):
+        if value is None and type(None) in args:
+            return None
+        errors = []
+        for arg in args:
+            if arg is type(None):
+                continue
+            try:
+                return _coerce(value, arg, where, source)
+            except InputError as exc:
+                errors.append(exc)
+        raise fail(" or ".join(_type_name(a) for a in args))
+    if tp is bool:
+        if isinstance(value, bool):
+            return value
+        raise fail("true or false")
+    if tp is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise fail("an integer")
+        return value
+    if tp is float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise fail("a number")
+        return float(value)
+    if tp is str:
+        if not isinstance(value, str):
+            raise fail("a string")
+        return value
+    if origin is tuple:
+        if not isinstance(value, (list, tuple)):
+            raise fail(f"a list {list(_type_name(a) for a in args)}")
+        if len(args) == 2 and args[1] is Ellipsis:
+            return tuple(_coerce(v, args[0], f"{where}[{i}]", source) for i, v in enumerate(value))
+        if len(value) != len(args):
+            raise fail(f"a list of {len(args)} values")
+        return tuple(_coerce(v, a, f"{where}[{i}]", source) for i, (v, a) in enumerate(zip(value, args)))
+    if origin is dict:
+        if not isinstance(value, dict):
+            raise fail("a mapping")
+        kt, vt = args or (Any, Any)
+        return {_coerce(k, kt, where, source): _coerce(v, vt, f"{where}.{k}", source) for k, v in value.items()}
+    if isinstance(tp, type) and isinstance(value, tp):
+        return value
+    raise fail(_type_name(tp))
+
+
+def _fields(cls: type) -> dict[str, Any]:
+    hints = typing.get_type_hints(cls)
+    return {f.name: hints[f.name] for f in dataclasses.fields(cls)}
+
+
+def _check_key(key: str, known: Iterable[str], source: str | None) -> None:
+    known = list(known)
+    if key not in known:
+        close = difflib.get_close_matches(key, known, n=1)
+        hint = f"; did you mean '{close[0]}'?" if close else ""
+        raise InputError(f"unknown parameter{hint}", file=source, field=key)
+
+
+def resolve(cls: type, params_file: str | Path | None = None, sets: Iterable[str] = ()) -> Any:
+    """Build a `cls` params dataclass from defaults, an optional YAML file and `key=value` overrides."""
+    types = _fields(cls)
+    values: dict[str, Any] = {}
+    if params_file is not None:
+        path = Path(params_file)
+        try:
+            loaded = yaml.safe_load(path.read_text(encoding="utf-8"))
+        except FileNotFoundError:
+            raise InputError("file not found", file=path) from None
+        except yaml.YAMLError as exc:
+            raise InputError(f"not valid YAML ({str(exc).splitlines()[0]})", file=path) from None
+        if loaded is None:
+            loaded = {}
+        if not isinstance(loaded, dict):
+            raise InputError("expected a mapping of parameter names to values", file=path)
+        for key, value in loaded.items():
+            _check_key(str(key), types, str(path))
+            values[str(key)] = _coerce(value, types[str(key)], str(key), str(path))
+    for item in sets:
+        if "=" not in item:
+            raise InputError(f"expected key=value, got {item!r}", field="--set")
+        key, raw = item.split("=", 1)
+        key = key.strip()
+        _check_key(key, types, "--set")
+        try:
+            value = yaml.safe_load(raw) if raw.strip() else ""
+        except yaml.YAMLError:
+            value = raw
+        if types[key] is str and not isinstance(value, str):
+            value = raw  # `--set name=123` for a string field means the string "123"
+        values[key] = _coerce(value, types[key], key, "--set")
+    try:
+        return cls(**values)
+    except (ValueError, TypeError) as exc:
+        # Params.__post_init__ raises ValueError("field: message") for cross-field checks.
+        msg = str(exc)
+        field, _, rest = msg.partition(": ")
+        if rest and field in types:
+            raise InputError(rest, field=field) from None
+        raise InputError(msg) from None
+
+
+def to_dict(params: Any) -> dict[str, Any]:
+    """Params as plain YAML/JSON-friendly values (tuples become lists)."""
+
+    def plain(v: Any) -> Any:
+        if isinstance(v, tuple | list):
+            return [plain(x) for x in v]
+        if isinstance(v, dict):
+            return {k: plain(x) for k, x in v.items()}
+        return v
+
+    return {f.name: plain(getattr(params, f.name)) for f in dataclasses.fields(params)}
+
+
+def to_yaml(params: Any) -> str:
+    return yaml.safe_dump(to_dict(params), sort_keys=False, default_flow_style=None)

@@ -1,0 +1,1 @@
+"""Scene building and rendering for render-dataset (pybullet DIRECT + TinyRenderer, headless)."""

@@ -1,0 +1,133 @@
+"""Ground truth of a rendered frame: per-instance visible masks, visible fractions, boxes, classes
+and keypoints with COCO visibility, as npz arrays (formats.dataset.Frame) and COCO annotations.
+
+Pixel conventions: npz arrays, K and every projection use OpenCV pixel coordinates (centre of the
+top-left pixel at (0, 0)). COCO keypoints, boxes and RLE masks use COCO's continuous coordinates
+(top-left corner of the image at (0, 0)), so a COCO keypoint is the K-projection + 0.5 px; that
+keeps keypoints, boxes and masks consistent with each other for any COCO tool.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import cv2
+import numpy as np
+
+from binpick_cli.formats.object_model import ObjectModel
+from binpick_cli.geometry import camera
+
+COCO_FROM_CV_PX = 0.5
+
+
+def categories(models: list[ObjectModel]) -> tuple[list[dict], dict[tuple[int, int], int]]:
+    """COCO categories (one per object class, ids from 1) and the (model, class) -> id map."""
+    cats, ids = [], {}
+    for mi, m in enumerate(models):
+        for ci, c in enumerate(m.classes):
+            cid = len(cats) + 1
+            ids[(mi, ci)] = cid
+            cats.append({"id": cid, "name": c.name, "supercategory": m.name,
+                         "keypoints": list(c.keypoint_names), "skeleton": [list(e) for e in c.skeleton]})
+    return cats, ids
+
+
+def silhouette(model: ObjectModel, T_cam_from_obj: np.ndarray, K: np.ndarray, width_px: int, height_px: int) -> np.ndarray:
+    """Unoccluded silhouette (H,W) bool of `model` by rasterising its projected front-facing triangles."""
+    v_cam = model.vertices_m @ T_cam_from_obj[:3, :3].T + T_cam_from_obj[:3, 3]
+    mask = np.zeros((height_px, width_px), np.uint8)
+    if np.any(v_cam[:, 2] <= 1e-4):
+        return mask.astype(bool)
+    uv = camera.project(K, v_cam)
+    tri = uv[model.faces]  # (F,3,2)
+    d1, d2 = tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]
+    area2 = d1[:, 0] * d2[:, 1] - d1[:, 1] * d2[:, 0]
+    # both windings: meshes from users are not always consistently oriented
+    keep = np.abs(area2) > 1e-9
+    lo = tri.min(1)
+    hi = tri.max(1)
+    keep &= (hi[:, 0] >= -1) & (hi[:, 1] >= -1) & (lo[:, 0] <= width_px) & (lo[:, 1] <= height_px)
+    pts = np.round(tri[keep] * 16).astype(np.int32)  # 4 fractional bits (shift=4)
+    for t in pts:
+        cv2.fillConvexPoly(mask, t, 1, lineType=cv2.LINE_8, shift=4)
+    return mask.astype(bool)
+
+
+@dataclasses.dataclass
+class Instance:
+    model_index: int
+    T_cam_from_obj: np.ndarray
+
+
+def keypoint_visibility(uv_cv: np.ndarray, z_m: np.ndarray, depth_clean_m: np.ndarray, tol_m: float) -> np.ndarray:
+    """COCO visibility (K,) of keypoints at OpenCV pixels uv_cv (K,2) with depths z_m (K,):
+    0 outside the image or behind the camera, 1 occluded (rendered surface nearer than z - tol),
+    2 visible."""
+    h, w = depth_clean_m.shape
+    col = np.round(uv_cv[:, 0]).astype(np.int64)
+    row = np.round(uv_cv[:, 1]).astype(np.int64)
+    inside = (z_m > 0) & (col >= 0) & (col < w) & (row >= 0) & (row < h)
+    vis = np.zeros(len(uv_cv), np.int32)
+    d = np.zeros(len(uv_cv), np.float64)
+    d[inside] = depth_clean_m[row[inside], col[inside]]
+    occluded = inside & (d > 0) & (d < z_m - tol_m)
+    vis[inside] = 2
+    vis[occluded] = 1
+    return vis
+
+
+def annotate(models: list[ObjectModel], cat_ids: dict[tuple[int, int], int], instances: list[Instance],
+             inst_mask: np.ndarray, depth_clean_m: np.ndarray, K: np.ndarray, image_id: int,
+             min_visib_fract: float, low_visibility: str, kpt_occlusion_tol_m: float) -> tuple[dict, list[dict]]:
+    """Per-instance arrays for the npz and the COCO annotations of one frame.
+
+    inst_mask: (H,W) uint16 with i + 1 on the visible pixels of instance i."""
+    from pycocotools import mask as mask_utils
+
+    h, w = inst_mask.shape
+    n = len(instances)
+    arrays = {
+        "T_cam_from_obj": np.zeros((n, 4, 4)), "object_names": np.array([models[i.model_index].name for i in instances], dtype="U64"),
+        "class_names": np.zeros(n, dtype="U64"), "category_ids": np.zeros(n, np.int32),
+        "visib_fract": np.zeros(n, np.float32), "px_count_visib": np.zeros(n, np.int32),
+        "px_count_all": np.zeros(n, np.int32), "ann_ids": np.full(n, -1, np.int64),
+    }
+    anns = []
+    for row, inst in enumerate(instances):
+        model = models[inst.model_index]
+        T = inst.T_cam_from_obj
+        arrays["T_cam_from_obj"][row] = T
+        cam_in_obj = -T[:3, :3].T @ T[:3, 3]
+        ci = model.class_for_view(cam_in_obj / np.linalg.norm(cam_in_obj))
+        cls = model.classes[ci]
+        arrays["class_names"][row] = cls.name
+        arrays["category_ids"][row] = cat_ids[(inst.model_index, ci)]
+        visible = inst_mask == row + 1
+        full = silhouette(model, T, K, w, h) | visible
+        n_vis, n_all = int(visible.sum()), int(full.sum())
+        vf = n_vis / n_all if n_all else 0.0
+        arrays["px_count_visib"][row], arrays["px_count_all"][row], arrays["visib_fract"][row] = n_vis, n_all, vf
+        if n_vis == 0:
+            continue  # nothing to annotate in COCO; the instance stays in the npz with visib_fract 0
+        ann_id = image_id * 1000 + row + 1
+        arrays["ann_ids"][row] = ann_id
+        rle = mask_utils.encode(np.asfortranarray(visible.astype(np.uint8)))
+        bbox = [float(x) for x in mask_utils.toBbox(rle)]
+        area = float(mask_utils.area(rle))
+        rle["counts"] = rle["counts"].decode("ascii")
+        uv, z = camera.project_T(K, T, cls.keypoints_obj)
+        vis = keypoint_visibility(uv, z, depth_clean_m, kpt_occlusion_tol_m)
+        kps = []
+        for (u, v), flag in zip(uv, vis):
+            kps += [float(u + COCO_FROM_CV_PX), float(v + COCO_FROM_CV_PX), int(flag)] if flag else [0.0, 0.0, 0]
+        low = vf < min_visib_fract
+        anns.append({
+            "id": ann_id, "image_id": image_id, "category_id": int(arrays["category_ids"][row]),
+            "segmentation": rle, "area": area, "bbox": bbox,
+            "iscrowd": 1 if (low and low_visibility == "crowd") else 0,
+            "keypoints": kps, "num_keypoints": int((vis > 0).sum()),
+            "object_name": model.name, "npz_row": row, "inst_mask_value": row + 1,
+            "visib_fract": round(vf, 6), "px_count_visib": n_vis, "px_count_all": n_all,
+            "low_visibility": bool(low), "T_cam_from_obj": T.tolist(),
+        })
+    return arrays, anns

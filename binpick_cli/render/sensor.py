@@ -1,0 +1,69 @@
+"""Sensor models applied to clean renders: RGB exposure, noise and blur; structured-light style depth
+noise (distance-dependent Gaussian, quantisation, dropouts at depth edges and grazing angles,
+random holes). Every function takes its own numpy Generator, so results depend only on the seed."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import cv2
+import numpy as np
+
+
+@dataclasses.dataclass(frozen=True)
+class DepthNoise:
+    base_std_m: float = 0.001  # sigma(z) = base_std_m + quad_std_per_m * z^2
+    quad_std_per_m: float = 0.0025
+    quantization_m: float = 0.001
+    edge_threshold_m: float = 0.01
+    edge_dropout_prob: float = 0.5
+    grazing_deg: float = 78.0
+    missing_prob: float = 0.005
+    min_m: float = 0.1
+    max_m: float = 3.0
+
+
+def noisy_depth(depth_clean_m: np.ndarray, K: np.ndarray, noise: DepthNoise, rng: np.random.Generator) -> np.ndarray:
+    """Sensor-like depth (H,W) float32 metres from clean z-depth; 0 = no measurement."""
+    z = depth_clean_m.astype(np.float32)
+    valid = z > 0
+    sigma = noise.base_std_m + noise.quad_std_per_m * z * z
+    out = z + rng.standard_normal(z.shape, dtype=np.float32) * sigma
+    if noise.quantization_m > 0:
+        out = np.round(out / noise.quantization_m) * noise.quantization_m
+    # depth edges: a 3x3 neighbourhood spanning more than the threshold
+    zmax = cv2.dilate(z, np.ones((3, 3), np.uint8))
+    zmin = cv2.erode(np.where(valid, z, np.float32(1e3)), np.ones((3, 3), np.uint8))
+    edge = (zmax - zmin) > noise.edge_threshold_m
+    drop = edge & (rng.random(z.shape, dtype=np.float32) < noise.edge_dropout_prob)
+    # grazing angles: angle between the surface normal (from the clean depth) and the viewing ray
+    if noise.grazing_deg < 90:
+        h, w = z.shape
+        u = (np.arange(w, dtype=np.float32) - K[0, 2]) / K[0, 0]
+        v = (np.arange(h, dtype=np.float32) - K[1, 2]) / K[1, 1]
+        pts = np.stack([u[None, :] * z, v[:, None] * z, z], axis=-1)
+        du = np.zeros_like(pts)
+        dv = np.zeros_like(pts)
+        du[:, 1:-1] = pts[:, 2:] - pts[:, :-2]
+        dv[1:-1] = pts[2:] - pts[:-2]
+        n = np.cross(du, dv)
+        norm = np.linalg.norm(n, axis=-1)
+        ray = pts / np.maximum(np.linalg.norm(pts, axis=-1, keepdims=True), 1e-9)
+        cosang = np.abs(np.einsum("hwc,hwc->hw", n, ray)) / np.maximum(norm, 1e-12)
+        grazing = (norm > 0) & (cosang < np.cos(np.deg2rad(noise.grazing_deg))) & ~edge
+        drop |= grazing
+    drop |= rng.random(z.shape, dtype=np.float32) < noise.missing_prob
+    out[drop | ~valid | (out < noise.min_m) | (out > noise.max_m)] = 0.0
+    return out.astype(np.float32)
+
+
+def apply_rgb_effects(rgb: np.ndarray, exposure_gain: float, noise_std: float, blur_sigma_px: float,
+                      rng: np.random.Generator) -> np.ndarray:
+    """Exposure (gain), Gaussian blur (sigma in pixels, 0 = none) and additive Gaussian noise
+    (std in units of full scale) on an (H,W,3) uint8 image."""
+    img = rgb.astype(np.float32) * exposure_gain
+    if blur_sigma_px > 0:
+        img = cv2.GaussianBlur(img, (0, 0), blur_sigma_px)
+    if noise_std > 0:
+        img += rng.standard_normal(img.shape, dtype=np.float32) * (noise_std * 255.0)
+    return np.clip(img + 0.5, 0, 255).astype(np.uint8)

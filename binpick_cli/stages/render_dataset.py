@@ -1,0 +1,445 @@
+"""render-dataset: synthetic bin scenes with exact, consistent ground truth.
+
+Per scene: a pybullet world (DIRECT) with a bin, N parts dropped and settled, a camera sampled
+above the bin, then one frame (or a pick-one-and-resettle sequence of frames) rendered with the
+CPU TinyRenderer: RGB, metric depth (clean and sensor-like), instance segmentation, and per
+instance pose, visible mask, visible fraction, box, class and keypoints. Scenes are independent
+(their own world and their own seed from (seed, scene index)), so shards and worker processes
+give exactly the frames of a single run.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import io
+import math
+import os
+import shutil
+import tempfile
+from pathlib import Path
+from typing import Callable, Iterator
+
+import numpy as np
+
+from binpick_cli import params as params_mod
+from binpick_cli.errors import InputError
+from binpick_cli.formats import camera as camera_fmt
+from binpick_cli.formats import dataset as dataset_fmt
+from binpick_cli.formats import object_model
+from binpick_cli.formats.atomic import atomic_dir, write_json
+from binpick_cli.formats.provenance import make_meta
+from binpick_cli.geometry import camera as cam_geom
+from binpick_cli.geometry import rotations, transforms
+
+STAGE = "render-dataset"
+MAX_OBJECTS_PER_SCENE = 999  # annotation ids are image_id * 1000 + row + 1
+
+
+@dataclasses.dataclass(frozen=True)
+class Params:
+    objects: tuple[str, ...] = ("usb_pack",)
+    object_weights: tuple[float, ...] = ()
+    num_images: int = 8
+    min_objects: int = 8
+    max_objects: int = 20
+    sequence_length: int = 1
+    bin_size_m: tuple[float, float, float] = (0.40, 0.30, 0.15)
+    bin_wall_thickness_m: float = 0.01
+    max_fill_fraction: float = 0.3
+    camera: str = "realsense_d435_640x480"
+    K: tuple[float, ...] = ()
+    image_width_px: int = 0
+    image_height_px: int = 0
+    camera_height_m: tuple[float, float] = (0.35, 0.75)
+    camera_tilt_deg: tuple[float, float] = (0.0, 15.0)
+    camera_roll_deg: tuple[float, float] = (-180.0, 180.0)
+    camera_target_jitter_m: float = 0.03
+    near_m: float = 0.05
+    far_m: float = 3.0
+    dr_fraction: float = 0.5
+    exposure_gain: tuple[float, float] = (0.75, 1.25)
+    rgb_noise_std: tuple[float, float] = (0.0, 0.03)
+    blur_prob: float = 0.3
+    blur_sigma_px: tuple[float, float] = (0.4, 1.2)
+    depth_noise_base_std_m: float = 0.001
+    depth_noise_quad_std_per_m: float = 0.0025
+    depth_quantization_m: float = 0.001
+    depth_edge_threshold_m: float = 0.01
+    depth_edge_dropout_prob: float = 0.5
+    depth_grazing_deg: float = 78.0
+    depth_missing_prob: float = 0.005
+    min_visib_fract: float = 0.1
+    low_visibility: str = "crowd"
+    kpt_occlusion_tol_m: float = 0.004
+    physics_hz: float = 240.0
+    settle_max_s: float = 3.0
+    preview_images: int = 4
+    workers: int = 0
+
+    def __post_init__(self) -> None:
+        def bad(field: str, msg: str) -> None:
+            raise ValueError(f"{field}: {msg}")
+
+        if not self.objects:
+            bad("objects", "expected at least one object name or folder")
+        if self.object_weights and (len(self.object_weights) != len(self.objects)
+                                    or min(self.object_weights) < 0 or sum(self.object_weights) <= 0):
+            bad("object_weights", f"expected {len(self.objects)} non-negative weights with a positive sum (or none)")
+        if self.num_images < 1:
+            bad("num_images", "expected >= 1")
+        if not 1 <= self.min_objects <= self.max_objects:
+            bad("min_objects", "expected 1 <= min_objects <= max_objects")
+        if self.max_objects > MAX_OBJECTS_PER_SCENE:
+            bad("max_objects", f"expected <= {MAX_OBJECTS_PER_SCENE}")
+        if self.sequence_length < 1:
+            bad("sequence_length", "expected >= 1")
+        if min(self.bin_size_m) <= 0 or self.bin_wall_thickness_m <= 0:
+            bad("bin_size_m", "expected positive sizes in metres")
+        if len(self.K) not in (0, 4, 9):
+            bad("K", "expected [] (preset), [fx, fy, cx, cy] or 9 row-major values")
+        if self.image_width_px < 0 or self.image_height_px < 0:
+            bad("image_width_px", "expected 0 (preset size) or a positive size")
+        for name in ("camera_height_m", "camera_tilt_deg", "camera_roll_deg", "exposure_gain", "rgb_noise_std",
+                     "blur_sigma_px"):
+            lo, hi = getattr(self, name)
+            if lo > hi:
+                bad(name, f"expected [low, high] with low <= high, got [{lo}, {hi}]")
+        if self.camera_height_m[0] <= self.near_m:
+            bad("camera_height_m", f"expected heights above near_m ({self.near_m})")
+        if not (0 <= self.camera_tilt_deg[0] and self.camera_tilt_deg[1] < 80):
+            bad("camera_tilt_deg", "expected tilts within [0, 80) degrees")
+        if not 0 < self.near_m < self.far_m:
+            bad("near_m", "expected 0 < near_m < far_m")
+        for name in ("dr_fraction", "blur_prob", "depth_edge_dropout_prob", "depth_missing_prob", "min_visib_fract",
+                     "max_fill_fraction"):
+            if not 0 <= getattr(self, name) <= 1:
+                bad(name, "expected a value in [0, 1]")
+        if self.low_visibility not in ("crowd", "keep"):
+            bad("low_visibility", "expected 'crowd' (iscrowd=1, ignored by COCO evaluation) or 'keep'")
+        if self.physics_hz < 60 or self.settle_max_s <= 0:
+            bad("physics_hz", "expected physics_hz >= 60 and settle_max_s > 0")
+        if self.workers < 0:
+            bad("workers", "expected 0 (one per CPU core) or a positive count")
+
+
+@dataclasses.dataclass
+class RenderedFrame:
+    """One frame in memory: the npz content, the RGB image, and its COCO records."""
+
+    image_id: int
+    rgb: np.ndarray  # (H,W,3) uint8
+    frame: dataset_fmt.Frame
+    image: dict
+    annotations: list[dict]
+
+
+@dataclasses.dataclass
+class Setup:
+    """Everything loaded and checked once per run: models, camera, categories."""
+
+    models: list[object_model.ObjectModel]
+    camera: camera_fmt.Camera
+    K: np.ndarray
+    width_px: int
+    height_px: int
+    categories: list[dict]
+    cat_ids: dict[tuple[int, int], int]
+    weights: np.ndarray
+
+
+def load_setup(params: Params) -> Setup:
+    """Load object models and the camera, and check that the requested counts fit the bin."""
+    from binpick_cli.render import annotate, scene
+
+    models = [object_model.load(o) for o in params.objects]
+    names = [m.name for m in models]
+    if len(set(names)) != len(names):
+        raise InputError(f"two object models share a name ({names})", field="objects")
+    cam = camera_fmt.load(params.camera)
+    w = params.image_width_px or cam.width_px
+    h = params.image_height_px or cam.height_px
+    if params.K:
+        K = np.asarray(params.K, dtype=np.float64)
+        K = cam_geom.make_K(*K) if K.size == 4 else K.reshape(3, 3)
+        if not (K[0, 0] > 0 and K[1, 1] > 0 and np.allclose(K[2], [0, 0, 1])):
+            raise InputError("expected fx, fy > 0 and last row [0, 0, 1]", field="K")
+    else:
+        K = cam_geom.scale_K(cam.K, w / cam.width_px, h / cam.height_px)
+    lx, ly, lz = params.bin_size_m
+    bin_volume = lx * ly * lz
+    for m in models:
+        if np.sort(m.extent_m)[-1] > max(lx, ly) or np.sort(m.extent_m)[-2] > min(lx, ly):
+            raise InputError(f"object {m.name} ({np.round(m.extent_m, 3).tolist()} m) does not fit the bin "
+                             f"({list(params.bin_size_m)} m)", field="bin_size_m")
+    largest = max(scene.mesh_centroid_volume(m.vertices_m, m.faces)[1] for m in models)
+    if params.max_objects * largest > params.max_fill_fraction * bin_volume:
+        fit = int(params.max_fill_fraction * bin_volume / largest)
+        raise InputError(f"{params.max_objects} parts of up to {largest * 1e6:.0f} cm^3 do not fit a "
+                         f"{bin_volume * 1e6:.0f} cm^3 bin filled to {params.max_fill_fraction:.0%}; at most {fit} fit",
+                         field="max_objects")
+    cats, cat_ids = annotate.categories(models)
+    weights = np.asarray(params.object_weights or [1.0] * len(models), dtype=np.float64)
+    return Setup(models, cam, K, w, h, cats, cat_ids, weights / weights.sum())
+
+
+def num_scenes(params: Params) -> int:
+    return math.ceil(params.num_images / params.sequence_length)
+
+
+def scene_style(scene_index: int, dr_fraction: float) -> str:
+    """'dr' or 'photoreal', spread evenly so any prefix of scenes keeps the requested ratio."""
+    return "dr" if math.floor((scene_index + 1) * dr_fraction) > math.floor(scene_index * dr_fraction) else "photoreal"
+
+
+def sample_camera(params: Params, floor_z: float, rng: np.random.Generator) -> np.ndarray:
+    """T_world_from_cam (4,4) of a camera above the bin, looking at the bin floor near its centre."""
+    height = rng.uniform(*params.camera_height_m)
+    tilt = np.deg2rad(rng.uniform(*params.camera_tilt_deg))
+    azim = rng.uniform(0, 2 * np.pi)
+    target = np.array([*rng.uniform(-params.camera_target_jitter_m, params.camera_target_jitter_m, 2), floor_z])
+    eye = target + height * np.array([np.sin(tilt) * np.cos(azim), np.sin(tilt) * np.sin(azim), np.cos(tilt)])
+    roll = np.deg2rad(rng.uniform(*params.camera_roll_deg))
+    up = np.array([np.cos(roll), np.sin(roll), 0.0])  # image "up" direction projected on the floor
+    R = rotations.look_at_matrix(eye, target, up)
+    return transforms.make_T(R, eye)
+
+
+def _depth_noise(params: Params, cam: camera_fmt.Camera):
+    from binpick_cli.render.sensor import DepthNoise
+
+    return DepthNoise(params.depth_noise_base_std_m, params.depth_noise_quad_std_per_m, params.depth_quantization_m,
+                      params.depth_edge_threshold_m, params.depth_edge_dropout_prob, params.depth_grazing_deg,
+                      params.depth_missing_prob, cam.depth_min_m, cam.depth_max_m)
+
+
+def _appearance(world, setup: Setup, style: str, rng: np.random.Generator, tex_dir: Path) -> None:
+    from binpick_cli.render import appearance
+
+    bin_ids = [v for k, v in world.static_ids.items() if k != "floor"]
+    if style == "photoreal":
+        bin_rgb = appearance.BIN_COLORS[rng.integers(len(appearance.BIN_COLORS))]
+        floor_rgb = appearance.FLOOR_COLORS[rng.integers(len(appearance.FLOOR_COLORS))]
+        for bid in bin_ids:
+            world.set_color(bid, [*bin_rgb, 1])
+        world.set_color(world.static_ids["floor"], [*floor_rgb, 1])
+    else:
+        textures = []
+        for k in range(3):
+            path = tex_dir / f"dr_{k}.png"
+            appearance.procedural_texture(path, rng)
+            textures.append(world.load_texture(path))
+        bin_tex = textures[0] if rng.random() < 0.6 else None
+        for bid in bin_ids:
+            world.set_color(bid, [*appearance.random_color(rng), 1], bin_tex)
+        world.set_color(world.static_ids["floor"], [*appearance.random_color(rng), 1],
+                        textures[1] if rng.random() < 0.6 else None)
+    own_tex: dict[int, int] = {}
+    for body in world.bodies:
+        model = setup.models[body.model_index]
+        if model.texture_file is not None:
+            if body.model_index not in own_tex:
+                own_tex[body.model_index] = world.load_texture(model.texture_file)
+            # the model's texture is what tells its classes apart: DR only tints it
+            tint = [1, 1, 1] if style == "photoreal" else list(0.6 + 0.4 * np.array(appearance.random_color(rng)))
+            world.set_color(body.body_id, [*tint, 1], own_tex[body.model_index])
+        elif style == "photoreal":
+            jitter = rng.uniform(0.92, 1.05, 3)
+            world.set_color(body.body_id, [*np.clip(np.array(model.color_rgb) * jitter, 0, 1), 1])
+        else:
+            tex = world.p.loadTexture(str(tex_dir / "dr_2.png"), physicsClientId=world.client) \
+                if rng.random() < 0.5 else None
+            world.set_color(body.body_id, [*appearance.random_color(rng), 1], tex)
+
+
+def compute_scene(params: Params, setup: Setup, scene_index: int, seed: int, work_dir: Path) -> list[RenderedFrame]:
+    """Render the frames of one scene (pure up to pybullet's need for texture files in work_dir)."""
+    from binpick_cli.render import annotate, appearance, sensor
+    from binpick_cli.render.scene import BinWorld
+
+    rng = np.random.default_rng([seed, scene_index])
+    style = scene_style(scene_index, params.dr_fraction)
+    first = scene_index * params.sequence_length
+    frame_ids = list(range(first, min(first + params.sequence_length, params.num_images)))
+    n_parts = int(rng.integers(params.min_objects, params.max_objects + 1))
+    model_indices = [int(i) for i in rng.choice(len(setup.models), size=n_parts, p=setup.weights)]
+    tex_dir = work_dir / f"scene_{scene_index}"
+    tex_dir.mkdir(parents=True, exist_ok=True)
+    noise = _depth_noise(params, setup.camera)
+    frames = []
+    with BinWorld(params.bin_size_m, params.bin_wall_thickness_m, params.physics_hz, work_dir / "meshes") as world:
+        world.drop(setup.models, model_indices, rng)
+        settle_s = world.settle(params.settle_max_s)
+        escaped = world.remove_escaped()
+        _appearance(world, setup, style, rng, tex_dir)
+        T_world_from_cam = sample_camera(params, world.bin_floor_z, rng)
+        light = appearance.sample_light(style, rng, world.p)
+        T_cam_from_world = transforms.invert(T_world_from_cam)
+        for step, image_id in enumerate(frame_ids):
+            if step > 0:
+                top = world.topmost()
+                if top is not None:
+                    world.remove(top)
+                settle_s = world.settle(params.settle_max_s)
+                escaped += world.remove_escaped()
+            rgb, depth_clean, body_seg = world.render(setup.K, T_world_from_cam, setup.width_px, setup.height_px,
+                                                      params.near_m, params.far_m, light)
+            instances, inst_mask = [], np.zeros(body_seg.shape, np.uint16)
+            for row, body in enumerate(world.bodies):
+                instances.append(annotate.Instance(body.model_index, T_cam_from_world @ world.T_world_from_obj(body)))
+                inst_mask[body_seg == body.body_id] = row + 1
+            arrays, anns = annotate.annotate(setup.models, setup.cat_ids, instances, inst_mask, depth_clean, setup.K,
+                                             image_id, params.min_visib_fract, params.low_visibility,
+                                             params.kpt_occlusion_tol_m)
+            depth_noisy = sensor.noisy_depth(depth_clean, setup.K, noise, rng)
+            blur = rng.uniform(*params.blur_sigma_px) if rng.random() < params.blur_prob else 0.0
+            rgb = sensor.apply_rgb_effects(rgb, rng.uniform(*params.exposure_gain), rng.uniform(*params.rgb_noise_std),
+                                           blur, rng)
+            frame = dataset_fmt.Frame(depth_m=depth_noisy, depth_clean_m=depth_clean, inst_mask=inst_mask, K=setup.K,
+                                      T_world_from_cam=T_world_from_cam, **arrays)
+            image = {"id": image_id, "file_name": f"rgb/{image_id:06d}.png", "width": setup.width_px,
+                     "height": setup.height_px, "frame_file": f"frames/{image_id:06d}.npz",
+                     "camera": setup.camera.name, "K": setup.K.tolist(), "T_world_from_cam": T_world_from_cam.tolist(),
+                     "style": style, "scene_index": scene_index, "sequence_step": step,
+                     "num_parts": len(world.bodies), "parts_escaped": escaped, "settle_time_s": round(settle_s, 4)}
+            frames.append(RenderedFrame(image_id, rgb, frame, image, anns))
+    shutil.rmtree(tex_dir, ignore_errors=True)
+    return frames
+
+
+def compute(params: Params, seed: int = 0, scene_indices: list[int] | None = None) -> Iterator[RenderedFrame]:
+    """Render in memory, in this process: the frames of `scene_indices` (default: all scenes)."""
+    setup = load_setup(params)
+    with tempfile.TemporaryDirectory(prefix="binpick-render-") as tmp:
+        for s in (range(num_scenes(params)) if scene_indices is None else scene_indices):
+            yield from compute_scene(params, setup, s, seed, Path(tmp))
+
+
+# -- files -------------------------------------------------------------------------------------------
+def encode(rf: RenderedFrame, categories: dict[int, dict], preview: bool) -> dict[str, bytes]:
+    """Files of one frame as {relative path: bytes}: rgb PNG, npz, optional preview PNG."""
+    import cv2
+
+    from binpick_cli.render.preview import overlay
+
+    files = {}
+    ok, png = cv2.imencode(".png", cv2.cvtColor(rf.rgb, cv2.COLOR_RGB2BGR))
+    files[rf.image["file_name"]] = png.tobytes()
+    buf = io.BytesIO()
+    dataset_fmt.save_frame(buf, rf.frame)
+    files[rf.image["frame_file"]] = buf.getvalue()
+    if preview:
+        img = overlay(rf.rgb, rf.frame.inst_mask, rf.frame.K, rf.annotations, rf.frame.T_cam_from_obj, categories)
+        ok, png = cv2.imencode(".png", cv2.cvtColor(img, cv2.COLOR_RGB2BGR))
+        files[f"preview/{rf.image_id:06d}.png"] = png.tobytes()
+    return files
+
+
+_WORKER_SETUP: dict = {}
+
+
+def _scene_job(job: tuple) -> list[tuple[dict, list[dict], dict[str, bytes]]]:
+    """Worker entry: render and encode one scene."""
+    params, seed, scene_index, work_dir = job
+    key = (params, str(work_dir))
+    if key not in _WORKER_SETUP:
+        _WORKER_SETUP.clear()
+        _WORKER_SETUP[key] = load_setup(params)
+    setup = _WORKER_SETUP[key]
+    cats = {c["id"]: c for c in setup.categories}
+    out = []
+    for rf in compute_scene(params, setup, scene_index, seed, Path(work_dir)):
+        out.append((rf.image, rf.annotations, encode(rf, cats, rf.image_id < params.preview_images)))
+    return out
+
+
+def shard_scenes(params: Params, shard: tuple[int, int] | None) -> list[int]:
+    """Scene indices of shard (i, n), 1-based i: every n-th scene starting at i - 1."""
+    if shard is None:
+        return list(range(num_scenes(params)))
+    i, n = shard
+    if not (n >= 1 and 1 <= i <= n):
+        raise InputError(f"expected I/N with 1 <= I <= N, got {i}/{n}", field="--shard")
+    return list(range(i - 1, num_scenes(params), n))
+
+
+def _copy_models(setup: Setup, dst: Path) -> None:
+    for m in setup.models:
+        out = dst / "objects" / m.name
+        out.mkdir(parents=True)
+        for f in (m.folder / "object.yaml", m.mesh_file, m.collision_file, m.texture_file):
+            if f is not None:
+                shutil.copyfile(f, out / f.name)
+
+
+def run(out: str | Path, params: Params, seed: int = 0, shard: tuple[int, int] | None = None,
+        progress: Callable[[int, int], None] | None = None) -> Path:
+    """Render the dataset (or one shard of it) into folder `out`, atomically."""
+    setup = load_setup(params)
+    scenes = shard_scenes(params, shard)
+    total = sum(len(range(s * params.sequence_length, min((s + 1) * params.sequence_length, params.num_images)))
+                for s in scenes)
+    workers = params.workers or (os.cpu_count() or 1)
+    workers = max(1, min(workers, len(scenes)))
+    cats = {c["id"]: c for c in setup.categories}
+    coco = dataset_fmt.empty_coco(setup.categories, {"stage": STAGE, "shard": f"{shard[0]}/{shard[1]}" if shard else None})
+    with atomic_dir(out) as tmp, tempfile.TemporaryDirectory(prefix="binpick-render-") as work:
+        for sub in ("rgb", "frames"):
+            (tmp / sub).mkdir()
+        _copy_models(setup, tmp)
+        jobs = [(params, seed, s, work) for s in scenes]
+        done = 0
+
+        def consume(results) -> None:
+            nonlocal done
+            for image, anns, files in results:
+                for rel, data in files.items():
+                    path = tmp / rel
+                    path.parent.mkdir(parents=True, exist_ok=True)
+                    path.write_bytes(data)
+                coco["images"].append(image)
+                coco["annotations"].extend(anns)
+                done += 1
+                if progress:
+                    progress(done, total)
+
+        if workers == 1:
+            for job in jobs:
+                consume(_scene_job(job))
+        else:
+            import multiprocessing as mp
+
+            with mp.get_context("spawn").Pool(workers) as pool:
+                for results in pool.imap(_scene_job, jobs):
+                    consume(results)
+        coco["images"].sort(key=lambda im: im["id"])
+        coco["annotations"].sort(key=lambda a: a["id"])
+        dataset_fmt.save_coco(tmp / "coco.json", coco)
+        inputs = [m.folder for m in setup.models]
+        cam_path = Path(params.camera)
+        if not cam_path.is_file():
+            cam_path = object_model.data_dir() / "cameras" / f"{params.camera}.yaml"
+        inputs.append(cam_path)
+        write_json(tmp / "meta.json", make_meta(STAGE, params_mod.to_dict(params), seed, inputs,
+                                                {"shard": f"{shard[0]}/{shard[1]}" if shard else None,
+                                                 "frames": total}))
+    return Path(out)
+
+
+def merge(shard_dirs: list[str | Path], out: str | Path) -> Path:
+    """Reunite render-dataset shards into one dataset folder (same content as a single run)."""
+    import json
+
+    metas = []
+    for d in shard_dirs:
+        try:
+            metas.append(json.loads((Path(d) / "meta.json").read_text()))
+        except (OSError, json.JSONDecodeError):
+            raise InputError("missing or unreadable meta.json (not a render-dataset shard?)", file=Path(d) / "meta.json") from None
+    for d, m in zip(shard_dirs[1:], metas[1:]):
+        if m.get("params") != metas[0].get("params") or m.get("seed") != metas[0].get("seed"):
+            raise InputError("params or seed differ from the first shard's", file=Path(d) / "meta.json", field="params")
+    meta = dict(metas[0])
+    meta["shard"] = None
+    meta["frames"] = sum(m.get("frames", 0) for m in metas)
+    meta["merged_from"] = [m.get("shard") for m in metas]
+    return dataset_fmt.merge(shard_dirs, out, meta)
