@@ -61,9 +61,16 @@ def validate(doc: Any, source: str | Path) -> Camera:
         raise InputError(f"expected shape (3, 3), got {K.shape}", file=source, field="K")
     if not (K[0, 0] > 0 and K[1, 1] > 0 and np.allclose(K[2], [0, 0, 1]) and K[1, 0] == 0 and np.all(np.isfinite(K))):
         raise InputError("expected [[fx, s, cx], [0, fy, cy], [0, 0, 1]] with fx, fy > 0", file=source, field="K")
-    dist = np.asarray(doc.get("dist", [0.0] * 5), dtype=np.float64)
+    try:
+        dist = np.asarray(doc.get("dist", [0.0] * 5), dtype=np.float64)
+    except (TypeError, ValueError):
+        raise InputError("expected 5 numbers (k1, k2, p1, p2, k3)", file=source, field="dist") from None
     if dist.shape != (5,):
         raise InputError(f"expected 5 coefficients (k1, k2, p1, p2, k3), got shape {dist.shape}", file=source, field="dist")
+    for key in ("depth_min_m", "depth_max_m"):
+        v = doc.get(key)
+        if v is not None and (not isinstance(v, (int, float)) or isinstance(v, bool)):
+            raise InputError(f"expected a number in metres, got {v!r}", file=source, field=key)
     dmin, dmax = float(doc.get("depth_min_m", 0.1)), float(doc.get("depth_max_m", 3.0))
     if not 0 < dmin < dmax:
         raise InputError("expected 0 < depth_min_m < depth_max_m", file=source, field="depth_min_m")

@@ -75,7 +75,7 @@ def save_frame(path: str | Path, frame: Frame) -> None:
     with zipfile.ZipFile(path, "w", compression=zipfile.ZIP_STORED) as zf:
         for name in sorted(arrays):
             buf = io.BytesIO()
-            np.lib.format.write_array(buf, np.ascontiguousarray(arrays[name]), allow_pickle=False)
+            np.lib.format.write_array(buf, np.asarray(arrays[name]), allow_pickle=False)
             info = zipfile.ZipInfo(f"{name}.npy", date_time=ZIP_DATE)
             info.external_attr = 0o644 << 16
             zf.writestr(info, buf.getvalue())
@@ -85,8 +85,8 @@ def validate_frame(arrays: dict[str, np.ndarray], source: str | Path) -> None:
     version = arrays.get("schema_version")
     if version is None:
         raise InputError("missing", file=source, field="schema_version")
-    if int(version) != FRAME_SCHEMA_VERSION:
-        raise InputError(f"expected {FRAME_SCHEMA_VERSION}, got {int(version)}", file=source, field="schema_version")
+    if version.size != 1 or int(version.reshape(-1)[0]) != FRAME_SCHEMA_VERSION:
+        raise InputError(f"expected {FRAME_SCHEMA_VERSION}, got {version.tolist()}", file=source, field="schema_version")
     dims: dict[str, int] = {}
     for name, (shape, kinds) in FRAME_SPEC.items():
         if name not in arrays:
@@ -207,7 +207,7 @@ def merge(shard_dirs: Iterable[str | Path], out: str | Path, meta: dict | None =
             if im["id"] in ids:
                 raise InputError(f"image id {im['id']} is also in {ids[im['id']]}", file=d / "coco.json", field="images.id")
             ids[im["id"]] = d
-    merged = {k: v for k, v in base.items() if k not in ("images", "annotations")}
+    merged = dict(base)  # keeps the key order of a single run's coco.json
     merged["info"] = dict(base.get("info", {}))
     if "shard" in merged["info"]:
         merged["info"]["shard"] = None

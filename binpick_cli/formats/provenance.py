@@ -18,13 +18,14 @@ SCHEMA_VERSION = 1
 
 
 def sha256_path(path: str | Path) -> str:
-    """SHA-256 of a file, or of a folder's files (relative names and contents, sorted)."""
+    """SHA-256 of a file, or of a folder's files (relative names, sizes and contents, sorted by name)."""
     path = Path(path)
     h = hashlib.sha256()
     files = sorted(p for p in path.rglob("*") if p.is_file()) if path.is_dir() else [path]
     for f in files:
         if path.is_dir():
-            h.update(str(f.relative_to(path)).encode() + b"\0")
+            # name and byte length before the content, so no two different folders share a stream
+            h.update(str(f.relative_to(path)).encode() + b"\0" + str(f.stat().st_size).encode() + b"\0")
         with open(f, "rb") as fh:
             for chunk in iter(lambda: fh.read(1 << 20), b""):
                 h.update(chunk)

@@ -32,25 +32,38 @@ def categories(models: list[ObjectModel]) -> tuple[list[dict], dict[tuple[int, i
     return cats, ids
 
 
+SUPERSAMPLE = 4
+
+
 def silhouette(model: ObjectModel, T_cam_from_obj: np.ndarray, K: np.ndarray, width_px: int, height_px: int) -> np.ndarray:
-    """Unoccluded silhouette (H,W) bool of `model` by rasterising its projected front-facing triangles."""
+    """Unoccluded silhouette (H,W) bool of `model`, from its projected triangles.
+
+    The renderer marks a pixel when its sample point (the OpenCV pixel centre, see gl_camera) is
+    covered; cv2's polygon fill also marks pixels the outline merely touches, so triangles are filled
+    on a 4x finer grid and each pixel takes the fine cell at its sample point: a pixel then counts
+    when a triangle comes within 1/8 px of its centre, which agrees with the renderer's masks up to
+    a thin boundary."""
     v_cam = model.vertices_m @ T_cam_from_obj[:3, :3].T + T_cam_from_obj[:3, 3]
-    mask = np.zeros((height_px, width_px), np.uint8)
+    mask = np.zeros((height_px, width_px), bool)
     if np.any(v_cam[:, 2] <= 1e-4):
-        return mask.astype(bool)
+        return mask
     uv = camera.project(K, v_cam)
-    tri = uv[model.faces]  # (F,3,2)
+    lo = np.floor(np.maximum(uv.min(0), -0.5) + 0.5).astype(int)
+    hi = np.ceil(np.minimum(uv.max(0), [width_px - 0.5, height_px - 0.5]) + 0.5).astype(int)
+    if np.any(hi <= lo):
+        return mask
+    s = SUPERSAMPLE
+    # fine-grid coordinate of OpenCV pixel coordinate x inside the crop starting at pixel lo
+    fine = (uv - lo + 0.5) * s - 0.5
+    tri = fine[model.faces]
     d1, d2 = tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]
-    area2 = d1[:, 0] * d2[:, 1] - d1[:, 1] * d2[:, 0]
-    # both windings: meshes from users are not always consistently oriented
-    keep = np.abs(area2) > 1e-9
-    lo = tri.min(1)
-    hi = tri.max(1)
-    keep &= (hi[:, 0] >= -1) & (hi[:, 1] >= -1) & (lo[:, 0] <= width_px) & (lo[:, 1] <= height_px)
-    pts = np.round(tri[keep] * 16).astype(np.int32)  # 4 fractional bits (shift=4)
-    for t in pts:
-        cv2.fillConvexPoly(mask, t, 1, lineType=cv2.LINE_8, shift=4)
-    return mask.astype(bool)
+    keep = np.abs(d1[:, 0] * d2[:, 1] - d1[:, 1] * d2[:, 0]) > 1e-9  # either winding: user meshes vary
+    canvas = np.zeros(((hi[1] - lo[1]) * s, (hi[0] - lo[0]) * s), np.uint8)
+    for t in np.round(tri[keep] * 16).astype(np.int32):  # 4 fractional bits (shift=4)
+        cv2.fillConvexPoly(canvas, t, 255, lineType=cv2.LINE_8, shift=4)
+    # pixel j's centre is at fine coordinate 4j + 1.5: fine cell 4j + 2 holds it (to 1/8 px)
+    mask[lo[1]:hi[1], lo[0]:hi[0]] = canvas[s // 2::s, s // 2::s] > 0
+    return mask
 
 
 @dataclasses.dataclass

@@ -2,9 +2,13 @@
 
 Convention mapping, stated once: OpenCV camera frame `cam` has x right, y down, z forward; the
 OpenGL eye frame has y up, z backward, so T_gl_from_cv = diag(1, -1, -1, 1). pybullet reads both
-matrices column-major, hence the transposes. TinyRenderer samples pixel (u, v) at continuous
-coordinate (u + 0.5, v + 0.5) of the projection, so the principal point passed to OpenGL is shifted
-by half a pixel: rendered pixel (u, v) then sees exactly the ray K^-1 [u, v, 1] of OpenCV.
+matrices column-major, hence the transposes.
+
+TinyRenderer samples each pixel at the integer corner of its window coordinates, and pybullet
+flips rows (GL row r becomes image row H - 1 - r). So with cx used as is and cy + 1 in the
+projection, rendered pixel (u, v) sees exactly the ray K^-1 [u, v, 1] of OpenCV (pixel centres at
+integers): back-projected clean depth then lies on the mesh to within a micrometre
+(tests/test_render_gl_camera.py), where the textbook cy leaves a one-pixel shift in v.
 """
 
 from __future__ import annotations
@@ -17,7 +21,7 @@ T_GL_FROM_CV = np.diag([1.0, -1.0, -1.0, 1.0])
 def projection_matrix(K: np.ndarray, width_px: int, height_px: int, near_m: float, far_m: float) -> np.ndarray:
     """OpenGL projection P (4,4) for intrinsics K (3,3) and an image of width x height pixels."""
     fx, fy = K[0, 0], K[1, 1]
-    cx, cy = K[0, 2] + 0.5, K[1, 2] + 0.5
+    cx, cy = K[0, 2], K[1, 2] + 1.0
     n, f = near_m, far_m
     P = np.zeros((4, 4))
     P[0, 0] = 2 * fx / width_px

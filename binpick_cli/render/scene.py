@@ -3,9 +3,9 @@
 Each BinWorld owns its own DIRECT connection, so worlds are independent of what ran before them
 in the process; this is what makes renders deterministic and shards reproducible.
 
-pybullet's base pose is that of the body's inertial frame (the centre of mass); the object frame
-is recovered as T_world_from_obj = T_world_from_com @ T_com_from_obj with T_com_from_obj a pure
-translation by -com_obj.
+A part's pybullet body frame is placed at its centre of mass (axes parallel to the object frame),
+with the mesh attached at -com_obj; the object frame is recovered as
+T_world_from_obj = T_world_from_com @ T_com_from_obj with T_com_from_obj a translation by -com_obj.
 """
 
 from __future__ import annotations
@@ -123,8 +123,13 @@ class BinWorld:
             col_file, cs = str(model.collision_file), model.unit_scale_m
         else:
             col_file, cs = vis_file, s
-        col = p.createCollisionShape(p.GEOM_MESH, fileName=col_file, meshScale=[cs] * 3, physicsClientId=self.client)
-        vis = p.createVisualShape(p.GEOM_MESH, fileName=vis_file, meshScale=[s] * 3, physicsClientId=self.client)
+        # Shapes are offset by -com so that the body frame sits at the centre of mass with no inertial
+        # offset: pybullet attaches visual shapes to the inertial frame, so baseInertialFramePosition
+        # would move the rendered mesh away from the collision shape and from the pose we read back.
+        col = p.createCollisionShape(p.GEOM_MESH, fileName=col_file, meshScale=[cs] * 3,
+                                     collisionFramePosition=(-com).tolist(), physicsClientId=self.client)
+        vis = p.createVisualShape(p.GEOM_MESH, fileName=vis_file, meshScale=[s] * 3,
+                                  visualFramePosition=(-com).tolist(), physicsClientId=self.client)
         if col < 0 or vis < 0:
             raise InputError(f"pybullet could not load the mesh {vis_file if vis < 0 else col_file}", field="mesh")
         self._shapes[model_index] = (col, vis, com)
@@ -137,7 +142,7 @@ class BinWorld:
         q = rotations.quat_xyzw_from_matrix(T_world_from_com[:3, :3])
         bid = p.createMultiBody(baseMass=model.mass_kg, baseCollisionShapeIndex=col, baseVisualShapeIndex=vis,
                                 basePosition=T_world_from_com[:3, 3].tolist(), baseOrientation=q.tolist(),
-                                baseInertialFramePosition=com.tolist(), physicsClientId=self.client)
+                                physicsClientId=self.client)
         p.changeDynamics(bid, -1, lateralFriction=model.friction, spinningFriction=0.001, rollingFriction=0.0005,
                          restitution=0.05, linearDamping=0.04, angularDamping=0.04, physicsClientId=self.client)
         body = Body(bid, model_index, com)

@@ -352,6 +352,11 @@ def _scene_job(job: tuple) -> list[tuple[dict, list[dict], dict[str, bytes]]]:
     return out
 
 
+def provenance_params(params: Params) -> dict:
+    """Resolved params for the sidecar, less those that cannot change the output (workers)."""
+    return {k: v for k, v in params_mod.to_dict(params).items() if k != "workers"}
+
+
 def shard_scenes(params: Params, shard: tuple[int, int] | None) -> list[int]:
     """Scene indices of shard (i, n), 1-based i: every n-th scene starting at i - 1."""
     if shard is None:
@@ -419,7 +424,7 @@ def run(out: str | Path, params: Params, seed: int = 0, shard: tuple[int, int] |
         if not cam_path.is_file():
             cam_path = object_model.data_dir() / "cameras" / f"{params.camera}.yaml"
         inputs.append(cam_path)
-        write_json(tmp / "meta.json", make_meta(STAGE, params_mod.to_dict(params), seed, inputs,
+        write_json(tmp / "meta.json", make_meta(STAGE, provenance_params(params), seed, inputs,
                                                 {"shard": f"{shard[0]}/{shard[1]}" if shard else None,
                                                  "frames": total}))
     return Path(out)

@@ -194,7 +194,7 @@ def make_l_bracket() -> None:
         polys.append(([(x, y0, z) for x, z in q], [(0.5 + x / L, 0.5 + z / H) for x, z in q]))
     for i in range(len(prof)):
         (xa, za), (xb, zb) = prof[i], prof[(i + 1) % len(prof)]
-        polys.append(([(xa, y0, za), (xb, y0, zb), (xb, y1, zb), (xa, y1, za)],
+        polys.append(([(xa, y1, za), (xb, y1, zb), (xb, y0, zb), (xa, y0, za)],  # outward normals
                       [(0, 0), (1, 0), (1, 1), (0, 1)]))
     write_obj(folder / "mesh.obj", polys, "l_bracket")
     # convex parts

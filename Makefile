@@ -1,0 +1,45 @@
+# binpick: set-up, tests, demo, benchmarks. Pipeline recipes live in pipelines/*.mk.
+SHELL := /bin/bash
+PY ?= python3
+VENV := .venv
+BIN := $(VENV)/bin
+# The CPU build of torch that lies on this machine's disk; an unpinned torch pulls a CUDA build.
+TORCH_PIN ?= torch==2.13.0
+PYTEST_ARGS ?=
+
+.PHONY: setup test demo bench bench-render clean help
+
+help:
+	@echo "make setup    create .venv and install binpick with everything it needs"
+	@echo "make test     run the test suite"
+	@echo "make demo     render a small dataset of the default object with preview overlays (demo_out/)"
+	@echo "make bench    run every benchmark (make bench-render: render-dataset only)"
+
+setup: $(VENV)/.installed
+
+$(VENV)/.installed: pyproject.toml
+	@# open3d needs libusb-1.0 at import time; install the Debian package only if it is missing.
+	@if ! ldconfig -p 2>/dev/null | grep -q 'libusb-1.0.so.0'; then \
+	  echo "installing libusb-1.0-0 (needed by open3d)"; \
+	  SUDO=$$( [ "$$(id -u)" = 0 ] || echo sudo ); \
+	  $$SUDO apt-get update -qq && DEBIAN_FRONTEND=noninteractive $$SUDO apt-get install -y -qq libusb-1.0-0; \
+	fi
+	test -x $(BIN)/python || $(PY) -m venv $(VENV)
+	$(BIN)/python -m pip install -q --upgrade pip
+	$(BIN)/python -m pip install -q "$(TORCH_PIN)"
+	$(BIN)/python -m pip install -q -e ".[test]"
+	touch $@
+
+test: setup
+	$(BIN)/python -m pytest -q $(PYTEST_ARGS)
+
+demo: setup
+	$(MAKE) -f pipelines/demo.mk BIN=$(abspath $(BIN))
+
+bench: bench-render
+
+bench-render: setup
+	$(BIN)/python benchmarks/bench_render.py
+
+clean:
+	rm -rf demo_out benchmarks/work .pytest_cache
