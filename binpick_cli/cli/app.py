@@ -2,10 +2,15 @@
 
 from __future__ import annotations
 
+import signal
 import sys
 
-import click
 import typer
+
+try:  # typer >= 0.22 ships its own copy of click
+    from typer._click import exceptions as click_exc
+except ImportError:  # pragma: no cover - older typer uses click itself
+    from click import exceptions as click_exc
 
 from binpick_cli import __version__
 from binpick_cli.cli import console
@@ -36,24 +41,35 @@ def _register() -> None:
 _register()
 
 
+def _terminate(signum, frame) -> None:
+    # SIGTERM (from make, CI or a batch scheduler) unwinds like Ctrl-C, so atomic outputs clean up
+    raise SystemExit(128 + signum)
+
+
 def main(argv: list[str] | None = None) -> int:
     """Entry point of the `binpick` console script."""
+    signal.signal(signal.SIGTERM, _terminate)
     try:
-        app(args=argv, prog_name="binpick", standalone_mode=False)
+        # without standalone mode, typer returns the exit code of typer.Exit (130 for Ctrl-C)
+        rc = app(args=argv, prog_name="binpick", standalone_mode=False)
+        if isinstance(rc, int) and not isinstance(rc, bool):
+            if rc == 130:
+                console.console.print("interrupted")
+            sys.exit(rc)
     except BinpickError as exc:
         if console.VERBOSITY["level"] >= 1:
             console.console.print_exception()
         console.console.print(f"[bold red]error:[/bold red] {exc}", markup=True, highlight=False, soft_wrap=True)
         sys.exit(exc.exit_code)
-    except click.exceptions.Abort:
+    except typer.Abort:
         console.console.print("interrupted")
         sys.exit(130)
     except KeyboardInterrupt:
         console.console.print("interrupted")
         sys.exit(130)
-    except click.exceptions.ClickException as exc:
+    except click_exc.ClickException as exc:
         exc.show()
-        sys.exit(2 if isinstance(exc, click.exceptions.UsageError) else exc.exit_code)
-    except click.exceptions.Exit as exc:
+        sys.exit(2 if isinstance(exc, click_exc.UsageError) else exc.exit_code)
+    except typer.Exit as exc:
         sys.exit(exc.exit_code)
     return 0

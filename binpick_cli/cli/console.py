@@ -34,10 +34,18 @@ def progress(description: str) -> Iterator[Callable[[int, int], None]]:
         return
     columns = [TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
                TimeRemainingColumn()]
-    with Progress(*columns, console=console, transient=False) as bar:
-        task = bar.add_task(description, total=None)
+    state: dict = {}
 
-        def update(done: int, total: int) -> None:
-            bar.update(task, completed=done, total=total)
+    def update(done: int, total: int) -> None:
+        # started on the first report, so input errors found before any work print no empty bar
+        if not state:
+            state["bar"] = Progress(*columns, console=console, transient=False)
+            state["bar"].start()
+            state["task"] = state["bar"].add_task(description, total=total)
+        state["bar"].update(state["task"], completed=done, total=total)
 
+    try:
         yield update
+    finally:
+        if state:
+            state["bar"].stop()

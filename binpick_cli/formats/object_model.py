@@ -111,7 +111,8 @@ def read_mesh(path: Path, scale_m: float, source: Path) -> tuple[np.ndarray, np.
         raise InputError(f"expected a mesh file ending in {', '.join(MESH_SUFFIXES)}", file=source, field="mesh")
     if not path.is_file():
         raise InputError(f"mesh file not found: {path}", file=source, field="mesh")
-    mesh = o3d.io.read_triangle_mesh(str(path), enable_post_processing=False)
+    with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error):
+        mesh = o3d.io.read_triangle_mesh(str(path), enable_post_processing=False)
     faces = np.asarray(mesh.triangles, dtype=np.int32)
     verts = np.asarray(mesh.vertices, dtype=np.float64) * scale_m
     if len(faces) == 0 or len(verts) == 0:

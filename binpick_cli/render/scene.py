@@ -11,6 +11,7 @@ T_world_from_obj = T_world_from_com @ T_com_from_obj with T_com_from_obj a trans
 from __future__ import annotations
 
 import dataclasses
+import os
 from pathlib import Path
 
 import numpy as np
@@ -19,6 +20,27 @@ from binpick_cli.errors import InputError, StageError
 from binpick_cli.formats.object_model import ObjectModel
 from binpick_cli.geometry import rotations, transforms
 from binpick_cli.render import gl_camera
+
+
+def import_pybullet():
+    """pybullet, imported without its C-level "build time" banner (noise in logs and test output)."""
+    import sys
+
+    if "pybullet" in sys.modules:
+        return sys.modules["pybullet"]
+    sys.stdout.flush()
+    sys.stderr.flush()
+    saved = {fd: os.dup(fd) for fd in (1, 2)}
+    try:
+        with open(os.devnull, "w") as devnull:
+            for fd in saved:
+                os.dup2(devnull.fileno(), fd)
+            import pybullet
+    finally:
+        for fd, copy in saved.items():
+            os.dup2(copy, fd)
+            os.close(copy)
+    return pybullet
 
 
 def mesh_centroid_volume(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, float]:
@@ -46,8 +68,7 @@ class BinWorld:
     """Bin of inner size (lx, ly, lz) metres standing on a floor at z = 0, centred at the origin."""
 
     def __init__(self, bin_size_m, wall_thickness_m: float, physics_hz: float, mesh_cache: Path):
-        import pybullet as p
-
+        p = import_pybullet()
         self.p = p
         self.client = p.connect(p.DIRECT)
         self.bin_size_m = np.asarray(bin_size_m, dtype=np.float64)
