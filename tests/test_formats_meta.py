@@ -92,9 +92,9 @@ def test_make_meta_content_and_no_timestamps(tmp_path):
     assert m1["frames"] == 3
     assert m1["inputs"] == [{"path": str(f), "sha256": hashlib.sha256(b"input").hexdigest()},
                             {"path": str(d), "sha256": sha256_path(d)}]
-    text = json.dumps(m1).lower()
-    for word in ("time", "date", "created", "host", "user"):
-        assert word not in text, word
+    keys = set(m1) | {k for entry in m1["inputs"] for k in entry}
+    assert keys == {"schema", "schema_version", "tool", "tool_version", "stage", "seed", "params", "inputs",
+                    "frames", "path", "sha256"}  # nothing time-, host- or user-dependent
     # a changed input changes the sidecar
     f.write_bytes(b"input2")
     assert make_meta("render-dataset", params, 7, [f, d], {"frames": 3}) != m1

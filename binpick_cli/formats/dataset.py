@@ -201,12 +201,14 @@ def merge(shard_dirs: Iterable[str | Path], out: str | Path, meta: dict | None =
     for d, doc in zip(shard_dirs[1:], docs[1:]):
         if doc["categories"] != base["categories"]:
             raise InputError("categories differ from the first shard's", file=d / "coco.json", field="categories")
-    ids: dict[int, Path] = {}
-    for d, doc in zip(shard_dirs, docs):
-        for im in doc["images"]:
-            if im["id"] in ids:
-                raise InputError(f"image id {im['id']} is also in {ids[im['id']]}", file=d / "coco.json", field="images.id")
-            ids[im["id"]] = d
+    for key, what in (("images", "image"), ("annotations", "annotation")):
+        ids: dict[int, Path] = {}
+        for d, doc in zip(shard_dirs, docs):
+            for rec in doc[key]:
+                if rec["id"] in ids:
+                    raise InputError(f"{what} id {rec['id']} is also in {ids[rec['id']]}", file=d / "coco.json",
+                                     field=f"{key}.id")
+                ids[rec["id"]] = d
     merged = dict(base)  # keeps the key order of a single run's coco.json
     merged["info"] = dict(base.get("info", {}))
     if "shard" in merged["info"]:

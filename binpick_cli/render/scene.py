@@ -78,7 +78,7 @@ class BinWorld:
         self.bodies: list[Body] = []
         self._shapes: dict[int, tuple[int, int, np.ndarray]] = {}
         p.setGravity(0, 0, -9.81, physicsClientId=self.client)
-        p.setPhysicsEngineParameter(fixedTimeStep=self.dt, numSolverIterations=20,
+        p.setPhysicsEngineParameter(fixedTimeStep=self.dt, numSolverIterations=10,
                                     deterministicOverlappingPairs=1, physicsClientId=self.client)
         self.static_ids = self._build_bin()
 
@@ -180,20 +180,24 @@ class BinWorld:
         self.bodies.remove(body)
 
     def drop(self, models: list[ObjectModel], model_indices: list[int], rng: np.random.Generator) -> None:
-        """Spawn parts at random poses in a column above the bin (no initial overlap), then settle."""
+        """Spawn parts at random orientations in layers of grid cells above the bin (cells as wide as
+        the largest part, so no two spawn overlapping), then let them fall."""
         lx, ly, _ = self.bin_size_m
-        z = self.bin_floor_z
-        for mi in model_indices:
-            model = models[mi]
-            r = float(np.linalg.norm(model.extent_m)) / 2
-            mx, my = max(lx / 2 - r, 0.0), max(ly / 2 - r, 0.0)
-            xy = rng.uniform([-mx, -my], [mx, my])
-            R = rotations.random_rotation(rng)
-            z += r
-            self.add_part(mi, model, transforms.make_T(R, [xy[0], xy[1], z]))
-            z += r * 1.02
+        diam = max(float(np.linalg.norm(models[mi].extent_m)) for mi in model_indices) * 1.02
+        nx, ny = max(1, int(lx // diam)), max(1, int(ly // diam))
+        per_layer = nx * ny
+        for k, mi in enumerate(model_indices):
+            layer, cell = divmod(k, per_layer)
+            if cell == 0:  # a new layer: shuffle which cells fill first
+                order = rng.permutation(per_layer)
+            ix, iy = divmod(int(order[cell]), ny)
+            slack = np.array([lx / nx - diam, ly / ny - diam]).clip(0) / 2
+            centre = np.array([(ix + 0.5) * lx / nx - lx / 2, (iy + 0.5) * ly / ny - ly / 2])
+            xy = centre + rng.uniform(-slack, slack)
+            z = self.bin_floor_z + diam * (layer + 0.5) + 0.005
+            self.add_part(mi, models[mi], transforms.make_T(rotations.random_rotation(rng), [xy[0], xy[1], z]))
 
-    def settle(self, max_time_s: float, lin_tol_m_s: float = 0.01, ang_tol_rad_s: float = 0.1) -> float:
+    def settle(self, max_time_s: float, lin_tol_m_s: float = 0.03, ang_tol_rad_s: float = 0.3) -> float:
         """Step until every part is nearly at rest (or max_time_s); return the simulated time."""
         p = self.p
         steps_per_check = max(1, int(round(0.05 / self.dt)))

@@ -36,21 +36,21 @@ def noisy_depth(depth_clean_m: np.ndarray, K: np.ndarray, noise: DepthNoise, rng
     zmin = cv2.erode(np.where(valid, z, np.float32(1e3)), np.ones((3, 3), np.uint8))
     edge = (zmax - zmin) > noise.edge_threshold_m
     drop = edge & (rng.random(z.shape, dtype=np.float32) < noise.edge_dropout_prob)
-    # grazing angles: angle between the surface normal (from the clean depth) and the viewing ray
+    # grazing angles: with P = z [a, b, 1] (a = (u - cx)/fx, b = (v - cy)/fy), the surface normal is
+    # parallel to n = (-fx z_u, -fy z_v, a fx z_u + b fy z_v + z) and n . [a, b, 1] = z exactly, so
+    # cos(angle to the viewing ray) = z / (|n| |[a, b, 1]|), from two depth derivatives only.
     if noise.grazing_deg < 90:
         h, w = z.shape
-        u = (np.arange(w, dtype=np.float32) - K[0, 2]) / K[0, 0]
-        v = (np.arange(h, dtype=np.float32) - K[1, 2]) / K[1, 1]
-        pts = np.stack([u[None, :] * z, v[:, None] * z, z], axis=-1)
-        du = np.zeros_like(pts)
-        dv = np.zeros_like(pts)
-        du[:, 1:-1] = pts[:, 2:] - pts[:, :-2]
-        dv[1:-1] = pts[2:] - pts[:-2]
-        n = np.cross(du, dv)
-        norm = np.linalg.norm(n, axis=-1)
-        ray = pts / np.maximum(np.linalg.norm(pts, axis=-1, keepdims=True), 1e-9)
-        cosang = np.abs(np.einsum("hwc,hwc->hw", n, ray)) / np.maximum(norm, 1e-12)
-        grazing = (norm > 0) & (cosang < np.cos(np.deg2rad(noise.grazing_deg))) & ~edge
+        a = ((np.arange(w, dtype=np.float32) - np.float32(K[0, 2])) / np.float32(K[0, 0]))[None, :]
+        b = ((np.arange(h, dtype=np.float32) - np.float32(K[1, 2])) / np.float32(K[1, 1]))[:, None]
+        zu = np.zeros_like(z)
+        zv = np.zeros_like(z)
+        zu[:, 1:-1] = (z[:, 2:] - z[:, :-2]) * 0.5
+        zv[1:-1] = (z[2:] - z[:-2]) * 0.5
+        nx, ny = -np.float32(K[0, 0]) * zu, -np.float32(K[1, 1]) * zv
+        nz = -a * nx - b * ny + z
+        cos2 = z * z / ((nx * nx + ny * ny + nz * nz) * (a * a + b * b + 1) + np.float32(1e-20))
+        grazing = valid & ~edge & (cos2 < np.float32(np.cos(np.deg2rad(noise.grazing_deg)) ** 2))
         drop |= grazing
     drop |= rng.random(z.shape, dtype=np.float32) < noise.missing_prob
     out[drop | ~valid | (out < noise.min_m) | (out > noise.max_m)] = 0.0

@@ -10,6 +10,7 @@ give exactly the frames of a single run.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import io
 import math
@@ -251,29 +252,56 @@ def _appearance(world, setup: Setup, style: str, rng: np.random.Generator, tex_d
             world.set_color(body.body_id, [*appearance.random_color(rng), 1], tex)
 
 
-def compute_scene(params: Params, setup: Setup, scene_index: int, seed: int, work_dir: Path) -> list[RenderedFrame]:
-    """Render the frames of one scene (pure up to pybullet's need for texture files in work_dir)."""
-    from binpick_cli.render import annotate, appearance, sensor
+@dataclasses.dataclass
+class SceneState:
+    """A settled scene ready to render: its world, random stream, style, camera and light."""
+
+    world: object  # render.scene.BinWorld
+    rng: np.random.Generator
+    style: str
+    T_world_from_cam: np.ndarray
+    light: dict
+    settle_s: float
+    escaped: int
+
+
+@contextlib.contextmanager
+def build_scene(params: Params, setup: Setup, scene_index: int, seed: int, work_dir: Path) -> Iterator[SceneState]:
+    """Drop and settle the parts of scene `scene_index`, dress it and place the camera."""
+    from binpick_cli.render import appearance
     from binpick_cli.render.scene import BinWorld
 
     rng = np.random.default_rng([seed, scene_index])
     style = scene_style(scene_index, params.dr_fraction)
-    first = scene_index * params.sequence_length
-    frame_ids = list(range(first, min(first + params.sequence_length, params.num_images)))
     n_parts = int(rng.integers(params.min_objects, params.max_objects + 1))
     model_indices = [int(i) for i in rng.choice(len(setup.models), size=n_parts, p=setup.weights)]
     tex_dir = work_dir / f"scene_{scene_index}"
     tex_dir.mkdir(parents=True, exist_ok=True)
+    try:
+        with BinWorld(params.bin_size_m, params.bin_wall_thickness_m, params.physics_hz, work_dir / "meshes") as world:
+            world.drop(setup.models, model_indices, rng)
+            settle_s = world.settle(params.settle_max_s)
+            escaped = world.remove_escaped()
+            _appearance(world, setup, style, rng, tex_dir)
+            T_world_from_cam = sample_camera(params, world.bin_floor_z, rng)
+            light = appearance.sample_light(style, rng, world.p)
+            yield SceneState(world, rng, style, T_world_from_cam, light, settle_s, escaped)
+    finally:
+        shutil.rmtree(tex_dir, ignore_errors=True)
+
+
+def compute_scene(params: Params, setup: Setup, scene_index: int, seed: int, work_dir: Path) -> list[RenderedFrame]:
+    """Render the frames of one scene (pure up to pybullet's need for texture files in work_dir)."""
+    from binpick_cli.render import annotate, sensor
+
+    first = scene_index * params.sequence_length
+    frame_ids = list(range(first, min(first + params.sequence_length, params.num_images)))
     noise = _depth_noise(params, setup.camera)
     frames = []
-    with BinWorld(params.bin_size_m, params.bin_wall_thickness_m, params.physics_hz, work_dir / "meshes") as world:
-        world.drop(setup.models, model_indices, rng)
-        settle_s = world.settle(params.settle_max_s)
-        escaped = world.remove_escaped()
-        _appearance(world, setup, style, rng, tex_dir)
-        T_world_from_cam = sample_camera(params, world.bin_floor_z, rng)
-        light = appearance.sample_light(style, rng, world.p)
-        T_cam_from_world = transforms.invert(T_world_from_cam)
+    with build_scene(params, setup, scene_index, seed, work_dir) as sc:
+        world, rng = sc.world, sc.rng
+        settle_s, escaped = sc.settle_s, sc.escaped
+        T_cam_from_world = transforms.invert(sc.T_world_from_cam)
         for step, image_id in enumerate(frame_ids):
             if step > 0:
                 top = world.topmost()
@@ -281,8 +309,8 @@ def compute_scene(params: Params, setup: Setup, scene_index: int, seed: int, wor
                     world.remove(top)
                 settle_s = world.settle(params.settle_max_s)
                 escaped += world.remove_escaped()
-            rgb, depth_clean, body_seg = world.render(setup.K, T_world_from_cam, setup.width_px, setup.height_px,
-                                                      params.near_m, params.far_m, light)
+            rgb, depth_clean, body_seg = world.render(setup.K, sc.T_world_from_cam, setup.width_px, setup.height_px,
+                                                      params.near_m, params.far_m, sc.light)
             instances, inst_mask = [], np.zeros(body_seg.shape, np.uint16)
             for row, body in enumerate(world.bodies):
                 instances.append(annotate.Instance(body.model_index, T_cam_from_world @ world.T_world_from_obj(body)))
@@ -295,14 +323,14 @@ def compute_scene(params: Params, setup: Setup, scene_index: int, seed: int, wor
             rgb = sensor.apply_rgb_effects(rgb, rng.uniform(*params.exposure_gain), rng.uniform(*params.rgb_noise_std),
                                            blur, rng)
             frame = dataset_fmt.Frame(depth_m=depth_noisy, depth_clean_m=depth_clean, inst_mask=inst_mask, K=setup.K,
-                                      T_world_from_cam=T_world_from_cam, **arrays)
+                                      T_world_from_cam=sc.T_world_from_cam, **arrays)
             image = {"id": image_id, "file_name": f"rgb/{image_id:06d}.png", "width": setup.width_px,
                      "height": setup.height_px, "frame_file": f"frames/{image_id:06d}.npz",
-                     "camera": setup.camera.name, "K": setup.K.tolist(), "T_world_from_cam": T_world_from_cam.tolist(),
-                     "style": style, "scene_index": scene_index, "sequence_step": step,
-                     "num_parts": len(world.bodies), "parts_escaped": escaped, "settle_time_s": round(settle_s, 4)}
+                     "camera": setup.camera.name, "K": setup.K.tolist(),
+                     "T_world_from_cam": sc.T_world_from_cam.tolist(), "style": sc.style, "scene_index": scene_index,
+                     "sequence_step": step, "num_parts": len(world.bodies), "parts_escaped": escaped,
+                     "settle_time_s": round(settle_s, 4)}
             frames.append(RenderedFrame(image_id, rgb, frame, image, anns))
-    shutil.rmtree(tex_dir, ignore_errors=True)
     return frames
 
 
@@ -322,29 +350,32 @@ def encode(rf: RenderedFrame, categories: dict[int, dict], preview: bool) -> dic
     from binpick_cli.render.preview import overlay
 
     files = {}
-    ok, png = cv2.imencode(".png", cv2.cvtColor(rf.rgb, cv2.COLOR_RGB2BGR))
+    # Huffman-only PNG: noisy renders compress as well as with the default strategy, 1.6x faster
+    fast = [cv2.IMWRITE_PNG_COMPRESSION, 1, cv2.IMWRITE_PNG_STRATEGY, cv2.IMWRITE_PNG_STRATEGY_HUFFMAN_ONLY]
+    ok, png = cv2.imencode(".png", cv2.cvtColor(rf.rgb, cv2.COLOR_RGB2BGR), fast)
     files[rf.image["file_name"]] = png.tobytes()
     buf = io.BytesIO()
     dataset_fmt.save_frame(buf, rf.frame)
     files[rf.image["frame_file"]] = buf.getvalue()
     if preview:
         img = overlay(rf.rgb, rf.frame.inst_mask, rf.frame.K, rf.annotations, rf.frame.T_cam_from_obj, categories)
-        ok, png = cv2.imencode(".png", cv2.cvtColor(img, cv2.COLOR_RGB2BGR))
+        ok, png = cv2.imencode(".png", cv2.cvtColor(img, cv2.COLOR_RGB2BGR), fast)
         files[f"preview/{rf.image_id:06d}.png"] = png.tobytes()
     return files
 
 
-_WORKER_SETUP: dict = {}
+_WORKER: dict = {}
+
+
+def _init_worker(setup: Setup) -> None:
+    # the loaded setup travels pickled, so workers need not import open3d to read meshes again
+    _WORKER["setup"] = setup
 
 
 def _scene_job(job: tuple) -> list[tuple[dict, list[dict], dict[str, bytes]]]:
-    """Worker entry: render and encode one scene."""
+    """Render and encode one scene (in this process or in a worker)."""
     params, seed, scene_index, work_dir = job
-    key = (params, str(work_dir))
-    if key not in _WORKER_SETUP:
-        _WORKER_SETUP.clear()
-        _WORKER_SETUP[key] = load_setup(params)
-    setup = _WORKER_SETUP[key]
+    setup = _WORKER["setup"]
     cats = {c["id"]: c for c in setup.categories}
     out = []
     for rf in compute_scene(params, setup, scene_index, seed, Path(work_dir)):
@@ -408,12 +439,14 @@ def run(out: str | Path, params: Params, seed: int = 0, shard: tuple[int, int] |
                     progress(done, total)
 
         if workers == 1:
+            _init_worker(setup)
             for job in jobs:
                 consume(_scene_job(job))
         else:
             import multiprocessing as mp
 
-            with mp.get_context("spawn").Pool(workers) as pool:
+            # spawn, not fork: the parent may hold open3d / OpenMP threads that a fork would break
+            with mp.get_context("spawn").Pool(workers, initializer=_init_worker, initargs=(setup,)) as pool:
                 for results in pool.imap(_scene_job, jobs):
                     consume(results)
         coco["images"].sort(key=lambda im: im["id"])
