@@ -244,3 +244,35 @@ def test_camera_heights_and_tilts_follow_params():
         assert 10 - 1e-6 <= tilt <= 20 + 1e-6
         dist = (T[2, 3] - 0.01) / np.cos(np.radians(tilt))
         assert 0.35 - 1e-6 <= dist <= 0.75 + 1e-6
+
+
+def test_real_cad_model_in_millimetres_renders(shared_real, tmp_path):
+    """A user's SolidWorks PLY in mm (pipes-bin-realsense) renders with consistent ground truth:
+    the mesh is converted for pybullet, scaled to metres, and depth lands on its surface."""
+    import open3d as o3d
+    import yaml
+
+    folder = tmp_path / "pipe"
+    folder.mkdir()
+    cad = shared_real / "pipes-bin-realsense" / "cad_models" / "Pipe_02.ply"
+    (folder / "object.yaml").write_text(yaml.safe_dump({
+        "schema": "binpick.object", "schema_version": 1, "name": "pipe_02", "unit": "mm", "mesh": str(cad),
+        "mass_kg": 0.2, "classes": [{"name": "pipe_02"}]}))
+    model = object_model.load(folder)
+    assert 0.01 < model.extent_m.max() < 0.5  # millimetres became metres
+    out = tmp_path / "ds"
+    stage.run(out, small_params(objects=(str(folder),), num_images=1, sequence_length=1, min_objects=3,
+                                max_objects=3, bin_size_m=(0.5, 0.4, 0.15)), seed=1)
+    coco, frames = frames_and_coco(out)
+    assert coco["categories"][0]["name"] == "pipe_02" and coco["annotations"]
+    f = frames[0]
+    sc = o3d.t.geometry.RaycastingScene()
+    sc.add_triangles(o3d.core.Tensor(model.vertices_m.astype(np.float32)), o3d.core.Tensor(model.faces.astype(np.uint32)))
+    for row in range(len(f.object_names)):
+        mask = f.inst_mask == row + 1
+        if mask.sum() < 20:
+            continue
+        pts, _ = camera.depth_to_points(f.K, f.depth_clean_m, mask)
+        d = sc.compute_distance(o3d.core.Tensor(transforms.apply(transforms.invert(f.T_cam_from_obj[row]), pts)
+                                                .astype(np.float32))).numpy()
+        assert d.max() < 0.001
