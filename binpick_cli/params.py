@@ -15,6 +15,7 @@ from typing import Any, Iterable
 import yaml
 
 from binpick_cli.errors import InputError
+from binpick_cli.formats.document import read_document
 
 
 def _type_name(tp: Any) -> str:
@@ -96,12 +97,7 @@ def resolve(cls: type, params_file: str | Path | None = None, sets: Iterable[str
     values: dict[str, Any] = {}
     if params_file is not None:
         path = Path(params_file)
-        try:
-            loaded = yaml.safe_load(path.read_text(encoding="utf-8"))
-        except FileNotFoundError:
-            raise InputError("file not found", file=path) from None
-        except yaml.YAMLError as exc:
-            raise InputError(f"not valid YAML ({str(exc).splitlines()[0]})", file=path) from None
+        loaded = read_document(path)
         if loaded is None:
             loaded = {}
         if not isinstance(loaded, dict):

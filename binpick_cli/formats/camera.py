@@ -4,7 +4,6 @@ OpenCV distortion (k1, k2, p1, p2, k3), and the depth sensor's working range in 
 from __future__ import annotations
 
 import dataclasses
-import json
 from pathlib import Path
 from typing import Any
 
@@ -13,6 +12,7 @@ import yaml
 
 from binpick_cli.errors import InputError
 from binpick_cli.formats.atomic import atomic_file
+from binpick_cli.formats.document import check_header, read_document
 from binpick_cli.formats.object_model import data_dir
 
 SCHEMA = "binpick.camera"
@@ -41,12 +41,7 @@ def builtin_names() -> list[str]:
 
 
 def validate(doc: Any, source: str | Path) -> Camera:
-    if not isinstance(doc, dict):
-        raise InputError("expected a mapping", file=source)
-    if doc.get("schema") != SCHEMA:
-        raise InputError(f"expected '{SCHEMA}', got {doc.get('schema')!r}", file=source, field="schema")
-    if doc.get("schema_version") != SCHEMA_VERSION:
-        raise InputError(f"expected {SCHEMA_VERSION}, got {doc.get('schema_version')!r}", file=source, field="schema_version")
+    check_header(doc, SCHEMA, SCHEMA_VERSION, source)
     for key in ("image_width_px", "image_height_px"):
         v = doc.get(key)
         if not isinstance(v, int) or isinstance(v, bool) or v <= 0:
@@ -87,12 +82,7 @@ def load(name_or_path: str | Path) -> Camera:
             raise InputError(f"unknown camera {str(name_or_path)!r}: expected a preset ({', '.join(builtin_names())}) "
                              "or a camera file", field="camera")
         p = builtin
-    try:
-        text = p.read_text(encoding="utf-8")
-        doc = json.loads(text) if p.suffix.lower() == ".json" else yaml.safe_load(text)
-    except (json.JSONDecodeError, yaml.YAMLError) as exc:
-        raise InputError(f"not valid {'JSON' if p.suffix.lower() == '.json' else 'YAML'} ({str(exc).splitlines()[0]})",
-                         file=p) from None
+    doc = read_document(p)
     return validate(doc, p)
 
 

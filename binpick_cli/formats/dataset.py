@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import dataclasses
 import io
-import json
 import shutil
 import zipfile
 from pathlib import Path
@@ -20,6 +19,7 @@ import numpy as np
 
 from binpick_cli.errors import InputError
 from binpick_cli.formats.atomic import atomic_dir, write_json
+from binpick_cli.formats.document import check_header, read_document
 
 SCHEMA = "binpick.dataset"
 SCHEMA_VERSION = 1
@@ -122,12 +122,7 @@ def empty_coco(categories: list[dict], info: dict | None = None) -> dict:
 
 def validate_coco(doc: Any, source: str | Path) -> dict:
     """Check a dataset coco.json; raise InputError naming the first bad field."""
-    if not isinstance(doc, dict):
-        raise InputError("expected a JSON object", file=source)
-    if doc.get("schema") != SCHEMA:
-        raise InputError(f"expected '{SCHEMA}', got {doc.get('schema')!r}", file=source, field="schema")
-    if doc.get("schema_version") != SCHEMA_VERSION:
-        raise InputError(f"expected {SCHEMA_VERSION}, got {doc.get('schema_version')!r}", file=source, field="schema_version")
+    check_header(doc, SCHEMA, SCHEMA_VERSION, source)
     for key in ("images", "annotations", "categories"):
         if not isinstance(doc.get(key), list):
             raise InputError("expected a list", file=source, field=key)
@@ -177,13 +172,7 @@ def load_coco(path: str | Path) -> dict:
     path = Path(path)
     if path.is_dir():
         path = path / "coco.json"
-    try:
-        doc = json.loads(path.read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise InputError("file not found", file=path) from None
-    except json.JSONDecodeError as exc:
-        raise InputError(f"not valid JSON ({exc})", file=path) from None
-    return validate_coco(doc, path)
+    return validate_coco(read_document(path), path)
 
 
 def save_coco(path: str | Path, doc: dict) -> None:

@@ -17,6 +17,7 @@ import yaml
 
 from binpick_cli.errors import InputError
 from binpick_cli.formats.atomic import atomic_file
+from binpick_cli.formats.document import check_header, read_document
 
 SCHEMA = "binpick.object"
 SCHEMA_VERSION = 1
@@ -122,12 +123,7 @@ def read_mesh(path: Path, scale_m: float, source: Path) -> tuple[np.ndarray, np.
 
 def validate(doc: Any, source: Path) -> dict:
     """Check an object.yaml document; raise InputError naming the field on the first problem."""
-    if not isinstance(doc, dict):
-        raise InputError("expected a YAML mapping", file=source)
-    if doc.get("schema") != SCHEMA:
-        raise InputError(f"expected '{SCHEMA}', got {doc.get('schema')!r}", file=source, field="schema")
-    if doc.get("schema_version") != SCHEMA_VERSION:
-        raise InputError(f"expected {SCHEMA_VERSION}, got {doc.get('schema_version')!r}", file=source, field="schema_version")
+    check_header(doc, SCHEMA, SCHEMA_VERSION, source)
     for key in ("name", "unit", "mesh", "mass_kg", "classes"):
         _req(doc, key, source)
     if doc["unit"] not in UNIT_SCALE_M:
@@ -188,11 +184,7 @@ def load(name_or_path: str | Path) -> ObjectModel:
     """Load and validate an object model by built-in name or folder path."""
     folder = resolve_folder(name_or_path)
     source = folder / "object.yaml"
-    try:
-        doc = yaml.safe_load(source.read_text(encoding="utf-8"))
-    except yaml.YAMLError as exc:
-        raise InputError(f"not valid YAML ({str(exc).splitlines()[0]})", file=source) from None
-    validate(doc, source)
+    doc = validate(read_document(source), source)
     s = UNIT_SCALE_M[doc["unit"]]
     verts, faces = read_mesh(folder / doc["mesh"], s, source)
     classes = []

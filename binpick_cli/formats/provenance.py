@@ -12,6 +12,7 @@ from typing import Any, Iterable
 
 from binpick_cli import __version__
 from binpick_cli.errors import InputError
+from binpick_cli.formats.document import check_header
 
 SCHEMA = "binpick.meta"
 SCHEMA_VERSION = 1
@@ -50,12 +51,7 @@ def make_meta(stage: str, params: dict[str, Any], seed: int | None, inputs: Iter
 
 
 def validate_meta(meta: Any, source: str | Path) -> dict[str, Any]:
-    if not isinstance(meta, dict):
-        raise InputError("expected a JSON object", file=source)
-    if meta.get("schema") != SCHEMA:
-        raise InputError(f"expected '{SCHEMA}'", file=source, field="schema")
-    if meta.get("schema_version") != SCHEMA_VERSION:
-        raise InputError(f"expected {SCHEMA_VERSION}, got {meta.get('schema_version')!r}", file=source, field="schema_version")
+    check_header(meta, SCHEMA, SCHEMA_VERSION, source)
     for key in ("tool_version", "stage", "params", "inputs"):
         if key not in meta:
             raise InputError("missing", file=source, field=key)

@@ -1,0 +1,41 @@
+"""Reading JSON / YAML documents and checking their `schema` header, with one-line InputErrors
+that name the file and field."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+from binpick_cli.errors import InputError
+
+
+def read_document(path: str | Path) -> Any:
+    """Parsed content of a JSON (by .json suffix) or YAML file."""
+    path = Path(path)
+    is_json = path.suffix.lower() == ".json"
+    try:
+        text = path.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise InputError("file not found", file=path) from None
+    except (IsADirectoryError, PermissionError, UnicodeDecodeError) as exc:
+        raise InputError(f"cannot read ({exc.__class__.__name__})", file=path) from None
+    try:
+        return json.loads(text) if is_json else yaml.safe_load(text)
+    except json.JSONDecodeError as exc:
+        raise InputError(f"not valid JSON ({exc})", file=path) from None
+    except yaml.YAMLError as exc:
+        raise InputError(f"not valid YAML ({str(exc).splitlines()[0]})", file=path) from None
+
+
+def check_header(doc: Any, schema: str, version: int, source: str | Path) -> dict:
+    """`doc` must be a mapping with `schema` == schema and `schema_version` == version."""
+    if not isinstance(doc, dict):
+        raise InputError("expected a mapping (JSON object / YAML mapping) at the top level", file=source)
+    if doc.get("schema") != schema:
+        raise InputError(f"expected '{schema}', got {doc.get('schema')!r}", file=source, field="schema")
+    if doc.get("schema_version") != version:
+        raise InputError(f"expected {version}, got {doc.get('schema_version')!r}", file=source, field="schema_version")
+    return doc
