@@ -43,7 +43,7 @@ def procedural_texture(path: Path, rng: np.random.Generator, size_px: int = 128)
     cv2.imwrite(str(path), cv2.cvtColor(img, cv2.COLOR_RGB2BGR))
 
 
-def sample_light(style: str, rng: np.random.Generator, p) -> dict:
+def sample_light(style: str, rng: np.random.Generator) -> dict:
     """TinyRenderer light arguments for getCameraImage."""
     if style == "photoreal":
         elev = np.deg2rad(rng.uniform(55, 90))

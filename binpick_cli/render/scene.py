@@ -147,8 +147,15 @@ class BinWorld:
         # Shapes are offset by -com so that the body frame sits at the centre of mass with no inertial
         # offset: pybullet attaches visual shapes to the inertial frame, so baseInertialFramePosition
         # would move the rendered mesh away from the collision shape and from the pose we read back.
-        col = p.createCollisionShape(p.GEOM_MESH, fileName=col_file, meshScale=[cs] * 3,
-                                     collisionFramePosition=(-com).tolist(), physicsClientId=self.client)
+        lo, hi = model.vertices_m.min(0), model.vertices_m.max(0)
+        centre = (lo + hi) / 2
+        if model.collision_file is None and np.allclose(np.abs(model.vertices_m - centre), (hi - lo) / 2, atol=1e-7):
+            # a box-shaped mesh collides as a box primitive: exact, and about 2x cheaper per step
+            col = p.createCollisionShape(p.GEOM_BOX, halfExtents=((hi - lo) / 2).tolist(),
+                                         collisionFramePosition=(centre - com).tolist(), physicsClientId=self.client)
+        else:
+            col = p.createCollisionShape(p.GEOM_MESH, fileName=col_file, meshScale=[cs] * 3,
+                                         collisionFramePosition=(-com).tolist(), physicsClientId=self.client)
         vis = p.createVisualShape(p.GEOM_MESH, fileName=vis_file, meshScale=[s] * 3,
                                   visualFramePosition=(-com).tolist(), physicsClientId=self.client)
         if col < 0 or vis < 0:
@@ -208,14 +215,13 @@ class BinWorld:
             t += steps_per_check * self.dt
             if t < 0.2:
                 continue
-            at_rest = True
+            lin2, ang2 = lin_tol_m_s ** 2, ang_tol_rad_s ** 2
             for b in self.bodies:
                 v, w = p.getBaseVelocity(b.body_id, physicsClientId=self.client)
-                if np.linalg.norm(v) > lin_tol_m_s or np.linalg.norm(w) > ang_tol_rad_s:
-                    at_rest = False
+                if v[0] * v[0] + v[1] * v[1] + v[2] * v[2] > lin2 or w[0] * w[0] + w[1] * w[1] + w[2] * w[2] > ang2:
                     break
-            if at_rest:
-                break
+            else:
+                break  # every part at rest
         return t
 
     def remove_escaped(self) -> int:

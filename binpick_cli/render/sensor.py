@@ -61,9 +61,12 @@ def apply_rgb_effects(rgb: np.ndarray, exposure_gain: float, noise_std: float, b
                       rng: np.random.Generator) -> np.ndarray:
     """Exposure (gain), Gaussian blur (sigma in pixels, 0 = none) and additive Gaussian noise
     (std in units of full scale) on an (H,W,3) uint8 image."""
-    img = rgb.astype(np.float32) * exposure_gain
+    img = rgb.astype(np.float32)
     if blur_sigma_px > 0:
         img = cv2.GaussianBlur(img, (0, 0), blur_sigma_px)
-    if noise_std > 0:
-        img += rng.standard_normal(img.shape, dtype=np.float32) * (noise_std * 255.0)
-    return np.clip(img + 0.5, 0, 255).astype(np.uint8)
+    noise = np.empty_like(img)
+    # OpenCV's generator, seeded from ours, is 3x faster than numpy's for a full image
+    cv2.setRNGSeed(int(rng.integers(1 << 31)))
+    cv2.randn(noise, 0.5, max(noise_std, 0.0) * 255.0)  # + 0.5: round to nearest on the cast
+    img = cv2.scaleAdd(img, exposure_gain, noise)
+    return np.clip(img, 0, 255).astype(np.uint8)

@@ -172,15 +172,17 @@ def load_setup(params: Params) -> Setup:
         if np.sort(m.extent_m)[-1] > max(lx, ly) or np.sort(m.extent_m)[-2] > min(lx, ly):
             raise InputError(f"object {m.name} ({np.round(m.extent_m, 3).tolist()} m) does not fit the bin "
                              f"({list(params.bin_size_m)} m)", field="bin_size_m")
-    largest = max(scene.mesh_centroid_volume(m.vertices_m, m.faces)[1] for m in models)
-    if params.max_objects * largest > params.max_fill_fraction * bin_volume:
-        fit = int(params.max_fill_fraction * bin_volume / largest)
-        raise InputError(f"{params.max_objects} parts of up to {largest * 1e6:.0f} cm^3 do not fit a "
+    weights = np.asarray(params.object_weights or [1.0] * len(models), dtype=np.float64)
+    weights = weights / weights.sum()
+    # expected part volume under the mixing weights: a bin is judged by the pile it gets on average
+    volume = float(sum(wi * scene.mesh_centroid_volume(m.vertices_m, m.faces)[1] for wi, m in zip(weights, models)))
+    if params.max_objects * volume > params.max_fill_fraction * bin_volume:
+        fit = int(params.max_fill_fraction * bin_volume / volume)
+        raise InputError(f"{params.max_objects} parts of {volume * 1e6:.0f} cm^3 on average do not fit a "
                          f"{bin_volume * 1e6:.0f} cm^3 bin filled to {params.max_fill_fraction:.0%}; at most {fit} fit",
                          field="max_objects")
     cats, cat_ids = annotate.categories(models)
-    weights = np.asarray(params.object_weights or [1.0] * len(models), dtype=np.float64)
-    return Setup(models, cam, K, w, h, cats, cat_ids, weights / weights.sum())
+    return Setup(models, cam, K, w, h, cats, cat_ids, weights)
 
 
 def num_scenes(params: Params) -> int:
@@ -225,7 +227,7 @@ def _appearance(world, setup: Setup, style: str, rng: np.random.Generator, tex_d
         world.set_color(world.static_ids["floor"], [*floor_rgb, 1])
     else:
         textures = []
-        for k in range(3):
+        for k in range(4):  # bin, floor and two for the parts
             path = tex_dir / f"dr_{k}.png"
             appearance.procedural_texture(path, rng)
             textures.append(world.load_texture(path))
@@ -247,9 +249,8 @@ def _appearance(world, setup: Setup, style: str, rng: np.random.Generator, tex_d
             jitter = rng.uniform(0.92, 1.05, 3)
             world.set_color(body.body_id, [*np.clip(np.array(model.color_rgb) * jitter, 0, 1), 1])
         else:
-            tex = world.p.loadTexture(str(tex_dir / "dr_2.png"), physicsClientId=world.client) \
-                if rng.random() < 0.5 else None
-            world.set_color(body.body_id, [*appearance.random_color(rng), 1], tex)
+            pick = rng.integers(3)  # texture 2, texture 3 or plain
+            world.set_color(body.body_id, [*appearance.random_color(rng), 1], textures[2 + pick] if pick < 2 else None)
 
 
 @dataclasses.dataclass
@@ -284,7 +285,7 @@ def build_scene(params: Params, setup: Setup, scene_index: int, seed: int, work_
             escaped = world.remove_escaped()
             _appearance(world, setup, style, rng, tex_dir)
             T_world_from_cam = sample_camera(params, world.bin_floor_z, rng)
-            light = appearance.sample_light(style, rng, world.p)
+            light = appearance.sample_light(style, rng)
             yield SceneState(world, rng, style, T_world_from_cam, light, settle_s, escaped)
     finally:
         shutil.rmtree(tex_dir, ignore_errors=True)
