@@ -85,6 +85,7 @@ def _bad_object(tmp_path: Path, kind: str) -> Path:
     ("out_under_file", ["--out"]),
     ("bad_shard", ["--shard"]),
     ("bad_params_file", ["p.yaml", "max_objectz", "max_objects"]),
+    ("bad_device", ["--device", "cuda:N"]),
 ])
 def test_bad_input_exits_2_naming_the_field(tmp_path, case, expect):
     out = tmp_path / "out"
@@ -109,6 +110,8 @@ def test_bad_input_exits_2_naming_the_field(tmp_path, case, expect):
         out = tmp_path / "afile" / "out"
     elif case == "bad_shard":
         extra = ["--shard", "3/2"]
+    elif case == "bad_device":
+        extra = ["--device", "gpu0"]
     elif case == "bad_params_file":
         (tmp_path / "p.yaml").write_text("max_objectz: 3\n")
         extra = ["--params", str(tmp_path / "p.yaml")]

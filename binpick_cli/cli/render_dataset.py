@@ -62,7 +62,7 @@ def register(app: typer.Typer) -> None:
             return
         if shards:
             raise InputError("render-dataset takes no input paths (did you mean --merge?)", field="arguments")
-        p = common.resolve(stage.Params, params_file, set_, print_params, verbose, quiet)
+        p = common.resolve(stage.Params, params_file, set_, print_params, verbose, quiet, device)
         if p is None:
             return
         with console.progress("rendering") as bar:
