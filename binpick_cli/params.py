@@ -62,7 +62,9 @@ def _coerce(value: Any, tp: Any, where: str, source: str | None) -> Any:
         return value
     if origin is tuple:
         if not isinstance(value, (list, tuple)):
-            raise fail(f"a list {list(_type_name(a) for a in args)}")
+            if len(args) == 2 and args[1] is Ellipsis:
+                raise fail(f"a list of {_type_name(args[0])}")
+            raise fail(f"a list [{', '.join(_type_name(a) for a in args)}]")
         if len(args) == 2 and args[1] is Ellipsis:
             return tuple(_coerce(v, args[0], f"{where}[{i}]", source) for i, v in enumerate(value))
         if len(value) != len(args):
@@ -95,6 +97,7 @@ def resolve(cls: type, params_file: str | Path | None = None, sets: Iterable[str
     """Build a `cls` params dataclass from defaults, an optional YAML file and `key=value` overrides."""
     types = _fields(cls)
     values: dict[str, Any] = {}
+    sources: dict[str, str] = {}  # which file (or --set) gave each key, for cross-field errors
     if params_file is not None:
         path = Path(params_file)
         loaded = read_document(path)
@@ -105,6 +108,7 @@ def resolve(cls: type, params_file: str | Path | None = None, sets: Iterable[str
         for key, value in loaded.items():
             _check_key(str(key), types, str(path))
             values[str(key)] = _coerce(value, types[str(key)], str(key), str(path))
+            sources[str(key)] = str(path)
     for item in sets:
         if "=" not in item:
             raise InputError(f"expected key=value, got {item!r}", field="--set")
@@ -118,6 +122,7 @@ def resolve(cls: type, params_file: str | Path | None = None, sets: Iterable[str
         if types[key] is str and not isinstance(value, str):
             value = raw  # `--set name=123` for a string field means the string "123"
         values[key] = _coerce(value, types[key], key, "--set")
+        sources[key] = "--set"
     try:
         return cls(**values)
     except (ValueError, TypeError) as exc:
@@ -125,7 +130,7 @@ def resolve(cls: type, params_file: str | Path | None = None, sets: Iterable[str
         msg = str(exc)
         field, _, rest = msg.partition(": ")
         if rest and field in types:
-            raise InputError(rest, field=field) from None
+            raise InputError(rest, file=sources.get(field), field=field) from None
         raise InputError(msg) from None
 
 

@@ -44,10 +44,14 @@ def test_atomic_dir_failure_leaves_nothing(tmp_path, exc_type):
     assert names(tmp_path) == []
 
 
+BINPICK_META = '{"schema": "binpick.meta", "schema_version": 1}'
+
+
 def test_atomic_dir_replaces_existing_target(tmp_path):
     target = tmp_path / "out"
     target.mkdir()
     (target / "old.txt").write_text("old")
+    (target / "meta.json").write_text(BINPICK_META)  # a previous binpick output
     with atomic_dir(target) as tmp:
         (tmp / "new.txt").write_text("new")
     assert names(target) == ["new.txt"]
@@ -55,16 +59,50 @@ def test_atomic_dir_replaces_existing_target(tmp_path):
     assert names(tmp_path) == ["out"]
 
 
+def test_atomic_dir_replaces_an_empty_folder(tmp_path):
+    (tmp_path / "out").mkdir()
+    with atomic_dir(tmp_path / "out") as tmp:
+        (tmp / "new.txt").write_text("new")
+    assert names(tmp_path / "out") == ["new.txt"]
+
+
+@pytest.mark.parametrize("meta", [None, '{"schema": "something.else"}', "not json"])
+def test_atomic_dir_refuses_a_foreign_folder(tmp_path, meta):
+    target = tmp_path / "notes"
+    target.mkdir()
+    (target / "precious.txt").write_text("keep me")
+    if meta is not None:
+        (target / "meta.json").write_text(meta)
+    with pytest.raises(InputError) as err:
+        with atomic_dir(target) as tmp:
+            (tmp / "x").write_text("x")
+    assert "--out" in str(err.value) and "not a binpick output" in str(err.value)
+    assert (target / "precious.txt").read_text() == "keep me"
+    assert names(tmp_path) == ["notes"]
+
+
+def test_atomic_dir_refuses_the_current_folder_and_its_parents(tmp_path, monkeypatch):
+    work = tmp_path / "a" / "b"
+    work.mkdir(parents=True)
+    monkeypatch.chdir(work)
+    for target in (".", "..", str(tmp_path)):
+        with pytest.raises(InputError, match="current folder"):
+            with atomic_dir(target):
+                pass
+    assert names(work) == []
+
+
 @pytest.mark.parametrize("exc_type", [RuntimeError, KeyboardInterrupt])
 def test_atomic_dir_failure_keeps_previous_target(tmp_path, exc_type):
     target = tmp_path / "out"
     target.mkdir()
     (target / "old.txt").write_text("old")
+    (target / "meta.json").write_text(BINPICK_META)
     with pytest.raises(exc_type):
         with atomic_dir(target) as tmp:
             (tmp / "new.txt").write_text("new")
             raise exc_type()
-    assert names(target) == ["old.txt"]
+    assert names(target) == ["meta.json", "old.txt"]
     assert (target / "old.txt").read_text() == "old"
     assert names(tmp_path) == ["out"]
 

@@ -86,6 +86,8 @@ def _bad_object(tmp_path: Path, kind: str) -> Path:
     ("bad_shard", ["--shard"]),
     ("bad_params_file", ["p.yaml", "max_objectz", "max_objects"]),
     ("bad_device", ["--device", "cuda:N"]),
+    ("bad_K", ["K", "[fx, fy, cx, cy]"]),
+    ("negative_seed", ["--seed"]),
 ])
 def test_bad_input_exits_2_naming_the_field(tmp_path, case, expect):
     out = tmp_path / "out"
@@ -110,6 +112,10 @@ def test_bad_input_exits_2_naming_the_field(tmp_path, case, expect):
         out = tmp_path / "afile" / "out"
     elif case == "bad_shard":
         extra = ["--shard", "3/2"]
+    elif case == "bad_K":
+        extra = ["--set", "K=[1, 2, 3]"]
+    elif case == "negative_seed":
+        extra = ["--seed", "-1"]
     elif case == "bad_device":
         extra = ["--device", "gpu0"]
     elif case == "bad_params_file":
@@ -128,14 +134,16 @@ def test_bad_input_exits_2_naming_the_field(tmp_path, case, expect):
 def _restore_default_signals() -> None:
     # a job started in the background inherits SIGINT ignored; a user's terminal does not
     signal.signal(signal.SIGINT, signal.SIG_DFL)
+    os.setpgrp()  # its own process group, as a terminal job has
 
 
-@pytest.mark.parametrize("sig, code", [(signal.SIGINT, 130), (signal.SIGTERM, 128 + signal.SIGTERM)])
-def test_interrupt_leaves_nothing(tmp_path, sig, code):
+@pytest.mark.parametrize("sig, code, workers", [(signal.SIGINT, 130, 1), (signal.SIGTERM, 128 + signal.SIGTERM, 1),
+                                                (signal.SIGINT, 130, 2)])
+def test_interrupt_leaves_nothing(tmp_path, sig, code, workers):
     """Ctrl-C (or a SIGTERM from make / a scheduler) in the middle of a render: no dataset, no
     temporary folder."""
     proc = subprocess.Popen([sys.executable, "-m", "binpick_cli", "render-dataset", "-o", str(tmp_path / "ds"),
-                             "--set", "num_images=200", "--set", "workers=1", "--set", "image_width_px=160",
+                             "--set", "num_images=200", "--set", f"workers={workers}", "--set", "image_width_px=160",
                              "--set", "image_height_px=120"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                             preexec_fn=_restore_default_signals)
     deadline = time.time() + 60
@@ -143,10 +151,27 @@ def test_interrupt_leaves_nothing(tmp_path, sig, code):
         time.sleep(0.05)
     assert any(p.name.startswith(".ds.tmp-") for p in tmp_path.iterdir()), "render never started"
     time.sleep(1.0)
-    proc.send_signal(sig)
+    # a terminal's Ctrl-C goes to the whole process group (pool workers included)
+    os.killpg(proc.pid, sig) if sig == signal.SIGINT else proc.send_signal(sig)
     _, err = proc.communicate(timeout=60)
     assert proc.returncode == code, err
+    assert err.count("Traceback") == 0, err
     assert leftovers(tmp_path) == []
+
+
+def test_merge_needs_every_shard(tmp_path):
+    assert binpick("render-dataset", "-o", str(tmp_path / "s1"), "--shard", "1/2", "-q", *TINY).returncode == 0
+    res = binpick("render-dataset", "--merge", str(tmp_path / "s1"), "-o", str(tmp_path / "m"))
+    assert res.returncode == 2 and "shard" in res.stderr and "1/2" in res.stderr
+    assert not (tmp_path / "m").exists()
+
+
+def test_refuses_to_replace_a_foreign_folder(tmp_path):
+    (tmp_path / "notes").mkdir()
+    (tmp_path / "notes" / "precious.txt").write_text("keep")
+    res = binpick("render-dataset", "-o", str(tmp_path / "notes"), *TINY)
+    assert res.returncode == 2 and "--out" in res.stderr
+    assert (tmp_path / "notes" / "precious.txt").read_text() == "keep"
 
 
 def test_failed_rerun_keeps_the_previous_output(tmp_path):

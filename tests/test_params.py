@@ -142,7 +142,15 @@ def test_post_init_value_error_becomes_input_error():
     with pytest.raises(InputError) as exc:
         params.resolve(DemoParams, None, ["range_m=[0.5, 0.1]"])
     assert exc.value.field == "range_m"
-    assert str(exc.value) == "range_m: minimum must not exceed maximum"
+    assert str(exc.value) == "--set: range_m: minimum must not exceed maximum"
+
+
+def test_cross_field_error_names_the_params_file(tmp_path):
+    path = tmp_path / "p.yaml"
+    path.write_text("range_m: [0.5, 0.1]\n")
+    with pytest.raises(InputError) as exc:
+        params.resolve(DemoParams, path)
+    assert str(exc.value) == f"{path}: range_m: minimum must not exceed maximum"
 
 
 def test_bad_set_syntax_and_bad_files(tmp_path):

@@ -73,7 +73,10 @@ def test_keypoints_are_projections(rendered):
         f = frames[a["image_id"]]
         model = models[a["object_name"]]
         cls = next(c for c in model.classes if c.name == cats[a["category_id"]]["name"])
-        uv, z = camera.project_T(f.K, f.T_cam_from_obj[a["npz_row"]], cls.keypoints_obj)
+        T = f.T_cam_from_obj[a["npz_row"]]
+        p = cls.keypoints_obj @ T[:3, :3].T + T[:3, 3]  # written out, not the library's projection
+        z = p[:, 2]
+        uv = np.stack([f.K[0, 0] * p[:, 0] / z + f.K[0, 2], f.K[1, 1] * p[:, 1] / z + f.K[1, 2]], axis=1)
         kp = np.asarray(a["keypoints"]).reshape(-1, 3)
         for (u, v), (x, y, flag), zz in zip(uv, kp, z):
             if flag > 0:
@@ -265,6 +268,15 @@ def test_real_cad_model_in_millimetres_renders(shared_real, tmp_path):
                                 max_objects=3, bin_size_m=(0.5, 0.4, 0.15)), seed=1)
     coco, frames = frames_and_coco(out)
     assert coco["categories"][0]["name"] == "pipe_02" and coco["annotations"]
+    # the copied model loads on its own, and its mesh is hashed in the provenance
+    assert object_model.load(out / "objects" / "pipe_02").vertices_m.shape == model.vertices_m.shape
+    assert str(cad) in [i["path"] for i in json.loads((out / "meta.json").read_text())["inputs"]]
+    # converted meshes are shared by worker processes: the pool must give the same bytes
+    stage.run(tmp_path / "ds2", small_params(objects=(str(folder),), num_images=4, sequence_length=1, min_objects=3,
+                                             max_objects=3, bin_size_m=(0.5, 0.4, 0.15), workers=2), seed=1)
+    stage.run(tmp_path / "ds1", small_params(objects=(str(folder),), num_images=4, sequence_length=1, min_objects=3,
+                                             max_objects=3, bin_size_m=(0.5, 0.4, 0.15)), seed=1)
+    assert _files(tmp_path / "ds2") == _files(tmp_path / "ds1")
     f = frames[0]
     sc = o3d.t.geometry.RaycastingScene()
     sc.add_triangles(o3d.core.Tensor(model.vertices_m.astype(np.float32)), o3d.core.Tensor(model.faces.astype(np.uint32)))

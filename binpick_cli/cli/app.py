@@ -6,6 +6,7 @@ import signal
 import sys
 
 import typer
+from rich.markup import escape
 
 try:  # typer >= 0.22 ships its own copy of click
     from typer._click import exceptions as click_exc
@@ -59,7 +60,8 @@ def main(argv: list[str] | None = None) -> int:
     except BinpickError as exc:
         if console.VERBOSITY["level"] >= 1:
             console.console.print_exception()
-        console.console.print(f"[bold red]error:[/bold red] {exc}", markup=True, highlight=False, soft_wrap=True)
+        # escaped: messages quote values such as [fx, fy, cx, cy] that rich would take for markup
+        console.console.print(f"[bold red]error:[/bold red] {escape(str(exc))}", highlight=False, soft_wrap=True)
         sys.exit(exc.exit_code)
     except typer.Abort:
         console.console.print("interrupted")

@@ -31,30 +31,54 @@ def _check_parent(target: Path) -> Path:
     return parent
 
 
+def _is_replaceable(folder: Path) -> bool:
+    """An existing output folder may be replaced only if it is empty or a previous binpick output
+    (it holds a binpick provenance sidecar): never a user's folder that happens to be named."""
+    if not any(folder.iterdir()):
+        return True
+    meta = folder / "meta.json"
+    try:
+        return json.loads(meta.read_text(encoding="utf-8")).get("schema") == "binpick.meta"
+    except (OSError, ValueError, AttributeError):
+        return False
+
+
 @contextlib.contextmanager
 def atomic_dir(target: str | Path) -> Iterator[Path]:
-    """Yield a temporary folder that replaces `target` when the block exits without error."""
+    """Yield a temporary folder that replaces `target` when the block exits without error.
+
+    An existing `target` is replaced only when empty or a previous binpick output; the current
+    folder and its ancestors are refused."""
     target = Path(target)
     if target.exists() and not target.is_dir():
         raise InputError("output exists and is not a folder", file=target, field="--out")
+    resolved, cwd = target.resolve(), Path.cwd().resolve()
+    if resolved == cwd or resolved in cwd.parents:
+        raise InputError("output would replace the current folder or one of its parents", file=target, field="--out")
+    if target.exists() and not _is_replaceable(target):
+        raise InputError("output folder exists and is not a binpick output (no binpick meta.json); "
+                         "choose a new or empty folder", file=target, field="--out")
     parent = _check_parent(target)
     try:
         tmp = Path(tempfile.mkdtemp(prefix=f".{target.name}.tmp-", dir=parent))
     except OSError as exc:
         raise InputError(f"cannot write in the output folder ({exc.strerror})", file=target, field="--out") from None
+    old = None
     try:
         yield tmp
         os.chmod(tmp, 0o755)
         if target.exists():
             old = Path(tempfile.mkdtemp(prefix=f".{target.name}.old-", dir=parent))
             os.rename(target, old / "x")
-            os.rename(tmp, target)
-            shutil.rmtree(old, ignore_errors=True)
-        else:
-            os.rename(tmp, target)
+        os.rename(tmp, target)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
+        if old is not None and (old / "x").exists() and not target.exists():
+            os.rename(old / "x", target)  # put the previous output back
         raise
+    finally:
+        if old is not None:
+            shutil.rmtree(old, ignore_errors=True)
 
 
 @contextlib.contextmanager

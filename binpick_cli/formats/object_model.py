@@ -118,6 +118,13 @@ def read_mesh(path: Path, scale_m: float, source: Path) -> tuple[np.ndarray, np.
     verts = np.asarray(mesh.vertices, dtype=np.float64) * scale_m
     if len(faces) == 0 or len(verts) == 0:
         raise InputError(f"mesh has no faces: {path}", file=source, field="mesh")
+    if not np.all(np.isfinite(verts)):
+        raise InputError(f"mesh has non-finite vertex coordinates: {path}", file=source, field="mesh")
+    a, b, c = (verts[faces[:, i]] for i in range(3))
+    if float(np.einsum("ij,ij->i", a, np.cross(b, c)).sum()) < 0:
+        # renderers cull back faces: an inside-out mesh would render as its far side only
+        raise InputError(f"mesh triangles face inwards (negative volume): {path}; flip their winding",
+                         file=source, field="mesh")
     return verts, faces
 
 

@@ -131,7 +131,10 @@ class BinWorld:
             mesh = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(model.vertices_m),
                                              o3d.utility.Vector3iVector(model.faces))
             out.parent.mkdir(parents=True, exist_ok=True)
-            o3d.io.write_triangle_mesh(str(out), mesh, write_triangle_uvs=False)
+            # worker processes share the cache: write privately, then rename atomically
+            tmp = out.with_name(f".{out.stem}.{os.getpid()}.obj")
+            o3d.io.write_triangle_mesh(str(tmp), mesh, write_triangle_uvs=False)
+            os.replace(tmp, out)
         return str(out), 1.0
 
     def _shape(self, model_index: int, model: ObjectModel) -> tuple[int, int, np.ndarray]:
@@ -147,19 +150,23 @@ class BinWorld:
         # Shapes are offset by -com so that the body frame sits at the centre of mass with no inertial
         # offset: pybullet attaches visual shapes to the inertial frame, so baseInertialFramePosition
         # would move the rendered mesh away from the collision shape and from the pose we read back.
-        lo, hi = model.vertices_m.min(0), model.vertices_m.max(0)
-        centre = (lo + hi) / 2
-        if model.collision_file is None and np.allclose(np.abs(model.vertices_m - centre), (hi - lo) / 2, atol=1e-7):
-            # a box-shaped mesh collides as a box primitive: exact, and about 2x cheaper per step
-            col = p.createCollisionShape(p.GEOM_BOX, halfExtents=((hi - lo) / 2).tolist(),
-                                         collisionFramePosition=(centre - com).tolist(), physicsClientId=self.client)
-        else:
-            col = p.createCollisionShape(p.GEOM_MESH, fileName=col_file, meshScale=[cs] * 3,
-                                         collisionFramePosition=(-com).tolist(), physicsClientId=self.client)
-        vis = p.createVisualShape(p.GEOM_MESH, fileName=vis_file, meshScale=[s] * 3,
-                                  visualFramePosition=(-com).tolist(), physicsClientId=self.client)
-        if col < 0 or vis < 0:
-            raise InputError(f"pybullet could not load the mesh {vis_file if vis < 0 else col_file}", field="mesh")
+        try:
+            lo, hi = model.vertices_m.min(0), model.vertices_m.max(0)
+            centre = (lo + hi) / 2
+            if model.collision_file is None and np.allclose(np.abs(model.vertices_m - centre), (hi - lo) / 2, atol=1e-7):
+                # a box-shaped mesh collides as a box primitive: exact, and about 2x cheaper per step
+                col = p.createCollisionShape(p.GEOM_BOX, halfExtents=((hi - lo) / 2).tolist(),
+                                             collisionFramePosition=(centre - com).tolist(), physicsClientId=self.client)
+            else:
+                col = p.createCollisionShape(p.GEOM_MESH, fileName=col_file, meshScale=[cs] * 3,
+                                             collisionFramePosition=(-com).tolist(), physicsClientId=self.client)
+            vis = p.createVisualShape(p.GEOM_MESH, fileName=vis_file, meshScale=[s] * 3,
+                                      visualFramePosition=(-com).tolist(), physicsClientId=self.client)
+            if col < 0 or vis < 0:
+                raise p.error(f"{vis_file if vis < 0 else col_file} gave no shape")
+        except p.error as exc:
+            raise InputError(f"pybullet could not load the mesh ({exc})", file=model.folder / "object.yaml",
+                             field="mesh") from None
         self._shapes[model_index] = (col, vis, com)
         return self._shapes[model_index]
 

@@ -368,9 +368,14 @@ def encode(rf: RenderedFrame, categories: dict[int, dict], preview: bool) -> dic
 _WORKER: dict = {}
 
 
-def _init_worker(setup: Setup) -> None:
+def _init_worker(setup: Setup, in_pool: bool = False) -> None:
     # the loaded setup travels pickled, so workers need not import open3d to read meshes again
     _WORKER["setup"] = setup
+    if in_pool:
+        import signal
+
+        # Ctrl-C reaches the whole process group: the parent alone unwinds and ends the pool
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
 
 
 def _scene_job(job: tuple) -> list[tuple[dict, list[dict], dict[str, bytes]]]:
@@ -399,18 +404,32 @@ def shard_scenes(params: Params, shard: tuple[int, int] | None) -> list[int]:
     return list(range(i - 1, num_scenes(params), n))
 
 
+def _model_files(m: object_model.ObjectModel) -> dict[str, Path]:
+    """{object.yaml key: file} of a model's own files (the mesh may live outside its folder)."""
+    files = {"mesh": m.mesh_file, "collision_mesh": m.collision_file, "texture": m.texture_file}
+    return {k: v for k, v in files.items() if v is not None}
+
+
 def _copy_models(setup: Setup, dst: Path) -> None:
+    """objects/NAME/: object.yaml and its files side by side, so the copy loads on its own."""
+    import yaml
+
     for m in setup.models:
         out = dst / "objects" / m.name
         out.mkdir(parents=True)
-        for f in (m.folder / "object.yaml", m.mesh_file, m.collision_file, m.texture_file):
-            if f is not None:
-                shutil.copyfile(f, out / f.name)
+        doc = yaml.safe_load((m.folder / "object.yaml").read_text(encoding="utf-8"))
+        for key, path in _model_files(m).items():
+            name = {"mesh": "mesh", "collision_mesh": "collision", "texture": "texture"}[key] + path.suffix.lower()
+            shutil.copyfile(path, out / name)
+            doc[key] = name
+        object_model.save_yaml(doc, out)
 
 
 def run(out: str | Path, params: Params, seed: int = 0, shard: tuple[int, int] | None = None,
         progress: Callable[[int, int], None] | None = None) -> Path:
     """Render the dataset (or one shard of it) into folder `out`, atomically."""
+    if not isinstance(seed, int) or seed < 0:
+        raise InputError(f"expected a non-negative integer, got {seed!r}", field="--seed")
     setup = load_setup(params)
     scenes = shard_scenes(params, shard)
     total = sum(len(range(s * params.sequence_length, min((s + 1) * params.sequence_length, params.num_images)))
@@ -447,13 +466,13 @@ def run(out: str | Path, params: Params, seed: int = 0, shard: tuple[int, int] |
             import multiprocessing as mp
 
             # spawn, not fork: the parent may hold open3d / OpenMP threads that a fork would break
-            with mp.get_context("spawn").Pool(workers, initializer=_init_worker, initargs=(setup,)) as pool:
+            with mp.get_context("spawn").Pool(workers, initializer=_init_worker, initargs=(setup, True)) as pool:
                 for results in pool.imap(_scene_job, jobs):
                     consume(results)
         coco["images"].sort(key=lambda im: im["id"])
         coco["annotations"].sort(key=lambda a: a["id"])
         dataset_fmt.save_coco(tmp / "coco.json", coco)
-        inputs = [m.folder for m in setup.models]
+        inputs = [f for m in setup.models for f in (m.folder / "object.yaml", *_model_files(m).values())]
         cam_path = Path(params.camera)
         if not cam_path.is_file():
             cam_path = object_model.data_dir() / "cameras" / f"{params.camera}.yaml"
@@ -475,8 +494,19 @@ def merge(shard_dirs: list[str | Path], out: str | Path) -> Path:
         except (OSError, json.JSONDecodeError):
             raise InputError("missing or unreadable meta.json (not a render-dataset shard?)", file=Path(d) / "meta.json") from None
     for d, m in zip(shard_dirs[1:], metas[1:]):
-        if m.get("params") != metas[0].get("params") or m.get("seed") != metas[0].get("seed"):
-            raise InputError("params or seed differ from the first shard's", file=Path(d) / "meta.json", field="params")
+        for key in ("params", "seed", "inputs"):
+            if m.get(key) != metas[0].get(key):
+                raise InputError(f"{key} differ from the first shard's ({Path(shard_dirs[0]) / 'meta.json'})",
+                                 file=Path(d) / "meta.json", field=key)
+    shards = [m.get("shard") for m in metas]
+    if shards != [None] or len(shard_dirs) != 1:
+        try:
+            parsed = [tuple(int(x) for x in str(s).split("/")) for s in shards]
+        except ValueError:
+            raise InputError(f"expected shards I/N, got {shards}", field="shard") from None
+        n = {p[1] for p in parsed}
+        if len(n) != 1 or sorted(p[0] for p in parsed) != list(range(1, next(iter(n)) + 1)):
+            raise InputError(f"expected every shard 1/N ... N/N of one N exactly once, got {shards}", field="shard")
     meta = dict(metas[0])
     meta["shard"] = None
     meta["frames"] = sum(m.get("frames", 0) for m in metas)
