@@ -5,7 +5,9 @@ Scenes: 640x480, 20 usb_packs per scene, default parameters otherwise. The basel
 scene with the stage's own scene builder and times only getCameraImage with the same camera, light
 and flags (RGB + depth + segmentation, TinyRenderer, shadows). Writes benchmarks/results/render.json.
 
-Usage: .venv/bin/python benchmarks/bench_render.py [--frames N]
+Each figure is the median of --repeats runs (the machine's timing noise is a few per cent).
+
+Usage: .venv/bin/python benchmarks/bench_render.py [--frames N] [--repeats R]
 """
 
 from __future__ import annotations
@@ -15,6 +17,7 @@ import json
 import os
 import platform
 import shutil
+import statistics
 import sys
 import tempfile
 import time
@@ -53,25 +56,30 @@ def time_bare(params: stage.Params, scenes: int) -> float:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--frames", type=int, default=24)
+    ap.add_argument("--frames", type=int, default=48)
+    ap.add_argument("--repeats", type=int, default=3)
     args = ap.parse_args()
     n = args.frames
+    median = statistics.median
     base = dict(num_images=n, min_objects=20, max_objects=20, image_width_px=640, image_height_px=480)
     work = Path(tempfile.mkdtemp(prefix="bench-render-"))
     try:
         # warm-up: imports, first pybullet connection, file caches
         stage.run(work / "warm", stage.Params(num_images=1, workers=1), seed=0)
-        bare = time_bare(stage.Params(**base), n)
-        one = time_render(stage.Params(**base, workers=1), work / "w1")
-        default = time_render(stage.Params(**base), work / "wdef")
-        seq = time_render(stage.Params(**{**base, "sequence_length": 4}, workers=1), work / "seq")
-        bytes_per_frame = sum(f.stat().st_size for f in (work / "w1").rglob("*") if f.is_file()) / n
+        bares, ones, defaults, seqs = [], [], [], []
+        for r in range(args.repeats):
+            bares.append(time_bare(stage.Params(**base), n))
+            ones.append(time_render(stage.Params(**base, workers=1), work / f"w1_{r}"))
+            defaults.append(time_render(stage.Params(**base), work / f"wdef_{r}"))
+            seqs.append(time_render(stage.Params(**{**base, "sequence_length": 4}, workers=1), work / f"seq_{r}"))
+        bare, one, default, seq = median(bares), median(ones), median(defaults), median(seqs)
+        bytes_per_frame = sum(f.stat().st_size for f in (work / "w1_0").rglob("*") if f.is_file()) / n
     finally:
         shutil.rmtree(work, ignore_errors=True)
     workers = min(os.cpu_count() or 1, n)
     res = {
         "benchmark": "render",
-        "frames": n, "parts_per_scene": 20, "image": [640, 480], "object": "usb_pack",
+        "frames": n, "repeats": args.repeats, "statistic": "median", "parts_per_scene": 20, "image": [640, 480], "object": "usb_pack",
         "machine": {"cpus": os.cpu_count(), "python": platform.python_version(), "platform": platform.platform()},
         "bare_getCameraImage_s_per_frame": round(bare / n, 4),
         "render_dataset_s_per_frame_1_worker": round(one / n, 4),
@@ -84,6 +92,8 @@ def main() -> None:
         f"fps_default_{workers}_workers": round(n / default, 2),
         "dataset_bytes_per_frame": int(bytes_per_frame),
         "goal_ratio": 1.5,
+        "notes": "1 worker = one process; a second thread applies sensor effects and encodes files. "
+                 "default = one worker process per CPU core, as a user runs it.",
     }
     out = HERE / "results" / "render.json"
     out.parent.mkdir(parents=True, exist_ok=True)

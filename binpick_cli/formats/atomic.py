@@ -98,8 +98,12 @@ def atomic_file(target: str | Path, mode: str = "w") -> Iterator[Any]:
         raise
 
 
-def write_json(target: str | Path, obj: Any) -> None:
-    """Write `obj` as indented, key-ordered-as-given JSON, atomically."""
+def write_json(target: str | Path, obj: Any, compact: bool = False) -> None:
+    """Write `obj` as JSON with keys in the given order, atomically: indented, or `compact` (one
+    line, through json's C encoder, for large files such as coco.json)."""
     with atomic_file(target) as fh:
-        json.dump(obj, fh, indent=1)
+        if compact:
+            json.dump(obj, fh, separators=(",", ":"))
+        else:
+            json.dump(obj, fh, indent=1)
         fh.write("\n")

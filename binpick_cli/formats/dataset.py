@@ -177,7 +177,7 @@ def load_coco(path: str | Path) -> dict:
 
 def save_coco(path: str | Path, doc: dict) -> None:
     validate_coco(doc, path)
-    write_json(path, doc)
+    write_json(path, doc, compact=True)
 
 
 def merge(shard_dirs: Iterable[str | Path], out: str | Path, meta: dict | None = None) -> Path:

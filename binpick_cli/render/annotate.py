@@ -35,8 +35,10 @@ def categories(models: list[ObjectModel]) -> tuple[list[dict], dict[tuple[int, i
 SUPERSAMPLE = 4
 
 
-def silhouette(model: ObjectModel, T_cam_from_obj: np.ndarray, K: np.ndarray, width_px: int, height_px: int) -> np.ndarray:
-    """Unoccluded silhouette (H,W) bool of `model`, from its projected triangles.
+def silhouette_crop(model: ObjectModel, T_cam_from_obj: np.ndarray, K: np.ndarray, width_px: int,
+                    height_px: int) -> tuple[np.ndarray, tuple[int, int]]:
+    """Unoccluded silhouette of `model` inside the image, as a bool crop (h, w) and the (row, col) of
+    its top-left pixel; an empty crop when the part is out of view or behind the camera.
 
     The renderer marks a pixel when its sample point (the OpenCV pixel centre, see gl_camera) is
     covered; cv2's polygon fill also marks pixels the outline merely touches, so triangles are filled
@@ -44,14 +46,14 @@ def silhouette(model: ObjectModel, T_cam_from_obj: np.ndarray, K: np.ndarray, wi
     when a triangle comes within 1/8 px of its centre, which agrees with the renderer's masks up to
     a thin boundary."""
     v_cam = model.vertices_m @ T_cam_from_obj[:3, :3].T + T_cam_from_obj[:3, 3]
-    mask = np.zeros((height_px, width_px), bool)
+    empty = np.zeros((0, 0), bool), (0, 0)
     if np.any(v_cam[:, 2] <= 1e-4):
-        return mask
+        return empty
     uv = camera.project(K, v_cam)
     lo = np.floor(np.maximum(uv.min(0), -0.5) + 0.5).astype(int)
     hi = np.ceil(np.minimum(uv.max(0), [width_px - 0.5, height_px - 0.5]) + 0.5).astype(int)
     if np.any(hi <= lo):
-        return mask
+        return empty
     s = SUPERSAMPLE
     # fine-grid coordinate of OpenCV pixel coordinate x inside the crop starting at pixel lo
     fine = (uv - lo + 0.5) * s - 0.5
@@ -62,7 +64,14 @@ def silhouette(model: ObjectModel, T_cam_from_obj: np.ndarray, K: np.ndarray, wi
     for t in np.round(tri[keep] * 16).astype(np.int32):  # 4 fractional bits (shift=4)
         cv2.fillConvexPoly(canvas, t, 255, lineType=cv2.LINE_8, shift=4)
     # pixel j's centre is at fine coordinate 4j + 1.5: fine cell 4j + 2 holds it (to 1/8 px)
-    mask[lo[1]:hi[1], lo[0]:hi[0]] = canvas[s // 2::s, s // 2::s] > 0
+    return canvas[s // 2::s, s // 2::s] > 0, (int(lo[1]), int(lo[0]))
+
+
+def silhouette(model: ObjectModel, T_cam_from_obj: np.ndarray, K: np.ndarray, width_px: int, height_px: int) -> np.ndarray:
+    """Unoccluded silhouette (H,W) bool of `model` (see silhouette_crop)."""
+    mask = np.zeros((height_px, width_px), bool)
+    crop, (r0, c0) = silhouette_crop(model, T_cam_from_obj, K, width_px, height_px)
+    mask[r0:r0 + crop.shape[0], c0:c0 + crop.shape[1]] = crop
     return mask
 
 
@@ -106,6 +115,9 @@ def annotate(models: list[ObjectModel], cat_ids: dict[tuple[int, int], int], ins
         "px_count_all": np.zeros(n, np.int32), "ann_ids": np.full(n, -1, np.int64),
     }
     anns = []
+    from scipy import ndimage
+
+    boxes = ndimage.find_objects(inst_mask, max_label=n)  # bounding slices of each row's visible pixels
     for row, inst in enumerate(instances):
         model = models[inst.model_index]
         T = inst.T_cam_from_obj
@@ -115,8 +127,19 @@ def annotate(models: list[ObjectModel], cat_ids: dict[tuple[int, int], int], ins
         cls = model.classes[ci]
         arrays["class_names"][row] = cls.name
         arrays["category_ids"][row] = cat_ids[(inst.model_index, ci)]
-        visible = inst_mask == row + 1
-        full = silhouette(model, T, K, w, h) | visible
+        # counts on the union of the silhouette's and the visible pixels' boxes, not the whole frame
+        sil, (sr, sc) = silhouette_crop(model, T, K, w, h)
+        box = boxes[row]
+        r0, c0, r1, c1 = sr, sc, sr + sil.shape[0], sc + sil.shape[1]
+        if box is not None:
+            if sil.size == 0:
+                r0, c0, r1, c1 = box[0].start, box[1].start, box[0].stop, box[1].stop
+            else:
+                r0, c0 = min(r0, box[0].start), min(c0, box[1].start)
+                r1, c1 = max(r1, box[0].stop), max(c1, box[1].stop)
+        visible = inst_mask[r0:r1, c0:c1] == row + 1
+        full = visible.copy()
+        full[sr - r0:sr - r0 + sil.shape[0], sc - c0:sc - c0 + sil.shape[1]] |= sil
         n_vis, n_all = int(visible.sum()), int(full.sum())
         vf = n_vis / n_all if n_all else 0.0
         arrays["px_count_visib"][row], arrays["px_count_all"][row], arrays["visib_fract"][row] = n_vis, n_all, vf
@@ -124,7 +147,9 @@ def annotate(models: list[ObjectModel], cat_ids: dict[tuple[int, int], int], ins
             continue  # nothing to annotate in COCO; the instance stays in the npz with visib_fract 0
         ann_id = image_id * 1000 + row + 1
         arrays["ann_ids"][row] = ann_id
-        rle = mask_utils.encode(np.asfortranarray(visible.astype(np.uint8)))
+        frame_mask = np.zeros((h, w), np.uint8, order="F")
+        frame_mask[r0:r1, c0:c1] = visible
+        rle = mask_utils.encode(frame_mask)
         bbox = [float(x) for x in mask_utils.toBbox(rle)]
         area = float(mask_utils.area(rle))
         rle["counts"] = rle["counts"].decode("ascii")

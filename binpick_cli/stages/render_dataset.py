@@ -291,16 +291,29 @@ def build_scene(params: Params, setup: Setup, scene_index: int, seed: int, work_
         shutil.rmtree(tex_dir, ignore_errors=True)
 
 
-def compute_scene(params: Params, setup: Setup, scene_index: int, seed: int, work_dir: Path) -> list[RenderedFrame]:
-    """Render the frames of one scene (pure up to pybullet's need for texture files in work_dir)."""
-    from binpick_cli.render import annotate, sensor
+@dataclasses.dataclass
+class CleanFrame:
+    """A frame as rendered and annotated, before sensor effects: exact RGB and depth."""
+
+    image_id: int
+    rgb: np.ndarray  # (H,W,3) uint8
+    depth_clean_m: np.ndarray  # (H,W) float32
+    inst_mask: np.ndarray  # (H,W) uint16
+    T_world_from_cam: np.ndarray
+    arrays: dict
+    image: dict
+    annotations: list[dict]
+
+
+def render_scene(params: Params, setup: Setup, scene_index: int, seed: int, work_dir: Path) -> Iterator[CleanFrame]:
+    """The clean, annotated frames of one scene, in sequence order (a generator: the world stays
+    alive between frames of a pick-one-and-resettle sequence)."""
+    from binpick_cli.render import annotate
 
     first = scene_index * params.sequence_length
     frame_ids = list(range(first, min(first + params.sequence_length, params.num_images)))
-    noise = _depth_noise(params, setup.camera)
-    frames = []
     with build_scene(params, setup, scene_index, seed, work_dir) as sc:
-        world, rng = sc.world, sc.rng
+        world = sc.world
         settle_s, escaped = sc.settle_s, sc.escaped
         T_cam_from_world = transforms.invert(sc.T_world_from_cam)
         for step, image_id in enumerate(frame_ids):
@@ -312,27 +325,46 @@ def compute_scene(params: Params, setup: Setup, scene_index: int, seed: int, wor
                 escaped += world.remove_escaped()
             rgb, depth_clean, body_seg = world.render(setup.K, sc.T_world_from_cam, setup.width_px, setup.height_px,
                                                       params.near_m, params.far_m, sc.light)
-            instances, inst_mask = [], np.zeros(body_seg.shape, np.uint16)
+            instances = [annotate.Instance(b.model_index, T_cam_from_world @ world.T_world_from_obj(b))
+                         for b in world.bodies]
+            row_of_body = np.zeros(max(b.body_id for b in world.bodies) + 2 if world.bodies else 1, np.uint16)
             for row, body in enumerate(world.bodies):
-                instances.append(annotate.Instance(body.model_index, T_cam_from_world @ world.T_world_from_obj(body)))
-                inst_mask[body_seg == body.body_id] = row + 1
+                row_of_body[body.body_id + 1] = row + 1
+            # body id -> row + 1 by table lookup; static bodies and background (-1) map to 0
+            inst_mask = row_of_body[np.clip(body_seg + 1, 0, len(row_of_body) - 1)]
+            # annotation is Python-heavy, so it stays on this thread: pybullet's calls hold the GIL,
+            # and a second thread only gains on GIL-free work (OpenCV, large numpy operations)
             arrays, anns = annotate.annotate(setup.models, setup.cat_ids, instances, inst_mask, depth_clean, setup.K,
                                              image_id, params.min_visib_fract, params.low_visibility,
                                              params.kpt_occlusion_tol_m)
-            depth_noisy = sensor.noisy_depth(depth_clean, setup.K, noise, rng)
-            blur = rng.uniform(*params.blur_sigma_px) if rng.random() < params.blur_prob else 0.0
-            rgb = sensor.apply_rgb_effects(rgb, rng.uniform(*params.exposure_gain), rng.uniform(*params.rgb_noise_std),
-                                           blur, rng)
-            frame = dataset_fmt.Frame(depth_m=depth_noisy, depth_clean_m=depth_clean, inst_mask=inst_mask, K=setup.K,
-                                      T_world_from_cam=sc.T_world_from_cam, **arrays)
             image = {"id": image_id, "file_name": f"rgb/{image_id:06d}.png", "width": setup.width_px,
                      "height": setup.height_px, "frame_file": f"frames/{image_id:06d}.npz",
                      "camera": setup.camera.name, "K": setup.K.tolist(),
                      "T_world_from_cam": sc.T_world_from_cam.tolist(), "style": sc.style, "scene_index": scene_index,
                      "sequence_step": step, "num_parts": len(world.bodies), "parts_escaped": escaped,
                      "settle_time_s": round(settle_s, 4)}
-            frames.append(RenderedFrame(image_id, rgb, frame, image, anns))
-    return frames
+            yield CleanFrame(image_id, rgb, depth_clean, inst_mask, sc.T_world_from_cam, arrays, image, anns)
+
+
+def finish_frame(params: Params, setup: Setup, clean: CleanFrame, seed: int) -> RenderedFrame:
+    """Sensor effects on a clean frame: depth noise and dropouts, exposure, blur, image noise.
+
+    Seeded by (seed, image id) alone, so it may run on any thread or process in any order."""
+    from binpick_cli.render import sensor
+
+    rng = np.random.default_rng([seed, clean.image_id, 1])
+    depth_noisy = sensor.noisy_depth(clean.depth_clean_m, setup.K, _depth_noise(params, setup.camera), rng)
+    blur = rng.uniform(*params.blur_sigma_px) if rng.random() < params.blur_prob else 0.0
+    rgb = sensor.apply_rgb_effects(clean.rgb, rng.uniform(*params.exposure_gain), rng.uniform(*params.rgb_noise_std),
+                                   blur, rng)
+    frame = dataset_fmt.Frame(depth_m=depth_noisy, depth_clean_m=clean.depth_clean_m, inst_mask=clean.inst_mask,
+                              K=setup.K, T_world_from_cam=clean.T_world_from_cam, **clean.arrays)
+    return RenderedFrame(clean.image_id, rgb, frame, clean.image, clean.annotations)
+
+
+def compute_scene(params: Params, setup: Setup, scene_index: int, seed: int, work_dir: Path) -> list[RenderedFrame]:
+    """Render the frames of one scene (pure up to pybullet's need for texture files in work_dir)."""
+    return [finish_frame(params, setup, c, seed) for c in render_scene(params, setup, scene_index, seed, work_dir)]
 
 
 def compute(params: Params, seed: int = 0, scene_indices: list[int] | None = None) -> Iterator[RenderedFrame]:
@@ -351,8 +383,10 @@ def encode(rf: RenderedFrame, categories: dict[int, dict], preview: bool) -> dic
     from binpick_cli.render.preview import overlay
 
     files = {}
-    # Huffman-only PNG: noisy renders compress as well as with the default strategy, 1.6x faster
-    fast = [cv2.IMWRITE_PNG_COMPRESSION, 1, cv2.IMWRITE_PNG_STRATEGY, cv2.IMWRITE_PNG_STRATEGY_HUFFMAN_ONLY]
+    # Huffman-only PNG with the "up" filter: noisy renders compress as well as with zlib's defaults,
+    # 2-3x faster
+    fast = [cv2.IMWRITE_PNG_COMPRESSION, 1, cv2.IMWRITE_PNG_STRATEGY, cv2.IMWRITE_PNG_STRATEGY_HUFFMAN_ONLY,
+            cv2.IMWRITE_PNG_FILTER, cv2.IMWRITE_PNG_FILTER_UP]
     ok, png = cv2.imencode(".png", cv2.cvtColor(rf.rgb, cv2.COLOR_RGB2BGR), fast)
     files[rf.image["file_name"]] = png.tobytes()
     buf = io.BytesIO()
@@ -378,15 +412,48 @@ def _init_worker(setup: Setup, in_pool: bool = False) -> None:
         signal.signal(signal.SIGINT, signal.SIG_IGN)
 
 
-def _scene_job(job: tuple) -> list[tuple[dict, list[dict], dict[str, bytes]]]:
-    """Render and encode one scene (in this process or in a worker)."""
-    params, seed, scene_index, work_dir = job
-    setup = _WORKER["setup"]
+def _encoded_frames(params: Params, setup: Setup, scene_indices: list[int], seed: int, work_dir: Path,
+                    write_to: Path | None = None) -> Iterator[tuple[dict, list[dict], dict[str, bytes]]]:
+    """(image record, annotations, files) of every frame of the scenes, in order. With `write_to`,
+    the files are written there (by the second thread) and the files dict comes back empty.
+
+    A second thread applies the sensor effects and encodes the files of a frame while this thread
+    simulates, renders and annotates the next one: OpenCV and numpy release the GIL, and the
+    physics loop hands it over between its many short pybullet calls."""
+    from concurrent.futures import ThreadPoolExecutor
+
     cats = {c["id"]: c for c in setup.categories}
-    out = []
-    for rf in compute_scene(params, setup, scene_index, seed, Path(work_dir)):
-        out.append((rf.image, rf.annotations, encode(rf, cats, rf.image_id < params.preview_images)))
-    return out
+
+    def finish(clean: CleanFrame):
+        rf = finish_frame(params, setup, clean, seed)
+        files = encode(rf, cats, rf.image_id < params.preview_images)
+        if write_to is not None:
+            write_files(write_to, files)
+            files = {}
+        return rf.image, rf.annotations, files
+
+    pending = []
+    with ThreadPoolExecutor(max_workers=1, thread_name_prefix="binpick-encode") as pool:
+        for s in scene_indices:
+            for clean in render_scene(params, setup, s, seed, work_dir):
+                pending.append(pool.submit(finish, clean))
+                while len(pending) > 1 or (pending and pending[0].done()):  # at most one frame in flight
+                    yield pending.pop(0).result()
+        for fut in pending:
+            yield fut.result()
+
+
+def write_files(folder: Path, files: dict[str, bytes]) -> None:
+    for rel, data in files.items():
+        path = folder / rel
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_bytes(data)
+
+
+def _scene_job(job: tuple) -> list[tuple[dict, list[dict], dict[str, bytes]]]:
+    """Worker entry: render and encode one scene."""
+    params, seed, scene_index, work_dir = job
+    return list(_encoded_frames(params, _WORKER["setup"], [scene_index], seed, Path(work_dir)))
 
 
 def provenance_params(params: Params) -> dict:
@@ -442,16 +509,12 @@ def run(out: str | Path, params: Params, seed: int = 0, shard: tuple[int, int] |
         for sub in ("rgb", "frames"):
             (tmp / sub).mkdir()
         _copy_models(setup, tmp)
-        jobs = [(params, seed, s, work) for s in scenes]
         done = 0
 
         def consume(results) -> None:
             nonlocal done
             for image, anns, files in results:
-                for rel, data in files.items():
-                    path = tmp / rel
-                    path.parent.mkdir(parents=True, exist_ok=True)
-                    path.write_bytes(data)
+                write_files(tmp, files)
                 coco["images"].append(image)
                 coco["annotations"].extend(anns)
                 done += 1
@@ -459,15 +522,13 @@ def run(out: str | Path, params: Params, seed: int = 0, shard: tuple[int, int] |
                     progress(done, total)
 
         if workers == 1:
-            _init_worker(setup)
-            for job in jobs:
-                consume(_scene_job(job))
+            consume(_encoded_frames(params, setup, scenes, seed, Path(work)))
         else:
             import multiprocessing as mp
 
             # spawn, not fork: the parent may hold open3d / OpenMP threads that a fork would break
             with mp.get_context("spawn").Pool(workers, initializer=_init_worker, initargs=(setup, True)) as pool:
-                for results in pool.imap(_scene_job, jobs):
+                for results in pool.imap(_scene_job, [(params, seed, s, work) for s in scenes]):
                     consume(results)
         coco["images"].sort(key=lambda im: im["id"])
         coco["annotations"].sort(key=lambda a: a["id"])
