@@ -1,7 +1,8 @@
 """A pybullet world with a bin, a floor and dropped parts: build, settle, query poses, remove.
 
-Each BinWorld owns its own DIRECT connection, so worlds are independent of what ran before them
-in the process; this is what makes renders deterministic and shards reproducible.
+Each BinWorld starts from an empty pybullet world (a reset or new DIRECT connection), so worlds
+are independent of what ran before them in the process; this is what makes renders deterministic
+and shards reproducible.
 
 A part's pybullet body frame is placed at its centre of mass (axes parallel to the object frame),
 with the mesh attached at -com_obj; the object frame is recovered as
@@ -64,13 +65,29 @@ class Body:
     com_obj: np.ndarray  # (3,) metres, centre of mass in the object frame
 
 
+_IDLE_CLIENTS: list[int] = []  # this process's connections not used by a live BinWorld
+
+
+def _fresh_client(p) -> int:
+    """A DIRECT connection with an empty world: an idle connection of this process after
+    resetSimulation, or a new one. Reset worlds give byte-identical renders to fresh connections
+    (checked by the shard and worker-count tests, whose processes render different sequences of
+    scenes) and save the connection's set-up on every scene."""
+    while _IDLE_CLIENTS:
+        cid = _IDLE_CLIENTS.pop()
+        if p.isConnected(physicsClientId=cid):
+            p.resetSimulation(physicsClientId=cid)
+            return cid
+    return p.connect(p.DIRECT)
+
+
 class BinWorld:
     """Bin of inner size (lx, ly, lz) metres standing on a floor at z = 0, centred at the origin."""
 
     def __init__(self, bin_size_m, wall_thickness_m: float, physics_hz: float, mesh_cache: Path):
         p = import_pybullet()
         self.p = p
-        self.client = p.connect(p.DIRECT)
+        self.client = _fresh_client(p)
         self.bin_size_m = np.asarray(bin_size_m, dtype=np.float64)
         self.wall_m = wall_thickness_m
         self.dt = 1.0 / physics_hz
@@ -83,10 +100,11 @@ class BinWorld:
         self.static_ids = self._build_bin()
 
     def close(self) -> None:
-        try:
-            self.p.disconnect(physicsClientId=self.client)
-        except Exception:  # already gone
-            pass
+        # the connection stays open for the next world of this process (see _fresh_client)
+        if self.client is not None:
+            self.bodies.clear()
+            _IDLE_CLIENTS.append(self.client)
+            self.client = None
 
     def __enter__(self) -> "BinWorld":
         return self
