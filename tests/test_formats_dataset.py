@@ -105,6 +105,18 @@ def test_save_frame_is_byte_deterministic(tmp_path):
         assert {i.date_time for i in infos} == {(1980, 1, 1, 0, 0, 0)}
 
 
+def test_compressed_frame_round_trip_and_determinism(tmp_path):
+    import zipfile
+
+    f = literal_frame()
+    ds.save_frame(tmp_path / "c1.npz", f, compress=True)
+    ds.save_frame(tmp_path / "c2.npz", f, compress=True)
+    assert (tmp_path / "c1.npz").read_bytes() == (tmp_path / "c2.npz").read_bytes()
+    with zipfile.ZipFile(tmp_path / "c1.npz") as zf:
+        assert {i.compress_type for i in zf.infolist()} == {zipfile.ZIP_DEFLATED}
+    assert_frames_equal(ds.load_frame(tmp_path / "c1.npz"), f)
+
+
 def test_golden_frame_loads_to_literals():
     g = ds.load_frame(GOLDEN_FRAME)
     assert_frames_equal(g, literal_frame())

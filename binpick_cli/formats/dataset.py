@@ -69,16 +69,19 @@ FRAME_SPEC: dict[str, tuple[tuple, tuple[str, ...]]] = {
 }
 
 
-def save_frame(path: str | Path, frame: Frame) -> None:
-    """Write a frame npz deterministically (fixed zip timestamps, sorted entry names)."""
+def save_frame(path: str | Path, frame: Frame, compress: bool = False) -> None:
+    """Write a frame npz deterministically (fixed zip timestamps, sorted entry names); `compress`
+    deflates the entries (np.load reads both)."""
     arrays = frame.arrays()
-    with zipfile.ZipFile(path, "w", compression=zipfile.ZIP_STORED) as zf:
+    mode = dict(compression=zipfile.ZIP_DEFLATED, compresslevel=1) if compress else dict(compression=zipfile.ZIP_STORED)
+    with zipfile.ZipFile(path, "w", **mode) as zf:
         for name in sorted(arrays):
             buf = io.BytesIO()
             np.lib.format.write_array(buf, np.asarray(arrays[name]), allow_pickle=False)
             info = zipfile.ZipInfo(f"{name}.npy", date_time=ZIP_DATE)
             info.external_attr = 0o644 << 16
-            zf.writestr(info, buf.getvalue())
+            info.compress_type = zf.compression  # a ZipInfo does not inherit the archive's setting
+            zf.writestr(info, buf.getvalue(), compresslevel=1 if compress else None)
 
 
 def validate_frame(arrays: dict[str, np.ndarray], source: str | Path) -> None:

@@ -75,6 +75,7 @@ class Params:
     physics_hz: float = 240.0
     settle_max_s: float = 3.0
     preview_images: int = 4
+    compress_frames: bool = False
     workers: int = 0
 
     def __post_init__(self) -> None:
@@ -376,7 +377,7 @@ def compute(params: Params, seed: int = 0, scene_indices: list[int] | None = Non
 
 
 # -- files -------------------------------------------------------------------------------------------
-def encode(rf: RenderedFrame, categories: dict[int, dict], preview: bool) -> dict[str, bytes]:
+def encode(rf: RenderedFrame, categories: dict[int, dict], preview: bool, compress_frames: bool = False) -> dict[str, bytes]:
     """Files of one frame as {relative path: bytes}: rgb PNG, npz, optional preview PNG."""
     import cv2
 
@@ -390,7 +391,7 @@ def encode(rf: RenderedFrame, categories: dict[int, dict], preview: bool) -> dic
     ok, png = cv2.imencode(".png", cv2.cvtColor(rf.rgb, cv2.COLOR_RGB2BGR), fast)
     files[rf.image["file_name"]] = png.tobytes()
     buf = io.BytesIO()
-    dataset_fmt.save_frame(buf, rf.frame)
+    dataset_fmt.save_frame(buf, rf.frame, compress=compress_frames)
     files[rf.image["frame_file"]] = buf.getvalue()
     if preview:
         img = overlay(rf.rgb, rf.frame.inst_mask, rf.frame.K, rf.annotations, rf.frame.T_cam_from_obj, categories)
@@ -426,7 +427,7 @@ def _encoded_frames(params: Params, setup: Setup, scene_indices: list[int], seed
 
     def finish(clean: CleanFrame):
         rf = finish_frame(params, setup, clean, seed)
-        files = encode(rf, cats, rf.image_id < params.preview_images)
+        files = encode(rf, cats, rf.image_id < params.preview_images, params.compress_frames)
         if write_to is not None:
             write_files(write_to, files)
             files = {}
