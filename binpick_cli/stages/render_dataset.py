@@ -413,10 +413,9 @@ def _init_worker(setup: Setup, in_pool: bool = False) -> None:
         signal.signal(signal.SIGINT, signal.SIG_IGN)
 
 
-def _encoded_frames(params: Params, setup: Setup, scene_indices: list[int], seed: int, work_dir: Path,
-                    write_to: Path | None = None) -> Iterator[tuple[dict, list[dict], dict[str, bytes]]]:
-    """(image record, annotations, files) of every frame of the scenes, in order. With `write_to`,
-    the files are written there (by the second thread) and the files dict comes back empty.
+def _encoded_frames(params: Params, setup: Setup, scene_indices: list[int], seed: int, work_dir: Path
+                    ) -> Iterator[tuple[dict, list[dict], dict[str, bytes]]]:
+    """(image record, annotations, files) of every frame of the scenes, in order.
 
     A second thread applies the sensor effects and encodes the files of a frame while this thread
     simulates, renders and annotates the next one: OpenCV and numpy release the GIL, and the
@@ -427,11 +426,7 @@ def _encoded_frames(params: Params, setup: Setup, scene_indices: list[int], seed
 
     def finish(clean: CleanFrame):
         rf = finish_frame(params, setup, clean, seed)
-        files = encode(rf, cats, rf.image_id < params.preview_images, params.compress_frames)
-        if write_to is not None:
-            write_files(write_to, files)
-            files = {}
-        return rf.image, rf.annotations, files
+        return rf.image, rf.annotations, encode(rf, cats, rf.image_id < params.preview_images, params.compress_frames)
 
     pending = []
     with ThreadPoolExecutor(max_workers=1, thread_name_prefix="binpick-encode") as pool:
