@@ -34,9 +34,10 @@ def _root(version: bool = typer.Option(False, "--version", callback=_version, is
 
 
 def _register() -> None:
-    from binpick_cli.cli import render_dataset
+    from binpick_cli.cli import annotate_convert, render_dataset
 
     render_dataset.register(app)
+    annotate_convert.register(app)
 
 
 _register()

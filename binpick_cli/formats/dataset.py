@@ -224,3 +224,59 @@ def merge(shard_dirs: Iterable[str | Path], out: str | Path, meta: dict | None =
         if meta is not None:
             write_json(tmp / "meta.json", meta)
     return Path(out)
+
+
+# -- LabelSet bridge (annotate-convert) ----------------------------------------------------------------
+def read_labelset(src: str | Path, report, categories: list[dict] | None = None):
+    """A binpick dataset folder as a LabelSet (images' `source` and frame npz paths resolved)."""
+    from binpick_cli.formats.label_set import LabelSet
+
+    src = Path(src)
+    doc = load_coco(src / "coco.json" if src.is_dir() else src)
+    root = src if src.is_dir() else src.parent
+    images, frames = [], {}
+    for im in doc["images"]:
+        im = dict(im)
+        path = root / im["file_name"]
+        im["source"] = str(path.resolve()) if path.is_file() else None
+        if im.get("frame_file") and (root / im["frame_file"]).is_file():
+            frames[im["id"]] = root / im["frame_file"]
+        images.append(im)
+    info = {k: v for k, v in doc.get("info", {}).items()}
+    return LabelSet(categories=[dict(c) for c in doc["categories"]], images=images,
+                    annotations=[dict(a) for a in doc["annotations"]], frames=frames, info=info)
+
+
+def write_labelset(ls, dst: Path) -> None:
+    """Write a LabelSet as a binpick dataset folder into the (empty) folder `dst`.
+
+    Images keep their bytes and extension as rgb/NNNNNN.<ext> (NNNNNN = image id); frames are
+    carried over with their `ann_ids` / `category_ids` rewritten from the annotations' `npz_row`,
+    so merged or renumbered datasets stay linked."""
+    (dst / "rgb").mkdir(exist_ok=True)
+    cat_by_name = {c["name"]: c["id"] for c in ls.categories}
+    by_image = ls.annotations_by_image()
+    images = []
+    for im in ls.images:
+        rec = {k: v for k, v in im.items() if k != "source"}
+        suffix = Path(im["file_name"]).suffix.lower() or ".png"
+        rec["file_name"] = f"rgb/{im['id']:06d}{suffix}"
+        if im.get("source"):
+            shutil.copyfile(im["source"], dst / rec["file_name"])
+        if im["id"] in ls.frames:
+            frame = load_frame(ls.frames[im["id"]])
+            ann_ids = np.full(len(frame.object_names), -1, np.int64)
+            for a in by_image.get(im["id"], []):
+                if "npz_row" in a and 0 <= a["npz_row"] < len(ann_ids):
+                    ann_ids[a["npz_row"]] = a["id"]
+            frame.ann_ids = ann_ids
+            frame.category_ids = np.array([cat_by_name.get(str(n), -1) for n in frame.class_names], np.int32)
+            rec["frame_file"] = f"frames/{im['id']:06d}.npz"
+            (dst / "frames").mkdir(exist_ok=True)
+            save_frame(dst / rec["frame_file"], frame)
+        else:
+            rec.pop("frame_file", None)
+        images.append(rec)
+    doc = empty_coco(ls.categories, ls.info)
+    doc["images"], doc["annotations"] = images, ls.annotations
+    save_coco(dst / "coco.json", doc)

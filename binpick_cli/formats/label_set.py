@@ -1,0 +1,160 @@
+"""LabelSet: a labelled dataset in memory, the hub every annotate-convert reader fills and every
+writer reads.
+
+Records are COCO's (categories, images, annotations, binpick extensions allowed) with two additions:
+an image's `source` (absolute path of its pixels, or None for label-only data) and, per image id, an
+optional binpick frame npz to carry over. Coordinates are COCO's continuous pixel coordinates
+(top-left image corner at (0, 0)); keypoints are [x, y, v] * K with v in {0, 1, 2} and x = y = 0
+when v = 0. Segmentations are polygons (list of flat [x1, y1, x2, y2, ...]) or RLE dicts.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from binpick_cli.errors import InputError
+
+
+@dataclasses.dataclass
+class Problem:
+    file: str
+    record: str
+    field: str
+    message: str
+
+    def line(self) -> str:
+        return f"{self.file}: {self.record}: {self.field}: {self.message}"
+
+
+class Report:
+    """Where readers send bad records: raised at once (strict, exit 2) or collected (lenient), in
+    which case the reader drops the record and goes on."""
+
+    def __init__(self, lenient: bool = False):
+        self.lenient = lenient
+        self.problems: list[Problem] = []
+
+    def bad(self, file: str | Path, record: str, field: str, message: str) -> None:
+        problem = Problem(str(file), record, field, message)
+        if not self.lenient:
+            raise InputError(f"{record}: {message}", file=file, field=field)
+        self.problems.append(problem)
+
+
+@dataclasses.dataclass
+class LabelSet:
+    categories: list[dict]
+    images: list[dict]
+    annotations: list[dict]
+    frames: dict[int, Path] = dataclasses.field(default_factory=dict)
+    info: dict = dataclasses.field(default_factory=dict)
+
+    def category_ids_by_name(self) -> dict[str, int]:
+        return {c["name"]: c["id"] for c in self.categories}
+
+    def annotations_by_image(self) -> dict[int, list[dict]]:
+        out: dict[int, list[dict]] = {im["id"]: [] for im in self.images}
+        for a in self.annotations:
+            out.setdefault(a["image_id"], []).append(a)
+        return out
+
+
+def polygon_area_bbox(polygons: list[list[float]], height: int, width: int) -> tuple[float, list[float]]:
+    """Pixel area and [x, y, w, h] box of polygons as COCO computes them (rasterised RLE)."""
+    from pycocotools import mask as mask_utils
+
+    rles = mask_utils.frPyObjects(polygons, height, width)
+    rle = mask_utils.merge(rles)
+    return float(mask_utils.area(rle)), [float(v) for v in mask_utils.toBbox(rle)]
+
+
+def mask_of(segmentation: Any, height: int, width: int) -> np.ndarray:
+    """(H,W) bool mask of a COCO segmentation (polygons, compressed or uncompressed RLE)."""
+    from pycocotools import mask as mask_utils
+
+    if isinstance(segmentation, list):
+        rle = mask_utils.merge(mask_utils.frPyObjects(segmentation, height, width))
+    elif isinstance(segmentation.get("counts"), list):
+        rle = mask_utils.frPyObjects(segmentation, height, width)
+    else:
+        rle = dict(segmentation)
+        if isinstance(rle["counts"], str):
+            rle["counts"] = rle["counts"].encode("ascii")
+    return mask_utils.decode(rle).astype(bool)
+
+
+def check(ls: LabelSet, report: Report, source: str | Path, check_images: bool = True) -> LabelSet:
+    """Checks every format shares: unique ids, known categories, keypoint counts, polygons of at
+    least 3 points inside the image, boxes inside the image, image files present. Bad records go
+    to `report`; in lenient mode they (and annotations of dropped images) are removed."""
+    cats = {c["id"]: c for c in ls.categories}
+    seen_images: dict[int, dict] = {}
+    images = []
+    for im in ls.images:
+        rec = f"image {im.get('id')} ({im.get('file_name')})"
+        if im.get("id") in seen_images:
+            report.bad(source, rec, "id", f"duplicate image id {im.get('id')}")
+            continue
+        if not (isinstance(im.get("width"), int) and isinstance(im.get("height"), int) and im["width"] > 0
+                and im["height"] > 0):
+            report.bad(source, rec, "width/height", f"expected positive integers, got {im.get('width')!r} x {im.get('height')!r}")
+            continue
+        if check_images and (im.get("source") is None or not Path(im["source"]).is_file()):
+            report.bad(source, rec, "file_name", f"image file not found: {im.get('source')} (use --no-image-check for "
+                                                 "label-only conversions)")
+            continue
+        seen_images[im["id"]] = im
+        images.append(im)
+    anns, seen_anns = [], set()
+    for a in ls.annotations:
+        rec = f"annotation {a.get('id')} (image {a.get('image_id')})"
+        im = seen_images.get(a.get("image_id"))
+        if a.get("id") in seen_anns:
+            report.bad(source, rec, "id", f"duplicate annotation id {a.get('id')}")
+            continue
+        if im is None:
+            if not any(i.get("id") == a.get("image_id") for i in ls.images):
+                report.bad(source, rec, "image_id", f"unknown image id {a.get('image_id')}")
+            continue  # its image was dropped
+        cat = cats.get(a.get("category_id"))
+        if cat is None:
+            report.bad(source, rec, "category_id", f"unknown category {a.get('category_id')!r}")
+            continue
+        w, h = im["width"], im["height"]
+        bbox = a.get("bbox")
+        if bbox is not None:
+            if len(bbox) != 4 or bbox[2] < 0 or bbox[3] < 0:
+                report.bad(source, rec, "bbox", f"expected [x, y, w, h] with w, h >= 0, got {bbox!r}")
+                continue
+            tol = 1.0  # labelling tools round to the pixel
+            if bbox[0] < -tol or bbox[1] < -tol or bbox[0] + bbox[2] > w + tol or bbox[1] + bbox[3] > h + tol:
+                report.bad(source, rec, "bbox", f"box {bbox} outside the {w}x{h} image")
+                continue
+        seg = a.get("segmentation")
+        if isinstance(seg, list):
+            bad = None
+            for k, poly in enumerate(seg):
+                if len(poly) < 6 or len(poly) % 2:
+                    bad = (f"segmentation[{k}]", f"polygon with {len(poly) // 2} points; expected at least 3")
+                    break
+                xs, ys = np.asarray(poly[0::2], float), np.asarray(poly[1::2], float)
+                if xs.min() < -1 or ys.min() < -1 or xs.max() > w + 1 or ys.max() > h + 1:
+                    bad = (f"segmentation[{k}]", f"polygon point outside the {w}x{h} image")
+                    break
+            if bad:
+                report.bad(source, rec, *bad)
+                continue
+        n_kp = len(cat.get("keypoints", []))
+        kps = a.get("keypoints")
+        if kps is not None and len(kps) != 3 * n_kp:
+            report.bad(source, rec, "keypoints", f"{len(kps) // 3} keypoints; category {cat['name']!r} has {n_kp}")
+            continue
+        seen_anns.add(a["id"])
+        anns.append(a)
+    ls.images, ls.annotations = images, anns
+    ls.frames = {k: v for k, v in ls.frames.items() if k in seen_images}
+    return ls
