@@ -264,7 +264,8 @@ def write_labelset(ls, dst: Path) -> None:
         if im.get("source"):
             shutil.copyfile(im["source"], dst / rec["file_name"])
         if im["id"] in ls.frames:
-            frame = load_frame(ls.frames[im["id"]])
+            held = ls.frames[im["id"]]
+            frame = held if isinstance(held, Frame) else load_frame(held)
             ann_ids = np.full(len(frame.object_names), -1, np.int64)
             for a in by_image.get(im["id"], []):
                 if "npz_row" in a and 0 <= a["npz_row"] < len(ann_ids):

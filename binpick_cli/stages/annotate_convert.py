@@ -25,7 +25,7 @@ from binpick_cli.formats.label_set import LabelSet, Report, check
 from binpick_cli.formats.provenance import make_meta
 
 STAGE = "annotate-convert"
-FORMATS = ("binpick", "coco", "via", "labelme", "yolo-seg", "yolo-pose")
+FORMATS = ("binpick", "coco", "via", "labelme", "yolo-seg", "yolo-pose", "bop", "dope")
 OPERATIONS = ("convert", "merge", "split")
 
 
@@ -69,6 +69,10 @@ def _reader(fmt: str) -> Callable[[Path, Report, list[dict] | None], LabelSet]:
         from binpick_cli.formats import labelme
 
         return labelme.read
+    if fmt in ("bop", "dope"):
+        import importlib
+
+        return importlib.import_module(f"binpick_cli.formats.{fmt}").read
     from binpick_cli.formats import yolo
 
     task = fmt.split("-")[1]
@@ -90,6 +94,10 @@ def _writer(fmt: str) -> Callable[[LabelSet, Path], None]:
         from binpick_cli.formats import labelme
 
         return labelme.write
+    if fmt in ("bop", "dope"):
+        import importlib
+
+        return importlib.import_module(f"binpick_cli.formats.{fmt}").write
     from binpick_cli.formats import yolo
 
     task = fmt.split("-")[1]
