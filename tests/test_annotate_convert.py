@@ -223,3 +223,45 @@ def test_malformed_json_and_unknown_format(tmp_path):
     res = cli(str(tmp_path / "x.json"), "-o", str(tmp_path / "o"), "--from", "pascal")
     assert res.returncode == 2 and "from_format" in res.stderr
     assert not (tmp_path / "o").exists()
+
+
+def test_augment_transforms_labels_consistently_and_leaves_val_alone(rendered, tmp_path):
+    from binpick_cli.formats.label_set import mask_of
+
+    a, _ = rendered
+    stage.run([a], tmp_path / "s", stage.Params(operation="split", split_ratios=(2, 1)))
+    # the val split stays untouched: augmenting it gives back exactly its images
+    res = cli(str(tmp_path / "s" / "val"), "-o", str(tmp_path / "val_aug"), "--augment", "3", "-q")
+    assert res.returncode == 0, res.stderr
+    assert len(dataset_fmt.load_coco(tmp_path / "val_aug")["images"]) == 1
+    stage.run([tmp_path / "s" / "train"], tmp_path / "aug", stage.Params(operation="augment", augment_factor=3), seed=7)
+    src, aug = dataset_fmt.load_coco(tmp_path / "s" / "train"), dataset_fmt.load_coco(tmp_path / "aug")
+    assert len(aug["images"]) == 4 * len(src["images"])
+    originals = {im["id"]: im for im in src["images"]}
+    anns = {}
+    for x in src["annotations"]:
+        anns.setdefault(x["image_id"], []).append(x)
+    copies = [im for im in aug["images"] if "augmented_from" in im]
+    assert len(copies) == 3 * len(src["images"])
+    for im in copies:
+        orig = originals[im["augmented_from"]]
+        sx, sy = im["width"] / orig["width"], im["height"] / orig["height"]
+        assert 0.79 < sx < 1.21 and "frame_file" not in im
+        np.testing.assert_allclose(np.asarray(im["K"])[0, 0], np.asarray(orig["K"])[0, 0] * sx)
+        got = [x for x in aug["annotations"] if x["image_id"] == im["id"]]
+        assert len(got) == len(anns[orig["id"]])
+        for g, o in zip(got, anns[orig["id"]]):
+            kp_o, kp_g = np.asarray(o["keypoints"]).reshape(-1, 3), np.asarray(g["keypoints"]).reshape(-1, 3)
+            np.testing.assert_array_equal(kp_g[:, 2], kp_o[:, 2])
+            vis = kp_o[:, 2] > 0
+            np.testing.assert_allclose(kp_g[vis, 0], kp_o[vis, 0] * sx, atol=1e-9)
+            np.testing.assert_allclose(kp_g[vis, 1], kp_o[vis, 1] * sy, atol=1e-9)
+            m_o = mask_of(o["segmentation"], orig["height"], orig["width"]).astype(np.uint8)
+            m_ref = cv2.resize(m_o, (im["width"], im["height"]), interpolation=cv2.INTER_NEAREST).astype(bool)
+            m_g = mask_of(g["segmentation"], im["height"], im["width"])
+            assert np.array_equal(m_g, m_ref)
+            assert g["area"] == m_g.sum()
+    again = tmp_path / "aug2"
+    stage.run([tmp_path / "s" / "train"], again, stage.Params(operation="augment", augment_factor=3), seed=7)
+    for im in copies:
+        assert (again / im["file_name"]).read_bytes() == (tmp_path / "aug" / im["file_name"]).read_bytes()

@@ -27,6 +27,8 @@ Examples:
   binpick annotate-convert ds1 ds2 -o all --merge
 
   binpick annotate-convert all -o splits --split 8:2 --set stratify=true
+
+  binpick annotate-convert splits/train -o train_aug --augment 4
 """
 
 
@@ -50,6 +52,7 @@ def register(app: typer.Typer) -> None:
         lenient: Annotated[bool, typer.Option("--lenient", help="Drop bad records (listed in DST/dropped.json) instead of failing.")] = False,
         merge: Annotated[bool, typer.Option("--merge", help="Merge several SRC datasets into one.")] = False,
         split: Annotated[Optional[str], typer.Option("--split", help="Split into train/val(/test) by ratios, e.g. 8:2.")] = None,
+        augment: Annotated[Optional[int], typer.Option("--augment", help="Add N augmented copies of every training image.")] = None,
         params_file: common.ParamsFile = None,
         set_: common.Set = None,
         print_params: common.PrintParams = False,
@@ -70,8 +73,10 @@ def register(app: typer.Typer) -> None:
             sets.append("check_images=false")
         if lenient:
             sets.append("lenient=true")
-        if merge and split:
-            raise InputError("choose one of --merge and --split", field="--merge")
+        if sum(x is not None and x is not False for x in (merge, split, augment)) > 1:
+            raise InputError("choose one of --merge, --split and --augment", field="--merge")
+        if augment is not None:
+            sets += ["operation=augment", f"augment_factor={augment}"]
         if merge:
             sets.append("operation=merge")
         if split:

@@ -1,9 +1,10 @@
 """annotate-convert: labelled datasets from one format to another, and dataset operations.
 
 Formats (`--from` / `--to`): binpick (our dataset folder), coco (plain COCO, Roboflow's export),
-via (VGG Image Annotator 2.x), labelme, yolo-seg, yolo-pose. Operations: convert (one SRC), merge
-(several SRC: image and annotation ids renumbered, categories unified by name) and split (train /
-val (/ test) by ratio, seeded, optionally stratified by class; an image is never in two splits).
+via (VGG Image Annotator 2.x), labelme, yolo-seg, yolo-pose, bop, dope. Operations: convert (one
+SRC), merge (several SRC: image and annotation ids renumbered, categories unified by name), split
+(train / val (/ test) by ratio, seeded, optionally stratified by class; an image is never in two
+splits) and augment (offline photometric + scale copies of training images only).
 
 Every reader reports bad records through a Report: strict (default) stops with exit 2 naming the
 file, the record and the field; lenient drops them and writes `dropped.json` beside the output.
@@ -26,7 +27,7 @@ from binpick_cli.formats.provenance import make_meta
 
 STAGE = "annotate-convert"
 FORMATS = ("binpick", "coco", "via", "labelme", "yolo-seg", "yolo-pose", "bop", "dope")
-OPERATIONS = ("convert", "merge", "split")
+OPERATIONS = ("convert", "merge", "split", "augment")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -40,6 +41,12 @@ class Params:
     split_ratios: tuple[float, ...] = (0.8, 0.2)
     split_names: tuple[str, ...] = ("train", "val", "test")
     stratify: bool = False
+    augment_factor: int = 4
+    augment_brightness: tuple[float, float] = (-0.15, 0.15)
+    augment_contrast: tuple[float, float] = (0.75, 1.25)
+    augment_exposure_gamma: tuple[float, float] = (0.7, 1.4)
+    augment_noise_std: tuple[float, float] = (0.0, 0.03)
+    augment_scale: tuple[float, float] = (0.8, 1.2)
 
     def __post_init__(self) -> None:
         for name in ("from_format", "to_format"):
@@ -52,6 +59,15 @@ class Params:
                              f"got {list(self.split_ratios)}")
         if len(set(self.split_names)) != len(self.split_names):
             raise ValueError("split_names: expected distinct names")
+        if self.augment_factor < 1:
+            raise ValueError("augment_factor: expected >= 1 augmented copies per training image")
+        for name in ("augment_brightness", "augment_contrast", "augment_exposure_gamma", "augment_noise_std",
+                     "augment_scale"):
+            lo, hi = getattr(self, name)
+            if lo > hi:
+                raise ValueError(f"{name}: expected [low, high] with low <= high")
+        if self.augment_scale[0] <= 0 or self.augment_contrast[0] <= 0 or self.augment_exposure_gamma[0] <= 0:
+            raise ValueError("augment_scale: expected positive scale, contrast and gamma ranges")
 
 
 def _reader(fmt: str) -> Callable[[Path, Report, list[dict] | None], LabelSet]:
@@ -182,7 +198,98 @@ def split(ls: LabelSet, ratios: tuple[float, ...], names: tuple[str, ...], seed:
     return out
 
 
-def compute(sources: list[Path], params: Params, seed: int = 0) -> tuple[dict[str, LabelSet], Report]:
+def _scale_segmentation(seg, h: int, w: int, h2: int, w2: int):
+    """A segmentation of an (h, w) image resized to (h2, w2), as RLE (masks resized with the same
+    pixel-centre mapping as the image)."""
+    import cv2
+    from pycocotools import mask as mask_utils
+
+    from binpick_cli.formats.label_set import mask_of
+
+    if not seg:
+        return seg
+    m = mask_of(seg, h, w).astype(np.uint8)
+    m2 = cv2.resize(m, (w2, h2), interpolation=cv2.INTER_NEAREST)
+    rle = mask_utils.encode(np.asfortranarray(m2))
+    rle["counts"] = rle["counts"].decode("ascii")
+    return rle
+
+
+def augment(ls: LabelSet, params: Params, seed: int, work_dir: Path) -> LabelSet:
+    """The dataset plus `augment_factor` photometric / scaled copies of each training image (images
+    whose `split` is "train" or unset; val and test images are copied untouched).
+
+    Photometric: brightness offset, contrast about the mean, exposure gamma, Gaussian noise, as
+    paper 000 did offline. Geometric: a uniform rescale; masks (nearest), boxes (from the masks, or
+    scaled when there is no mask), keypoints (COCO coordinates scale exactly: x' = s x) and K
+    (pixel-centre convention) follow the image, so poses T_cam_from_obj stay valid. Depth frames are
+    not resampled: augmented copies have no frame."""
+    import cv2
+    from pycocotools import mask as mask_utils
+
+    from binpick_cli.geometry.camera import scale_K
+
+    out = LabelSet(categories=ls.categories, images=[dict(im) for im in ls.images],
+                   annotations=[dict(a) for a in ls.annotations], frames=dict(ls.frames), info=dict(ls.info))
+    by_image = ls.annotations_by_image()
+    next_image = max([im["id"] for im in ls.images], default=0) + 1
+    next_ann = max([a["id"] for a in ls.annotations], default=0) + 1
+    work_dir.mkdir(parents=True, exist_ok=True)
+    for im in ls.images:
+        if im.get("split", "train") != "train":
+            continue
+        if not im.get("source"):
+            raise InputError("augment needs the image's pixels; it has no image file", field=f"images[id={im['id']}]")
+        img = cv2.imread(im["source"], cv2.IMREAD_COLOR)
+        if img is None:
+            raise InputError("cannot read the image", file=im["source"], field="file_name")
+        for k in range(params.augment_factor):
+            rng = np.random.default_rng([seed, int(im["id"]), k])
+            s = float(rng.uniform(*params.augment_scale))
+            h, w = img.shape[:2]
+            w2, h2 = max(1, int(round(w * s))), max(1, int(round(h * s)))
+            sx, sy = w2 / w, h2 / h  # the exact factors after rounding the size
+            x = cv2.resize(img, (w2, h2), interpolation=cv2.INTER_AREA if s < 1 else cv2.INTER_LINEAR)
+            x = x.astype(np.float32) / 255.0
+            x = (x - x.mean()) * rng.uniform(*params.augment_contrast) + x.mean()
+            x = x + rng.uniform(*params.augment_brightness)
+            x = np.clip(x, 0, 1) ** rng.uniform(*params.augment_exposure_gamma)
+            x = x + rng.normal(0, rng.uniform(*params.augment_noise_std), x.shape)
+            x = np.clip(x * 255 + 0.5, 0, 255).astype(np.uint8)
+            path = work_dir / f"aug_{im['id']}_{k}.png"
+            cv2.imwrite(str(path), x)
+            new = {key: v for key, v in im.items() if key not in ("frame_file",)}
+            new.update(id=next_image, file_name=path.name, width=w2, height=h2, source=str(path),
+                       augmented_from=im["id"], split="train")
+            if "K" in im:
+                new["K"] = scale_K(np.asarray(im["K"]), sx, sy).tolist()
+            out.images.append(new)
+            for a in by_image.get(im["id"], []):
+                b = dict(a, id=next_ann, image_id=next_image)
+                b.pop("npz_row", None)
+                b.pop("inst_mask_value", None)
+                if a.get("segmentation"):
+                    b["segmentation"] = _scale_segmentation(a["segmentation"], h, w, h2, w2)
+                    rle = dict(b["segmentation"], counts=b["segmentation"]["counts"].encode("ascii"))
+                    b["bbox"] = [float(v) for v in mask_utils.toBbox(rle)]
+                    b["area"] = float(mask_utils.area(rle))
+                elif "bbox" in a:
+                    x0, y0, bw, bh = a["bbox"]
+                    b["bbox"] = [x0 * sx, y0 * sy, bw * sx, bh * sy]
+                    b["area"] = float(a.get("area", bw * bh)) * sx * sy
+                if a.get("keypoints"):
+                    kp = np.asarray(a["keypoints"], float).reshape(-1, 3)
+                    kp[:, 0] *= np.where(kp[:, 2] > 0, sx, 0)
+                    kp[:, 1] *= np.where(kp[:, 2] > 0, sy, 0)
+                    b["keypoints"] = [float(v) if i % 3 < 2 else int(v) for i, v in enumerate(kp.reshape(-1))]
+                out.annotations.append(b)
+                next_ann += 1
+            next_image += 1
+    return out
+
+
+def compute(sources: list[Path], params: Params, seed: int = 0, work_dir: Path | None = None
+            ) -> tuple[dict[str, LabelSet], Report]:
     """The output LabelSets ({"": one} for convert / merge, {split name: ...} for split)."""
     report = Report(lenient=params.lenient)
     if params.operation == "merge":
@@ -196,15 +303,21 @@ def compute(sources: list[Path], params: Params, seed: int = 0) -> tuple[dict[st
     ls = read(sources[0], params, report)
     if params.operation == "split":
         return split(ls, params.split_ratios, params.split_names, seed, params.stratify), report
+    if params.operation == "augment":
+        if work_dir is None:
+            raise ValueError("augment needs a work folder for its images")
+        return {"": augment(ls, params, seed, work_dir)}, report
     return {"": ls}, report
 
 
 def run(sources: list[str | Path], out: str | Path, params: Params, seed: int = 0) -> Report:
     """Convert / merge / split into folder `out` (atomically); return the report of dropped records."""
+    import tempfile
+
     sources = [Path(s) for s in sources]
-    outputs, report = compute(sources, params, seed)
     writer = _writer(params.to_format)
-    with atomic_dir(out) as tmp:
+    with atomic_dir(out) as tmp, tempfile.TemporaryDirectory(prefix="binpick-convert-") as work:
+        outputs, report = compute(sources, params, seed, Path(work))
         for name, ls in outputs.items():
             dst = tmp / name if name else tmp
             dst.mkdir(exist_ok=True)
