@@ -46,12 +46,13 @@ def read(src: Path, report: Report, categories: list[dict] | None = None) -> Lab
     for key in ("images", "annotations", "categories"):
         if not isinstance(doc.get(key, [] if key == "annotations" else None), list):
             raise InputError("expected a list", file=path, field=key)
+    for i, c in enumerate(doc["categories"]):
+        if not (isinstance(c, dict) and isinstance(c.get("id"), int) and isinstance(c.get("name"), str)):
+            raise InputError("expected a mapping with an integer id and a name", file=path, field=f"categories[{i}]")
     cats = [dict(c) for c in doc["categories"]]
-    for i, c in enumerate(cats):
-        if not isinstance(c, dict) or "id" not in c or "name" not in c:
-            raise InputError("expected a mapping with id and name", file=path, field=f"categories[{i}]")
-    used = {a.get("category_id") for a in doc.get("annotations", [])}
-    supers = {c.get("supercategory") for c in cats}
+    used = {a.get("category_id") for a in doc.get("annotations", []) if isinstance(a, dict)
+            and isinstance(a.get("category_id"), int)}
+    supers = {c.get("supercategory") for c in cats if isinstance(c.get("supercategory"), str)}
     cats = [c for c in cats if not (c["id"] == 0 and c["id"] not in used and c["name"] in supers)]
     if categories:
         # a categories file may add keypoint names, skeleton, flip pairs and sigmas to known classes
@@ -67,6 +68,9 @@ def read(src: Path, report: Report, categories: list[dict] | None = None) -> Lab
             report.bad(path, f"images[{i}]", "id/file_name", "expected an image record with id and file_name")
             continue
         im = dict(im)
+        if not isinstance(im["file_name"], str) or not im["file_name"]:
+            report.bad(path, f"images[{i}]", "file_name", f"expected a file name, got {im['file_name']!r}")
+            continue
         for folder in (base, base / "images", base.parent / "images"):
             if (folder / im["file_name"]).is_file():
                 im["source"] = str((folder / im["file_name"]).resolve())

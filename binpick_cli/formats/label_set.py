@@ -30,6 +30,34 @@ class Problem:
         return f"{self.file}: {self.record}: {self.field}: {self.message}"
 
 
+MALFORMED = (TypeError, ValueError, KeyError, IndexError, AttributeError, OverflowError)
+
+
+class Guard:
+    """Per-record guard for readers: a malformed value anywhere in the record (wrong type, missing
+    key, bad number) becomes `report.bad(...)` for that record instead of a traceback.
+
+        with Guard(report, file, "annotation 7") as g:
+            ...parse...
+        if g.failed:
+            continue
+    """
+
+    def __init__(self, report: "Report", file: str | Path, record: str, field: str = "record"):
+        self.report, self.file, self.record, self.field = report, file, record, field
+        self.failed = False
+
+    def __enter__(self) -> "Guard":
+        return self
+
+    def __exit__(self, exc_type, exc, tb) -> bool:
+        if exc_type is not None and issubclass(exc_type, MALFORMED):
+            self.failed = True
+            self.report.bad(self.file, self.record, self.field, f"malformed value ({exc_type.__name__}: {exc})")
+            return True
+        return False
+
+
 class Report:
     """Where readers send bad records: raised at once (strict, exit 2) or collected (lenient), in
     which case the reader drops the record and goes on."""
@@ -87,15 +115,59 @@ def mask_of(segmentation: Any, height: int, width: int) -> np.ndarray:
     return mask_utils.decode(rle).astype(bool)
 
 
+def _is_num(v) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool) and np.isfinite(v)
+
+
+def _annotation_types(a: dict) -> tuple[str, str] | None:
+    """(field, message) of the first wrongly typed field of an annotation, or None."""
+    for key in ("id", "image_id", "category_id"):
+        if not isinstance(a.get(key), int) or isinstance(a.get(key), bool):
+            return key, f"expected an integer, got {a.get(key)!r}"
+    bbox = a.get("bbox")
+    if bbox is not None and not (isinstance(bbox, list) and all(_is_num(v) for v in bbox)):
+        return "bbox", f"expected [x, y, w, h] numbers, got {bbox!r}"
+    seg = a.get("segmentation")
+    if isinstance(seg, list):
+        for k, poly in enumerate(seg):
+            if not (isinstance(poly, list) and all(_is_num(v) for v in poly)):
+                return f"segmentation[{k}]", "expected a flat list of polygon coordinates"
+    elif isinstance(seg, dict):
+        size, counts = seg.get("size"), seg.get("counts")
+        if not (isinstance(size, list) and len(size) == 2 and all(isinstance(v, int) and v > 0 for v in size)
+                and isinstance(counts, (str, list))):
+            return "segmentation", "expected an RLE {size: [H, W], counts}"
+    elif seg is not None:
+        return "segmentation", f"expected polygons or RLE, got {type(seg).__name__}"
+    kps = a.get("keypoints")
+    if kps is not None and not (isinstance(kps, list) and all(_is_num(v) for v in kps)):
+        return "keypoints", "expected a flat list of numbers [x, y, v, ...]"
+    if kps and any(v not in (0, 1, 2) for v in kps[2::3]):
+        return "keypoints", "expected visibility flags 0, 1 or 2"
+    return None
+
+
 def check(ls: LabelSet, report: Report, source: str | Path, check_images: bool = True) -> LabelSet:
     """Checks every format shares: unique ids, known categories, keypoint counts, polygons of at
     least 3 points inside the image, boxes inside the image, image files present. Bad records go
     to `report`; in lenient mode they (and annotations of dropped images) are removed."""
-    cats = {c["id"]: c for c in ls.categories}
+    cats = {}
+    for i, c in enumerate(ls.categories):
+        if not (isinstance(c, dict) and isinstance(c.get("id"), int) and isinstance(c.get("name"), str)
+                and isinstance(c.get("keypoints", []), list)):
+            raise InputError("expected a category with an integer id, a name and a keypoint list", file=source,
+                             field=f"categories[{i}]")
+        cats[c["id"]] = c
     seen_images: dict[int, dict] = {}
     images = []
     for im in ls.images:
+        if not isinstance(im, dict):
+            report.bad(source, "image", "record", f"expected a mapping, got {im!r}")
+            continue
         rec = f"image {im.get('id')} ({im.get('file_name')})"
+        if not isinstance(im.get("id"), int) or isinstance(im.get("id"), bool) or not isinstance(im.get("file_name"), str):
+            report.bad(source, rec, "id/file_name", "expected an integer id and a file name")
+            continue
         if im.get("id") in seen_images:
             report.bad(source, rec, "id", f"duplicate image id {im.get('id')}")
             continue
@@ -111,7 +183,17 @@ def check(ls: LabelSet, report: Report, source: str | Path, check_images: bool =
         images.append(im)
     anns, seen_anns = [], set()
     for a in ls.annotations:
+        if not isinstance(a, dict):
+            report.bad(source, "annotation", "record", f"expected a mapping, got {a!r}")
+            continue
         rec = f"annotation {a.get('id')} (image {a.get('image_id')})"
+        with Guard(report, source, rec) as g:
+            bad = _annotation_types(a)
+        if g.failed:
+            continue
+        if bad:
+            report.bad(source, rec, *bad)
+            continue
         im = seen_images.get(a.get("image_id"))
         if a.get("id") in seen_anns:
             report.bad(source, rec, "id", f"duplicate annotation id {a.get('id')}")
@@ -135,6 +217,9 @@ def check(ls: LabelSet, report: Report, source: str | Path, check_images: bool =
                 report.bad(source, rec, "bbox", f"box {bbox} outside the {w}x{h} image")
                 continue
         seg = a.get("segmentation")
+        if isinstance(seg, dict) and seg.get("size") != [h, w]:
+            report.bad(source, rec, "segmentation.size", f"RLE size {seg.get('size')} is not the image's [{h}, {w}]")
+            continue
         if isinstance(seg, list):
             bad = None
             for k, poly in enumerate(seg):

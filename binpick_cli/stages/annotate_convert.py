@@ -125,9 +125,15 @@ def read(src: Path, params: Params, report: Report) -> LabelSet:
     src = Path(src)
     if not src.exists():
         raise InputError("not found", file=src, field="SRC")
+    from binpick_cli.formats.label_set import MALFORMED
+
     cats = categories_fmt.load(params.categories) if params.categories else None
-    ls = _reader(params.from_format)(src, report, cats)
-    return check(ls, report, src, params.check_images)
+    try:
+        ls = _reader(params.from_format)(src, report, cats)
+        return check(ls, report, src, params.check_images)
+    except MALFORMED as exc:
+        # last resort, for a malformed value outside any guarded record: still exit 2, not a traceback
+        raise InputError(f"malformed {params.from_format} data ({exc.__class__.__name__}: {exc})", file=src) from None
 
 
 def merge(sets: list[LabelSet], sources: list[Path]) -> LabelSet:
