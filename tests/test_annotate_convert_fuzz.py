@@ -30,7 +30,8 @@ class Fixtures:
         self.root = root
         render_dataset.run(root / "binpick", render_dataset.Params(
             objects=("soap",), num_images=2, min_objects=2, max_objects=3, image_width_px=96, image_height_px=72,
-            workers=1, preview_images=0), seed=3)
+            workers=1, preview_images=0, camera_height_m=(0.75, 0.75), camera_tilt_deg=(0.0, 0.0)), seed=3)
+        # (a high camera sees the whole bin, so every cuboid corner is in the image: DOPE needs all 9)
         coco = json.loads((root / "binpick" / "coco.json").read_text())
         cats = {"schema": "binpick.categories", "schema_version": 1,
                 "categories": [{k: c[k] for k in ("id", "name", "keypoints", "skeleton")} for c in coco["categories"]]}
