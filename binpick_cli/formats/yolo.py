@@ -40,10 +40,10 @@ Writing (one LabelSet gives both datasets):
   record, default train); a basename already used in that split (case-insensitively, stem only,
   since the label file is named after the stem) gets `_<image id>` appended. Images without
   annotations get an empty label file (background for Ultralytics).
-- `data.yaml`: path: . , train / val (/ test), names, and kpt_shape / flip_idx for pose. Ultralytics
-  requires both `train` and `val`: a missing one points at another split's folder. Note that
-  Ultralytics resolves a relative `path` against the working directory (then its DATASETS_DIR), not
-  the YAML's folder: train from the dataset folder, or edit `path`.
+- `data.yaml`: train / val (/ test), names, and kpt_shape / flip_idx for pose, and no `path`, so
+  that Ultralytics resolves the splits against the YAML's own folder (a relative `path` would be
+  taken against its global datasets folder). Ultralytics requires both `train` and `val`: a missing
+  one points at another split's folder.
 """
 
 from __future__ import annotations
@@ -576,6 +576,6 @@ def write(ls: LabelSet, dst: Path, task: str) -> None:
         doc["kpt_shape"] = [k, 3]
         doc["flip_idx"] = flip
     header = (f"# Ultralytics YOLO {'segmentation' if task == 'seg' else 'pose'} dataset written by binpick "
-              "(annotate-convert). Ultralytics resolves a relative `path` against the working directory.\n")
+              "(annotate-convert); splits are relative to this file.\n")
     (dst / "data.yaml").write_text(header + yaml.safe_dump(doc, sort_keys=False, default_flow_style=None,
                                                            allow_unicode=True), encoding="utf-8")
