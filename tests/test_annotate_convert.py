@@ -265,3 +265,71 @@ def test_augment_transforms_labels_consistently_and_leaves_val_alone(rendered, t
     stage.run([tmp_path / "s" / "train"], again, stage.Params(operation="augment", augment_factor=3), seed=7)
     for im in copies:
         assert (again / im["file_name"]).read_bytes() == (tmp_path / "aug" / im["file_name"]).read_bytes()
+
+
+def test_roboflow_export_root_reads_every_split(tmp_path):
+    root = tmp_path / "rf"
+    roboflow_fixture(root)
+    (root / "train").rename(root / "valid")
+    roboflow_fixture(root)  # a fresh train split beside the valid one
+    convert(root, tmp_path / "ds", from_format="coco")
+    coco = dataset_fmt.load_coco(tmp_path / "ds")
+    assert sorted(im["split"] for im in coco["images"]) == ["train", "val"]
+    assert [im["id"] for im in coco["images"]] == [1, 2] and len(coco["annotations"]) == 2
+    stage.run([tmp_path / "ds"], tmp_path / "yolo", stage.Params(to_format="yolo-seg"))
+    assert (tmp_path / "yolo" / "images" / "val").is_dir() and (tmp_path / "yolo" / "images" / "train").is_dir()
+
+
+@pytest.mark.parametrize("fmt", ["yolo-seg", "yolo-pose", "via", "labelme", "coco", "bop"])
+def test_rendered_dataset_round_trips_through_every_format(rendered, tmp_path, fmt):
+    """binpick -> FORMAT -> binpick through the stage: keypoints within 0.01 px, masks IoU >= 0.98
+    (where the format carries masks), classes and visibility kept."""
+    from binpick_cli.formats.label_set import mask_of
+
+    a, _ = rendered
+    stage.run([a], tmp_path / "x", stage.Params(to_format=fmt))
+    stage.run([tmp_path / "x"], tmp_path / "back",
+              stage.Params(from_format=fmt, categories=str(categories_file(a, tmp_path))))
+    src, back = dataset_fmt.load_coco(a), dataset_fmt.load_coco(tmp_path / "back")
+    names = lambda doc: {c["id"]: c["name"] for c in doc["categories"]}  # noqa: E731
+    n_src, n_back = names(src), names(back)
+    # YOLO seg drops crowd regions (COCO-ignored low-visibility parts): compare the rest
+    expected = [x for x in src["annotations"] if not (fmt == "yolo-seg" and x["iscrowd"])]
+    assert len(back["annotations"]) == len(expected)
+    by_image = {}
+    for x in back["annotations"]:
+        by_image.setdefault(x["image_id"], []).append(x)
+    order = {im["id"]: i for i, im in enumerate(src["images"])}
+    back_images = sorted(back["images"], key=lambda im: im["id"])
+    ious = []
+    for im_src in src["images"]:
+        im_back = back_images[order[im_src["id"]]]
+        want = [x for x in expected if x["image_id"] == im_src["id"]]
+        got = by_image.get(im_back["id"], [])
+        assert len(got) == len(want)
+        for w in want:  # match by box centre
+            cx, cy = w["bbox"][0] + w["bbox"][2] / 2, w["bbox"][1] + w["bbox"][3] / 2
+            g = min(got, key=lambda x: abs(x["bbox"][0] + x["bbox"][2] / 2 - cx) + abs(x["bbox"][1] + x["bbox"][3] / 2 - cy))
+            assert n_back[g["category_id"]] == n_src[w["category_id"]]
+            kw, kg = np.asarray(w["keypoints"]).reshape(-1, 3), np.asarray(g["keypoints"]).reshape(-1, 3)
+            if fmt in ("yolo-seg", "bop"):  # formats without keypoints: all come back unlabelled
+                assert np.all(kg == 0)
+            else:
+                labelled = kw[:, 2] > 0
+                np.testing.assert_allclose(kg[labelled, :2], kw[labelled, :2], atol=0.01)
+                assert np.all((kg[:, 2] > 0) == labelled)
+            if fmt != "yolo-pose" and g.get("segmentation"):
+                m_w = mask_of(w["segmentation"], im_src["height"], im_src["width"])
+                m_g = mask_of(g["segmentation"], im_src["height"], im_src["width"])
+                ious.append((m_w & m_g).sum() / max((m_w | m_g).sum(), 1))
+    if fmt != "yolo-pose":
+        assert ious and min(ious) >= 0.98, min(ious)
+
+
+def categories_file(ds: Path, tmp_path: Path) -> Path:
+    from binpick_cli.formats import categories as categories_fmt
+
+    coco = dataset_fmt.load_coco(ds)
+    path = tmp_path / "cats.yaml"
+    categories_fmt.save([{k: c[k] for k in ("id", "name", "keypoints", "skeleton")} for c in coco["categories"]], path)
+    return path

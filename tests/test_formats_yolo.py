@@ -176,7 +176,7 @@ def test_only_train_split_points_val_at_train_and_reads_once(tmp_path):
     assert len(back.images) == 3 and {im["split"] for im in back.images} == {"train"}
 
 
-def test_multi_part_polygon_writes_largest_part_and_skips_crowd(tmp_path):
+def test_multi_part_polygon_is_bridged_into_one_and_skips_crowd(tmp_path):
     src = _image(tmp_path / "a.png")
     small, large = [2.0, 2.0, 8.0, 2.0, 8.0, 8.0], [20.0, 20.0, 60.0, 20.0, 60.0, 50.0, 20.0, 50.0]
     crowd = {"id": 2, "image_id": 1, "category_id": 1, "segmentation": [large], "bbox": [20, 20, 40, 30],
@@ -190,7 +190,12 @@ def test_multi_part_polygon_writes_largest_part_and_skips_crowd(tmp_path):
     yolo.write(ls, out, "seg")
     back = yolo.read(out, Report(), None, "seg")
     assert len(back.annotations) == 1
-    assert np.allclose(back.annotations[0]["segmentation"][0], large, atol=1e-4)
+    # one polygon, covering both parts: the same mask as the two-part original
+    assert len(back.annotations[0]["segmentation"]) == 1
+    want = mask_of([small, large], H, W)
+    got = mask_of(back.annotations[0]["segmentation"], H, W)
+    assert (want & got).sum() / (want | got).sum() >= 0.98
+    assert abs(int(got.sum()) - int(want.sum())) <= 2  # the slit between the parts adds (almost) nothing
 
 
 def test_same_basename_in_one_split_is_renamed(tmp_path):

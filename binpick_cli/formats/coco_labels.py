@@ -1,7 +1,9 @@
 """Plain COCO label files (instances / keypoints JSON), including Roboflow's COCO export.
 
 Reading: `src` is a JSON file or a folder holding one of `_annotations.coco.json` (Roboflow, one per
-split folder), `annotations.json`, `coco.json`, or a single `annotations/*.json`. Images are looked
+split folder), `annotations.json`, `coco.json`, or a single `annotations/*.json`; or a Roboflow
+export root whose split folders (train / valid / test) each hold `_annotations.coco.json`, which
+are read into one set with each image's `split` (Roboflow's "valid" becomes "val") and ids renumbered. Images are looked
 up beside the JSON, then in `images/`. Roboflow quirk: its export adds a category with id 0 that is
 only the supercategory of the real classes; it is dropped when no annotation uses it. Every other
 field of every record is kept, so COCO -> binpick -> COCO loses nothing (RLE crowd masks included).
@@ -38,7 +40,39 @@ def find_json(src: Path) -> Path:
                      file=src, field="SRC")
 
 
+ROBOFLOW_SPLITS = {"train": "train", "valid": "val", "val": "val", "test": "test"}
+
+
 def read(src: Path, report: Report, categories: list[dict] | None = None) -> LabelSet:
+    src = Path(src)
+    splits = [src / name for name in ROBOFLOW_SPLITS if (src / name / "_annotations.coco.json").is_file()]
+    if src.is_dir() and not any((src / n).is_file() for n in CANDIDATES) and splits:
+        return _read_roboflow_root(splits, report, categories)
+    return _read_one(src, report, categories)
+
+
+def _read_roboflow_root(splits: list[Path], report: Report, categories: list[dict] | None) -> LabelSet:
+    parts = [_read_one(s, report, categories) for s in splits]
+    for s, ls in zip(splits[1:], parts[1:]):
+        if [c["name"] for c in ls.categories] != [c["name"] for c in parts[0].categories]:
+            raise InputError("categories differ from the first split's", file=s / "_annotations.coco.json",
+                             field="categories")
+    out = LabelSet(categories=parts[0].categories, images=[], annotations=[], info=parts[0].info)
+    for s, ls in zip(splits, parts):
+        ids = {}
+        for im in ls.images:
+            ids[im["id"]] = len(out.images) + 1
+            out.images.append(dict(im, id=ids[im["id"]], split=ROBOFLOW_SPLITS[s.name]))
+        for a in ls.annotations:
+            if a.get("image_id") in ids:
+                out.annotations.append(dict(a, id=len(out.annotations) + 1, image_id=ids[a["image_id"]]))
+            else:
+                report.bad(s / "_annotations.coco.json", f"annotation {a.get('id')}", "image_id",
+                           f"unknown image id {a.get('image_id')!r}")
+    return out
+
+
+def _read_one(src: Path, report: Report, categories: list[dict] | None) -> LabelSet:
     path = find_json(Path(src))
     doc = read_document(path)
     if not isinstance(doc, dict):

@@ -24,11 +24,13 @@ missing (v = 0) and any other is visible (v = 2).
 
 Writing (one LabelSet gives both datasets):
 - `task="seg"`: one polygon line per annotation with a segmentation. YOLO has one polygon per
-  instance without holes, so a multi-part polygon segmentation is written as its largest part only
-  (shoelace area), and an RLE mask as the largest external contour of the mask, simplified with
-  cv2.approxPolyDP (epsilon 0.5 px); holes are lost. The contour is traced on the mask's bounding-box
-  crop supersampled by up to 8x, so that the polygon follows the pixels' outer edges instead of their
-  centres (a centre contour shrinks a mask by half a pixel all round: IoU 0.84 on a radius-8 disc).
+  instance without holes: an RLE mask is traced as its external contours, simplified with
+  cv2.approxPolyDP (epsilon 0.5 px), and several parts (an instance cut in two by an occluder, or a
+  multi-part polygon segmentation) are joined into one polygon by zero-width slits (see _bridged),
+  as Ultralytics' own COCO converter does; holes are lost. Contours are traced on the mask's
+  bounding-box crop supersampled by up to 8x, so that the polygon follows the pixels' outer edges
+  instead of their centres (a centre contour shrinks a mask by half a pixel all round: IoU 0.84 on
+  a radius-8 disc).
   Annotations without a segmentation are not written.
 - `task="pose"`: box + keypoints lines, kpt_shape [K, 3]; all categories must have the same number
   K of keypoints and the same flip pairs (YOLO pose has one `kpt_shape` and one `flip_idx` per
@@ -440,36 +442,63 @@ def _shoelace(poly: list[float]) -> float:
     return 0.5 * abs(float(np.dot(x, np.roll(y, -1)) - np.dot(y, np.roll(x, -1))))
 
 
-def _mask_polygon(mask: np.ndarray) -> list[float] | None:
-    """Largest external contour of a mask as a polygon along the pixels' outer edges (COCO coords)."""
+def _mask_polygons(mask: np.ndarray) -> list[list[float]]:
+    """External contours of a mask as polygons along the pixels' outer edges (COCO coords)."""
     import cv2
 
     ys, xs = np.nonzero(mask)
     if not len(xs):
-        return None
+        return []
     x0, y0 = int(xs.min()), int(ys.min())
     crop = mask[y0:ys.max() + 1, x0:xs.max() + 1].astype(np.uint8)
     s = int(max(1, min(8, math.isqrt(MAX_SUPERSAMPLED_PX // crop.size))))
     up = np.pad(crop.repeat(s, axis=0).repeat(s, axis=1), 1)
     contours, _ = cv2.findContours(up, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
-    c = max(contours, key=cv2.contourArea)
-    approx = cv2.approxPolyDP(c, 0.5 * s, True).reshape(-1, 2)
-    if len(approx) < 3:
-        approx = c.reshape(-1, 2)
-    if len(approx) < 3:  # a single (supersampled) pixel: its square
-        px, py = approx[0]
-        approx = np.array([[px, py], [px + 1, py], [px + 1, py + 1], [px, py + 1]]) - 0.5
-    pts = (approx.astype(float) - 1 + 0.5) / s + [x0, y0]
-    return [float(v) for v in pts.ravel()]
+    out = []
+    for c in sorted(contours, key=cv2.contourArea, reverse=True):
+        approx = cv2.approxPolyDP(c, 0.5 * s, True).reshape(-1, 2)
+        if len(approx) < 3:
+            approx = c.reshape(-1, 2)
+        if len(approx) < 3:  # a single (supersampled) pixel: its square
+            px, py = approx[0]
+            approx = np.array([[px, py], [px + 1, py], [px + 1, py + 1], [px, py + 1]]) - 0.5
+        pts = (approx.astype(float) - 1 + 0.5) / s + [x0, y0]
+        out.append([float(v) for v in pts.ravel()])
+    return out
+
+
+def _bridged(parts: list[list[float]]) -> list[float]:
+    """One polygon covering several disjoint parts, for formats with one polygon per instance.
+
+    The largest part is walked once; at its vertex nearest to each other part the walk detours
+    along a zero-width slit to that part, goes round it and comes back, so the polygon's area is
+    the union of the parts (the slits add no area under COCO's rasteriser)."""
+    rings = [np.asarray(p, float).reshape(-1, 2) for p in sorted(parts, key=_shoelace, reverse=True)]
+    main, detours = rings[0], {}
+    for ring in rings[1:]:
+        d = np.linalg.norm(main[:, None, :] - ring[None, :, :], axis=2)
+        i, j = np.unravel_index(int(np.argmin(d)), d.shape)
+        loop = np.concatenate([np.roll(ring, -j, axis=0), ring[j:j + 1]])  # round the part, back to its entry
+        detours.setdefault(int(i), []).append(loop)
+    pts = []
+    for i, v in enumerate(main):
+        pts.append(v)
+        for loop in detours.get(i, []):
+            pts.extend(loop)
+            pts.append(v)
+    return [float(c) for c in np.asarray(pts).ravel()]
 
 
 def _polygon_of(seg: Any, h: int, w: int) -> list[float] | None:
     if isinstance(seg, list):
-        polys = [p for p in seg if isinstance(p, list) and len(p) >= 6]
-        return max(polys, key=_shoelace) if polys else None
-    if isinstance(seg, dict) and "counts" in seg:
-        return _mask_polygon(mask_of(seg, h, w))
-    return None
+        parts = [p for p in seg if isinstance(p, list) and len(p) >= 6]
+    elif isinstance(seg, dict) and "counts" in seg:
+        parts = _mask_polygons(mask_of(seg, h, w))
+    else:
+        return None
+    if not parts:
+        return None
+    return parts[0] if len(parts) == 1 else _bridged(parts)
 
 
 def _box_of(a: dict, h: int, w: int) -> list[float] | None:
