@@ -26,7 +26,7 @@ from binpick_cli.formats.label_set import LabelSet, Report, check
 from binpick_cli.formats.provenance import make_meta
 
 STAGE = "annotate-convert"
-FORMATS = ("binpick", "coco", "via", "labelme", "yolo-seg", "yolo-pose", "bop", "dope")
+FORMATS = ("binpick", "coco", "via", "labelme", "yolo-seg", "yolo-pose", "bop", "dope")  # keys of _CODECS
 OPERATIONS = ("convert", "merge", "split", "augment")
 
 
@@ -70,54 +70,24 @@ class Params:
             raise ValueError("augment_scale: expected positive scale, contrast and gamma ranges")
 
 
-def _reader(fmt: str) -> Callable[[Path, Report, list[dict] | None], LabelSet]:
-    from binpick_cli.formats import coco_labels, dataset
-
-    if fmt == "binpick":
-        return dataset.read_labelset
-    if fmt == "coco":
-        return coco_labels.read
-    if fmt == "via":
-        from binpick_cli.formats import via
-
-        return via.read
-    if fmt == "labelme":
-        from binpick_cli.formats import labelme
-
-        return labelme.read
-    if fmt in ("bop", "dope"):
-        import importlib
-
-        return importlib.import_module(f"binpick_cli.formats.{fmt}").read
-    from binpick_cli.formats import yolo
-
-    task = fmt.split("-")[1]
-    return lambda src, report, cats: yolo.read(src, report, cats, task)
+# format -> (module in binpick_cli.formats, reader, writer); modules load only when used
+_CODECS = {"binpick": ("dataset", "read_labelset", "write_labelset"), "coco": ("coco_labels", "read", "write"),
+           "via": ("via", "read", "write"), "labelme": ("labelme", "read", "write"), "bop": ("bop", "read", "write"),
+           "dope": ("dope", "read", "write"), "yolo-seg": ("yolo", "read", "write"),
+           "yolo-pose": ("yolo", "read", "write")}
 
 
-def _writer(fmt: str) -> Callable[[LabelSet, Path], None]:
-    from binpick_cli.formats import coco_labels, dataset
+def _codec(fmt: str) -> tuple[Callable[[Path, Report, list[dict] | None], LabelSet], Callable[[LabelSet, Path], None]]:
+    """(read, write) of a format; YOLO's take the task (seg / pose) from the format name."""
+    import importlib
 
-    if fmt == "binpick":
-        return dataset.write_labelset
-    if fmt == "coco":
-        return coco_labels.write
-    if fmt == "via":
-        from binpick_cli.formats import via
-
-        return via.write
-    if fmt == "labelme":
-        from binpick_cli.formats import labelme
-
-        return labelme.write
-    if fmt in ("bop", "dope"):
-        import importlib
-
-        return importlib.import_module(f"binpick_cli.formats.{fmt}").write
-    from binpick_cli.formats import yolo
-
-    task = fmt.split("-")[1]
-    return lambda ls, dst: yolo.write(ls, dst, task)
+    module, read_name, write_name = _CODECS[fmt]
+    mod = importlib.import_module(f"binpick_cli.formats.{module}")
+    reader, writer = getattr(mod, read_name), getattr(mod, write_name)
+    if module == "yolo":
+        task = fmt.split("-")[1]
+        return (lambda src, report, cats: reader(src, report, cats, task)), (lambda ls, dst: writer(ls, dst, task))
+    return reader, writer
 
 
 def read(src: Path, params: Params, report: Report) -> LabelSet:
@@ -129,7 +99,7 @@ def read(src: Path, params: Params, report: Report) -> LabelSet:
 
     cats = categories_fmt.load(params.categories) if params.categories else None
     try:
-        ls = _reader(params.from_format)(src, report, cats)
+        ls = _codec(params.from_format)[0](src, report, cats)
         return check(ls, report, src, params.check_images)
     except MALFORMED as exc:
         # last resort, for a malformed value outside any guarded record: still exit 2, not a traceback
@@ -321,7 +291,7 @@ def run(sources: list[str | Path], out: str | Path, params: Params, seed: int = 
     import tempfile
 
     sources = [Path(s) for s in sources]
-    writer = _writer(params.to_format)
+    writer = _codec(params.to_format)[1]
     with atomic_dir(out) as tmp, tempfile.TemporaryDirectory(prefix="binpick-convert-") as work:
         outputs, report = compute(sources, params, seed, Path(work))
         for name, ls in outputs.items():
