@@ -113,6 +113,9 @@ def read(src: Path, report: Report, categories: list[dict] | None = None) -> Lab
                                  "supercategory": base.get("supercategory", "bop") if base else "bop",
                                  "keypoints": base.get("keypoints", []) if base else [],
                                  "skeleton": base.get("skeleton", []) if base else [], "bop_obj_id": oid}
+                    for extra in ("flip_pairs", "kpt_oks_sigmas"):
+                        if base and extra in base:
+                            cats[oid][extra] = base[extra]
                     if str(oid) in info:
                         cats[oid]["bop_model_info"] = info[str(oid)]
                 T = np.eye(4)

@@ -92,6 +92,11 @@ def _read_one(src: Path, report: Report, categories: list[dict] | None) -> Label
         # a categories file may add keypoint names, skeleton, flip pairs and sigmas to known classes
         extra = {c["name"]: c for c in categories}
         for c in cats:
+            given = extra.get(c["name"], {}).get("keypoints")
+            if given is not None and c.get("keypoints") and given != c["keypoints"]:
+                # flip pairs and sigmas are per keypoint index: another order would attach them wrongly
+                raise InputError(f"category {c['name']!r} has keypoints {c['keypoints']} here but {given} in the "
+                                 "categories file", file=path, field="categories.keypoints")
             for key in ("keypoints", "skeleton", "flip_pairs", "kpt_oks_sigmas"):
                 if key in extra.get(c["name"], {}) and key not in c:
                     c[key] = extra[c["name"]][key]

@@ -17,13 +17,15 @@ Variants and units (`location` is the object frame's origin in the camera frame)
   `camera_data.camera_view_matrix` and the object's `local_to_world_matrix` are both present
   (both stored transposed, glm column-major) the rotation is taken from
   `view^T @ local_to_world^T` with the mesh scale removed; the location is kept as written.
-- BlenderProc exporter (`camera_data.intrinsics` without any NViSII marker above, and no
-  binpick provenance): centimetres, in Blender's camera frame (x right, y up, z towards the
-  viewer); converted here to the OpenCV frame (y, z negated). It writes `cx`, `cy` from K's
+- BlenderProc exporter (`camera_data.intrinsics` without any NViSII marker above, no binpick
+  provenance, and every object at negative z, i.e. in front of a camera looking down -z):
+  centimetres, in Blender's camera frame (x right, y up, z towards the viewer); converted here to
+  the OpenCV frame (y, z negated). It writes `cx`, `cy` from K's
   transposed cells, so a K with cx = cy = 0 is dropped. Not checked against a real BlenderProc
   file.
 - binpick's own output (objects with `provenance: binpick`): centimetres, OpenCV frame.
-- Classic NDDS / `sample_data` files (anything else): **centimetres**, OpenCV frame. Intrinsics
+- Classic NDDS / FAT / `sample_data` files (anything else): **centimetres**, OpenCV frame; FAT's
+  8-point `projected_cuboid` takes its `projected_cuboid_centroid` as the ninth point. Intrinsics
   come from `camera_data.intrinsics`, else from an NDDS `_camera_settings.json` in the folder that
   holds exactly one camera.
 
@@ -143,7 +145,11 @@ def _variant(camera: dict, objects: list) -> str:
         return "nvisii"
     if objs and all(o.get("provenance") == "binpick" for o in objs):
         return "binpick"
-    if "intrinsics" in camera:
+    # BlenderProc's objects sit in Blender's camera frame (z towards the viewer): in front of the
+    # camera means negative z; a classic file with intrinsics has them at positive z
+    locs = [o.get("location") for o in objs]
+    if "intrinsics" in camera and locs and all(isinstance(v, list) and len(v) == 3 and isinstance(v[2], (int, float))
+                                               and v[2] < 0 for v in locs):
         return "blenderproc"
     return "classic"
 
@@ -180,6 +186,8 @@ def _object(o: Any, variant: str, camera: dict) -> dict:
     if not isinstance(o["class"], str) or not o["class"]:
         raise _Bad("class", f"expected a class name, got {o['class']!r}")
     cuboid = o["projected_cuboid"]
+    if isinstance(cuboid, list) and len(cuboid) == 8 and isinstance(o.get("projected_cuboid_centroid"), list):
+        cuboid = cuboid + [o["projected_cuboid_centroid"]]  # FAT / NDDS: the centroid is stored apart
     if not isinstance(cuboid, list) or len(cuboid) != 9:
         n = len(cuboid) if isinstance(cuboid, list) else type(cuboid).__name__
         raise _Bad("projected_cuboid", f"expected 9 points (8 corners, then the centroid), got {n}")
