@@ -333,3 +333,52 @@ def categories_file(ds: Path, tmp_path: Path) -> Path:
     path = tmp_path / "cats.yaml"
     categories_fmt.save([{k: c[k] for k in ("id", "name", "keypoints", "skeleton")} for c in coco["categories"]], path)
     return path
+
+
+def test_small_stratified_split_fills_every_split():
+    ls = synthetic_set(6)
+    parts = stage.split(ls, (0.7, 0.2, 0.1), ("train", "val", "test"), seed=0, stratify=True)
+    assert [len(parts[n].images) for n in ("train", "val", "test")] == [4, 1, 1]
+
+
+def test_split_to_yolo_writes_one_dataset_with_its_splits(rendered, tmp_path):
+    import yaml
+
+    a, _ = rendered
+    stage.run([a], tmp_path / "y", stage.Params(operation="split", split_ratios=(2, 1), to_format="yolo-seg"))
+    doc = yaml.safe_load((tmp_path / "y" / "data.yaml").read_text())
+    assert doc["train"] == "images/train" and doc["val"] == "images/val"
+    assert len(list((tmp_path / "y" / "images" / "train").iterdir())) == 2
+    assert len(list((tmp_path / "y" / "images" / "val").iterdir())) == 1
+
+
+def test_coco_export_keeps_every_image_and_the_original_names(rendered, shared_real, tmp_path):
+    a, b = rendered
+    stage.run([a, b], tmp_path / "m", stage.Params(operation="merge", to_format="coco"))
+    doc = json.loads((tmp_path / "m" / "annotations.json").read_text())
+    names = [im["file_name"] for im in doc["images"]]
+    assert len(set(names)) == len(names) == 6  # both sources call their images rgb/000000.png ...
+    assert all((tmp_path / "m" / "images" / n).is_file() for n in names)
+    root = shared_real / "coco-val2014-100"
+    convert(root / "instances_val2014_100.json", tmp_path / "ds", from_format="coco", check_images=False)
+    convert(tmp_path / "ds", tmp_path / "back", to_format="coco", check_images=False)
+    original = json.loads((root / "instances_val2014_100.json").read_text())
+    back = json.loads((tmp_path / "back" / "annotations.json").read_text())
+    assert [im["file_name"] for im in back["images"]] == [im["file_name"] for im in original["images"]]
+
+
+def test_lenient_binpick_source_drops_only_the_bad_record(rendered, tmp_path):
+    import shutil as sh
+
+    a, _ = rendered
+    src = tmp_path / "src"
+    sh.copytree(a, src)
+    doc = json.loads((src / "coco.json").read_text())
+    doc["annotations"][0]["keypoints"] = doc["annotations"][0]["keypoints"][:3]
+    doc["annotations"][1]["keypoints"][0:3] = [5000.0, 5000.0, 2]  # far outside the image
+    (src / "coco.json").write_text(json.dumps(doc))
+    with pytest.raises(InputError, match="keypoints"):
+        convert(src, tmp_path / "strict")
+    report = convert(src, tmp_path / "lenient", lenient=True)
+    assert [p.field for p in report.problems] == ["keypoints", "keypoints"]
+    assert len(dataset_fmt.load_coco(tmp_path / "lenient")["annotations"]) == len(doc["annotations"]) - 2

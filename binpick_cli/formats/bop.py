@@ -23,7 +23,7 @@ import numpy as np
 from binpick_cli.errors import InputError
 from binpick_cli.formats.atomic import write_json
 from binpick_cli.formats.document import read_document
-from binpick_cli.formats.label_set import LabelSet, Report, mask_of
+from binpick_cli.formats.label_set import Guard, LabelSet, Report, mask_of
 
 MM = 0.001
 IMAGE_ID_SCALE = 1_000_000
@@ -73,101 +73,108 @@ def read(src: Path, report: Report, categories: list[dict] | None = None) -> Lab
         cam_doc = read_document(scene / "scene_camera.json") if (scene / "scene_camera.json").is_file() else {}
         info_path = scene / "scene_gt_info.json"
         gt_info = read_document(info_path) if info_path.is_file() else {}
-        for key in sorted(gt_doc, key=int):
-            im_id = int(key)
-            rec = f"image {im_id} of scene {scene.name}"
-            cam = cam_doc.get(key)
-            if cam is None or "cam_K" not in cam:
-                report.bad(scene / "scene_camera.json", rec, "cam_K", "no camera entry for this image")
-                continue
-            K = np.asarray(cam["cam_K"], dtype=np.float64).reshape(3, 3)
-            image_id = scene_id * IMAGE_ID_SCALE + im_id
-            path = _image_file(scene, im_id)
-            if path is not None:
-                h, w = cv2.imread(str(path), cv2.IMREAD_UNCHANGED).shape[:2]
-            else:  # label-only (BOP test sets often ship a subset of images): sizes from the depth or K
-                depth_path = scene / "depth" / f"{im_id:06d}.png"
-                shape = cv2.imread(str(depth_path), cv2.IMREAD_UNCHANGED).shape if depth_path.is_file() else None
-                h, w = shape[:2] if shape is not None else (int(round(K[1, 2] * 2)), int(round(K[0, 2] * 2)))
-            image = {"id": image_id, "file_name": path.name if path else f"{im_id:06d}.png", "width": int(w),
-                     "height": int(h), "source": str(path.resolve()) if path else None, "K": K.tolist(),
-                     "bop_scene_id": scene_id, "bop_im_id": im_id, "depth_scale": cam.get("depth_scale", 1.0)}
-            if "cam_R_w2c" in cam and "cam_t_w2c" in cam:
-                T_cam_from_world = np.eye(4)
-                T_cam_from_world[:3, :3] = np.asarray(cam["cam_R_w2c"], float).reshape(3, 3)
-                T_cam_from_world[:3, 3] = np.asarray(cam["cam_t_w2c"], float) * MM
-                image["T_world_from_cam"] = np.linalg.inv(T_cam_from_world).tolist()
-            images.append(image)
-            infos = gt_info.get(key, [])
-            Ts = []
-            for gi, gt in enumerate(gt_doc[key]):
-                grec = f"gt {gi} of image {im_id} (scene {scene.name})"
-                if not all(k in gt for k in ("obj_id", "cam_R_m2c", "cam_t_m2c")):
-                    report.bad(scene / "scene_gt.json", grec, "obj_id/cam_R_m2c/cam_t_m2c", "missing")
-                    Ts.append(None)
+        keys = sorted(gt_doc, key=lambda k: (not str(k).isdigit(), int(k) if str(k).isdigit() else 0))
+        for key in keys:
+            n_images, n_anns, had_frames = len(images), len(anns), set(frames)
+            with Guard(report, scene / "scene_gt.json", f"image {key} of scene {scene.name}") as g:
+                im_id = int(key)
+                rec = f"image {im_id} of scene {scene.name}"
+                cam = cam_doc.get(key)
+                if cam is None or "cam_K" not in cam:
+                    report.bad(scene / "scene_camera.json", rec, "cam_K", "no camera entry for this image")
                     continue
-                oid = int(gt["obj_id"])
-                if oid not in cats:
-                    base = names.get(oid)
-                    cats[oid] = {"id": oid, "name": base["name"] if base else f"obj_{oid:06d}",
-                                 "supercategory": base.get("supercategory", "bop") if base else "bop",
-                                 "keypoints": base.get("keypoints", []) if base else [],
-                                 "skeleton": base.get("skeleton", []) if base else [], "bop_obj_id": oid}
-                    for extra in ("flip_pairs", "kpt_oks_sigmas"):
-                        if base and extra in base:
-                            cats[oid][extra] = base[extra]
-                    if str(oid) in info:
-                        cats[oid]["bop_model_info"] = info[str(oid)]
-                T = np.eye(4)
-                T[:3, :3] = np.asarray(gt["cam_R_m2c"], float).reshape(3, 3)
-                T[:3, 3] = np.asarray(gt["cam_t_m2c"], float) * MM
-                Ts.append(T)
-                gi_info = infos[gi] if gi < len(infos) else {}
-                bbox = [float(v) for v in gi_info.get("bbox_visib", [0, 0, 0, 0])]
-                if min(bbox) < 0:  # BOP writes [-1, -1, -1, -1] for an instance with no visible pixel
-                    bbox = [0.0, 0.0, 0.0, 0.0]
-                ann = {"id": image_id * 1000 + gi + 1, "image_id": image_id, "category_id": oid, "bbox": bbox,
-                       "area": float(gi_info.get("px_count_visib", bbox[2] * bbox[3])), "iscrowd": 0,
-                       "segmentation": [], "keypoints": [0.0, 0.0, 0] * len(cats[oid]["keypoints"]),
-                       "num_keypoints": 0, "npz_row": gi, "inst_mask_value": gi + 1, "T_cam_from_obj": T.tolist()}
-                for k in ("visib_fract", "px_count_all", "px_count_valid", "px_count_visib", "bbox_obj"):
-                    if k in gi_info:
-                        ann[k] = gi_info[k]
-                mask_path = scene / "mask_visib" / f"{im_id:06d}_{gi:06d}.png"
-                if mask_path.is_file():
-                    m = cv2.imread(str(mask_path), cv2.IMREAD_GRAYSCALE) > 0
-                    rle = mask_utils.encode(np.asfortranarray(m.astype(np.uint8)))
-                    ann["area"] = float(mask_utils.area(rle))
-                    rle["counts"] = rle["counts"].decode("ascii")
-                    ann["segmentation"] = rle
-                # a box without a visible pixel means the instance is hidden: flag it as COCO crowd
-                ann["iscrowd"] = int(bbox[2] <= 0 or bbox[3] <= 0)
-                anns.append(ann)
-            depth_path = scene / "depth" / f"{im_id:06d}.png"
-            if depth_path.is_file() and all(T is not None for T in Ts):
-                depth = cv2.imread(str(depth_path), cv2.IMREAD_UNCHANGED).astype(np.float32)
-                depth *= np.float32(cam.get("depth_scale", 1.0) * MM)
-                inst = np.zeros(depth.shape, np.uint16)
-                for gi in range(len(Ts)):
-                    mp = scene / "mask_visib" / f"{im_id:06d}_{gi:06d}.png"
-                    if mp.is_file():
-                        inst[cv2.imread(str(mp), cv2.IMREAD_GRAYSCALE) > 0] = gi + 1
-                n = len(Ts)
-                gts = gt_doc[key]
-                frames[image_id] = Frame(
-                    depth_m=depth, depth_clean_m=np.zeros_like(depth), inst_mask=inst, K=K,
-                    T_world_from_cam=np.asarray(image.get("T_world_from_cam", np.eye(4))),
-                    T_cam_from_obj=np.stack(Ts) if n else np.zeros((0, 4, 4)),
-                    object_names=np.array([cats[int(g["obj_id"])]["name"] for g in gts], dtype="U64"),
-                    class_names=np.array([cats[int(g["obj_id"])]["name"] for g in gts], dtype="U64"),
-                    category_ids=np.array([int(g["obj_id"]) for g in gts], np.int32),
-                    visib_fract=np.array([(infos[i] if i < len(infos) else {}).get("visib_fract", 0.0) for i in range(n)],
-                                         np.float32),
-                    px_count_visib=np.array([(infos[i] if i < len(infos) else {}).get("px_count_visib", 0)
-                                             for i in range(n)], np.int32),
-                    px_count_all=np.array([(infos[i] if i < len(infos) else {}).get("px_count_all", 0)
-                                           for i in range(n)], np.int32),
-                    ann_ids=np.array([image_id * 1000 + i + 1 for i in range(n)], np.int64))
+                K = np.asarray(cam["cam_K"], dtype=np.float64).reshape(3, 3)
+                image_id = scene_id * IMAGE_ID_SCALE + im_id
+                path = _image_file(scene, im_id)
+                if path is not None:
+                    h, w = cv2.imread(str(path), cv2.IMREAD_UNCHANGED).shape[:2]
+                else:  # label-only (BOP test sets often ship a subset of images): sizes from the depth or K
+                    depth_path = scene / "depth" / f"{im_id:06d}.png"
+                    shape = cv2.imread(str(depth_path), cv2.IMREAD_UNCHANGED).shape if depth_path.is_file() else None
+                    h, w = shape[:2] if shape is not None else (int(round(K[1, 2] * 2)), int(round(K[0, 2] * 2)))
+                image = {"id": image_id, "file_name": path.name if path else f"{im_id:06d}.png", "width": int(w),
+                         "height": int(h), "source": str(path.resolve()) if path else None, "K": K.tolist(),
+                         "bop_scene_id": scene_id, "bop_im_id": im_id, "depth_scale": cam.get("depth_scale", 1.0)}
+                if "cam_R_w2c" in cam and "cam_t_w2c" in cam:
+                    T_cam_from_world = np.eye(4)
+                    T_cam_from_world[:3, :3] = np.asarray(cam["cam_R_w2c"], float).reshape(3, 3)
+                    T_cam_from_world[:3, 3] = np.asarray(cam["cam_t_w2c"], float) * MM
+                    image["T_world_from_cam"] = np.linalg.inv(T_cam_from_world).tolist()
+                images.append(image)
+                infos = gt_info.get(key, [])
+                Ts = []
+                for gi, gt in enumerate(gt_doc[key]):
+                    grec = f"gt {gi} of image {im_id} (scene {scene.name})"
+                    if not all(k in gt for k in ("obj_id", "cam_R_m2c", "cam_t_m2c")):
+                        report.bad(scene / "scene_gt.json", grec, "obj_id/cam_R_m2c/cam_t_m2c", "missing")
+                        Ts.append(None)
+                        continue
+                    oid = int(gt["obj_id"])
+                    if oid not in cats:
+                        base = names.get(oid)
+                        cats[oid] = {"id": oid, "name": base["name"] if base else f"obj_{oid:06d}",
+                                     "supercategory": base.get("supercategory", "bop") if base else "bop",
+                                     "keypoints": base.get("keypoints", []) if base else [],
+                                     "skeleton": base.get("skeleton", []) if base else [], "bop_obj_id": oid}
+                        for extra in ("flip_pairs", "kpt_oks_sigmas"):
+                            if base and extra in base:
+                                cats[oid][extra] = base[extra]
+                        if str(oid) in info:
+                            cats[oid]["bop_model_info"] = info[str(oid)]
+                    T = np.eye(4)
+                    T[:3, :3] = np.asarray(gt["cam_R_m2c"], float).reshape(3, 3)
+                    T[:3, 3] = np.asarray(gt["cam_t_m2c"], float) * MM
+                    Ts.append(T)
+                    gi_info = infos[gi] if gi < len(infos) else {}
+                    bbox = [float(v) for v in gi_info.get("bbox_visib", [0, 0, 0, 0])]
+                    if min(bbox) < 0:  # BOP writes [-1, -1, -1, -1] for an instance with no visible pixel
+                        bbox = [0.0, 0.0, 0.0, 0.0]
+                    ann = {"id": image_id * 1000 + gi + 1, "image_id": image_id, "category_id": oid, "bbox": bbox,
+                           "area": float(gi_info.get("px_count_visib", bbox[2] * bbox[3])), "iscrowd": 0,
+                           "segmentation": [], "keypoints": [0.0, 0.0, 0] * len(cats[oid]["keypoints"]),
+                           "num_keypoints": 0, "npz_row": gi, "inst_mask_value": gi + 1, "T_cam_from_obj": T.tolist()}
+                    for k in ("visib_fract", "px_count_all", "px_count_valid", "px_count_visib", "bbox_obj"):
+                        if k in gi_info:
+                            ann[k] = gi_info[k]
+                    mask_path = scene / "mask_visib" / f"{im_id:06d}_{gi:06d}.png"
+                    if mask_path.is_file():
+                        m = cv2.imread(str(mask_path), cv2.IMREAD_GRAYSCALE) > 0
+                        rle = mask_utils.encode(np.asfortranarray(m.astype(np.uint8)))
+                        ann["area"] = float(mask_utils.area(rle))
+                        rle["counts"] = rle["counts"].decode("ascii")
+                        ann["segmentation"] = rle
+                    # a box without a visible pixel means the instance is hidden: flag it as COCO crowd
+                    ann["iscrowd"] = int(bbox[2] <= 0 or bbox[3] <= 0)
+                    anns.append(ann)
+                depth_path = scene / "depth" / f"{im_id:06d}.png"
+                if depth_path.is_file() and all(T is not None for T in Ts):
+                    depth = cv2.imread(str(depth_path), cv2.IMREAD_UNCHANGED).astype(np.float32)
+                    depth *= np.float32(cam.get("depth_scale", 1.0) * MM)
+                    inst = np.zeros(depth.shape, np.uint16)
+                    for gi in range(len(Ts)):
+                        mp = scene / "mask_visib" / f"{im_id:06d}_{gi:06d}.png"
+                        if mp.is_file():
+                            inst[cv2.imread(str(mp), cv2.IMREAD_GRAYSCALE) > 0] = gi + 1
+                    n = len(Ts)
+                    gts = gt_doc[key]
+                    frames[image_id] = Frame(
+                        depth_m=depth, depth_clean_m=np.zeros_like(depth), inst_mask=inst, K=K,
+                        T_world_from_cam=np.asarray(image.get("T_world_from_cam", np.eye(4))),
+                        T_cam_from_obj=np.stack(Ts) if n else np.zeros((0, 4, 4)),
+                        object_names=np.array([cats[int(g["obj_id"])]["name"] for g in gts], dtype="U64"),
+                        class_names=np.array([cats[int(g["obj_id"])]["name"] for g in gts], dtype="U64"),
+                        category_ids=np.array([int(g["obj_id"]) for g in gts], np.int32),
+                        visib_fract=np.array([(infos[i] if i < len(infos) else {}).get("visib_fract", 0.0) for i in range(n)],
+                                             np.float32),
+                        px_count_visib=np.array([(infos[i] if i < len(infos) else {}).get("px_count_visib", 0)
+                                                 for i in range(n)], np.int32),
+                        px_count_all=np.array([(infos[i] if i < len(infos) else {}).get("px_count_all", 0)
+                                               for i in range(n)], np.int32),
+                        ann_ids=np.array([image_id * 1000 + i + 1 for i in range(n)], np.int64))
+            if g.failed:  # drop what the image had added
+                del images[n_images:], anns[n_anns:]
+                for k in set(frames) - had_frames:
+                    del frames[k]
     categories_out = [cats[k] for k in sorted(cats)]
     return LabelSet(categories=categories_out, images=images, annotations=anns, frames=frames,
                     info={"description": f"imported from BOP {src}"})
@@ -184,6 +191,8 @@ def write(ls: LabelSet, dst: Path) -> None:
         scene_id = int(im.get("bop_scene_id", 0))
         im_id = int(im.get("bop_im_id", im["id"]))
         sd = scenes.setdefault(scene_id, {"gt": {}, "cam": {}, "info": {}})
+        if str(im_id) in sd["gt"]:  # e.g. two merged imports of the same scene: next free image id
+            im_id = max(int(k) for k in sd["gt"]) + 1
         folder = dst / f"{scene_id:06d}"
         if "K" not in im:
             raise InputError("BOP needs the camera matrix K of every image", field=f"images[id={im['id']}].K")
@@ -201,8 +210,9 @@ def write(ls: LabelSet, dst: Path) -> None:
             T = np.asarray(a["T_cam_from_obj"], float)
             gts.append({"cam_R_m2c": T[:3, :3].reshape(-1).tolist(), "cam_t_m2c": (T[:3, 3] / MM).tolist(),
                         "obj_id": int(cats[a["category_id"]].get("bop_obj_id", a["category_id"]))})
-            gi_info = {"bbox_obj": a.get("bbox_obj", [int(round(v)) for v in a["bbox"]]),
-                       "bbox_visib": [int(round(v)) for v in a["bbox"]]}
+            gi_info = {"bbox_visib": [int(round(v)) for v in a["bbox"]]}
+            if "bbox_obj" in a:  # the unoccluded box is unknown unless the source had it
+                gi_info["bbox_obj"] = a["bbox_obj"]
             for k in ("px_count_all", "px_count_valid", "px_count_visib", "visib_fract"):
                 if k in a:
                     gi_info[k] = a[k]

@@ -19,7 +19,7 @@ from pathlib import Path
 from binpick_cli.errors import InputError
 from binpick_cli.formats.atomic import write_json
 from binpick_cli.formats.document import read_document
-from binpick_cli.formats.label_set import LabelSet, Report
+from binpick_cli.formats.label_set import LabelSet, Report, output_names
 
 CANDIDATES = ("_annotations.coco.json", "annotations.json", "coco.json")
 INTERNAL = ("source",)
@@ -131,9 +131,12 @@ def _read_one(src: Path, report: Report, categories: list[dict] | None) -> Label
 def write(ls: LabelSet, dst: Path) -> None:
     (dst / "images").mkdir(exist_ok=True)
     images = []
+    # original names come back (binpick renames images by id), made unique within the folder
+    named = [dict(im, file_name=im.get("original_file_name", im["file_name"])) for im in ls.images]
+    names = output_names(named)
     for im in ls.images:
-        rec = {k: v for k, v in im.items() if k not in INTERNAL}
-        name = Path(im["file_name"]).name
+        rec = {k: v for k, v in im.items() if k not in INTERNAL and k != "original_file_name"}
+        name = names[im["id"]]
         if im.get("source"):
             shutil.copyfile(im["source"], dst / "images" / name)
         rec["file_name"] = name

@@ -123,12 +123,15 @@ def empty_coco(categories: list[dict], info: dict | None = None) -> dict:
             "images": [], "annotations": [], "categories": categories}
 
 
-def validate_coco(doc: Any, source: str | Path) -> dict:
-    """Check a dataset coco.json; raise InputError naming the first bad field."""
+def validate_coco(doc: Any, source: str | Path, records: bool = True) -> dict:
+    """Check a dataset coco.json; raise InputError naming the first bad field. With records=False
+    only the header and the top-level lists (annotate-convert checks records itself, leniently)."""
     check_header(doc, SCHEMA, SCHEMA_VERSION, source)
     for key in ("images", "annotations", "categories"):
         if not isinstance(doc.get(key), list):
             raise InputError("expected a list", file=source, field=key)
+    if not records:
+        return doc
     cats = {}
     for i, c in enumerate(doc["categories"]):
         for key in ("id", "name"):
@@ -232,19 +235,24 @@ def read_labelset(src: str | Path, report, categories: list[dict] | None = None)
     from binpick_cli.formats.label_set import LabelSet
 
     src = Path(src)
-    doc = load_coco(src / "coco.json" if src.is_dir() else src)
+    path = src / "coco.json" if src.is_dir() else src
+    doc = validate_coco(read_document(path), path, records=False)
     root = src if src.is_dir() else src.parent
     images, frames = [], {}
     for im in doc["images"]:
+        if not isinstance(im, dict) or not isinstance(im.get("file_name"), str):
+            images.append(im)  # check() reports it
+            continue
         im = dict(im)
         path = root / im["file_name"]
         im["source"] = str(path.resolve()) if path.is_file() else None
-        if im.get("frame_file") and (root / im["frame_file"]).is_file():
+        if isinstance(im.get("frame_file"), str) and (root / im["frame_file"]).is_file():
             frames[im["id"]] = root / im["frame_file"]
         images.append(im)
-    info = {k: v for k, v in doc.get("info", {}).items()}
-    return LabelSet(categories=[dict(c) for c in doc["categories"]], images=images,
-                    annotations=[dict(a) for a in doc["annotations"]], frames=frames, info=info)
+    info = dict(doc["info"]) if isinstance(doc.get("info"), dict) else {}
+    return LabelSet(categories=[dict(c) if isinstance(c, dict) else c for c in doc["categories"]], images=images,
+                    annotations=[dict(a) if isinstance(a, dict) else a for a in doc["annotations"]], frames=frames,
+                    info=info)
 
 
 def write_labelset(ls, dst: Path) -> None:
@@ -261,6 +269,8 @@ def write_labelset(ls, dst: Path) -> None:
         rec = {k: v for k, v in im.items() if k != "source"}
         suffix = Path(im["file_name"]).suffix.lower() or ".png"
         rec["file_name"] = f"rgb/{im['id']:06d}{suffix}"
+        if im["file_name"] != rec["file_name"] and "original_file_name" not in rec:
+            rec["original_file_name"] = im["file_name"]  # what the labels called it, restored on export
         if im.get("source"):
             shutil.copyfile(im["source"], dst / rec["file_name"])
         if im["id"] in ls.frames:

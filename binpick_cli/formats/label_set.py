@@ -91,6 +91,26 @@ class LabelSet:
         return out
 
 
+def output_names(images: list[dict], unique_stem: bool = False, reserved: set[str] = frozenset()) -> dict[int, str]:
+    """Image id -> file name in a written folder: the basename, or `NNNNNN_<basename>` when that
+    clashes with an earlier one (by stem too with `unique_stem`, for one JSON per image) or with
+    a `reserved` name (stem)."""
+    def key(n: str) -> str:
+        return Path(n).stem if unique_stem else n
+
+    used: set[str] = set(reserved)
+    out = {}
+    for im in images:
+        base = Path(str(im.get("file_name") or im.get("source") or f"{im['id']:06d}.png").replace("\\", "/")).name
+        name, k = base, 0
+        while key(name) in used:
+            k += 1
+            name = f"{im['id']:06d}_{base}" if k == 1 else f"{im['id']:06d}_{k}_{base}"
+        used.add(key(name))
+        out[im["id"]] = name
+    return out
+
+
 def polygon_area_bbox(polygons: list[list[float]], height: int, width: int) -> tuple[float, list[float]]:
     """Pixel area and [x, y, w, h] box of polygons as COCO computes them (rasterised RLE)."""
     from pycocotools import mask as mask_utils
@@ -154,7 +174,7 @@ def check(ls: LabelSet, report: Report, source: str | Path, check_images: bool =
     cats = {}
     for i, c in enumerate(ls.categories):
         if not (isinstance(c, dict) and isinstance(c.get("id"), int) and isinstance(c.get("name"), str)
-                and isinstance(c.get("keypoints", []), list)):
+                and isinstance(c.get("keypoints", []), list) and all(isinstance(k, str) for k in c.get("keypoints", []))):
             raise InputError("expected a category with an integer id, a name and a keypoint list", file=source,
                              field=f"categories[{i}]")
         cats[c["id"]] = c
@@ -217,9 +237,20 @@ def check(ls: LabelSet, report: Report, source: str | Path, check_images: bool =
                 report.bad(source, rec, "bbox", f"box {bbox} outside the {w}x{h} image")
                 continue
         seg = a.get("segmentation")
-        if isinstance(seg, dict) and seg.get("size") != [h, w]:
-            report.bad(source, rec, "segmentation.size", f"RLE size {seg.get('size')} is not the image's [{h}, {w}]")
-            continue
+        if isinstance(seg, dict):
+            if seg.get("size") != [h, w]:
+                report.bad(source, rec, "segmentation.size", f"RLE size {seg.get('size')} is not the image's [{h}, {w}]")
+                continue
+            counts = seg["counts"]
+            if isinstance(counts, list) and (not all(isinstance(v, int) and v >= 0 for v in counts)
+                                             or sum(counts) != h * w):
+                report.bad(source, rec, "segmentation.counts", f"uncompressed RLE counts must be non-negative "
+                                                                 f"integers summing to {h * w} pixels")
+                continue
+            with Guard(report, source, rec, "segmentation.counts") as g:
+                mask_of(seg, h, w)  # decodes: a corrupt compressed string fails here, not in a writer
+            if g.failed:
+                continue
         if isinstance(seg, list):
             bad = None
             for k, poly in enumerate(seg):
@@ -238,6 +269,12 @@ def check(ls: LabelSet, report: Report, source: str | Path, check_images: bool =
         if kps is not None and len(kps) != 3 * n_kp:
             report.bad(source, rec, "keypoints", f"{len(kps) // 3} keypoints; category {cat['name']!r} has {n_kp}")
             continue
+        if kps:
+            xy = np.asarray(kps, float).reshape(-1, 3)
+            labelled = xy[:, 2] > 0
+            if np.any(labelled & ((xy[:, 0] < -1) | (xy[:, 1] < -1) | (xy[:, 0] > w + 1) | (xy[:, 1] > h + 1))):
+                report.bad(source, rec, "keypoints", f"a labelled keypoint lies outside the {w}x{h} image")
+                continue
         seen_anns.add(a["id"])
         anns.append(a)
     ls.images, ls.annotations = images, anns

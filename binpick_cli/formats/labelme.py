@@ -53,7 +53,7 @@ import numpy as np
 from binpick_cli.errors import InputError
 from binpick_cli.formats.atomic import write_json
 from binpick_cli.formats.document import read_document
-from binpick_cli.formats.label_set import LabelSet, Report
+from binpick_cli.formats.label_set import LabelSet, Report, output_names
 from binpick_cli.formats.via import (
     Bad,
     Instance,
@@ -70,7 +70,6 @@ from binpick_cli.formats.via import (
     is_binpick_sidecar,
     keypoint_target,
     number,
-    output_names,
     r3,
     visible_keypoints,
 )

@@ -64,7 +64,7 @@ import numpy as np
 from binpick_cli.errors import InputError
 from binpick_cli.formats.atomic import write_json
 from binpick_cli.formats.document import read_document
-from binpick_cli.formats.label_set import LabelSet, Report, mask_of, polygon_area_bbox
+from binpick_cli.formats.label_set import LabelSet, Report, mask_of, output_names, polygon_area_bbox
 
 TOL_PX = 1.0  # labelling tools round to the pixel
 CLASS_KEYS = ("class", "label", "name", "category")
@@ -286,26 +286,6 @@ def is_binpick_sidecar(path: Path) -> bool:
     except InputError:
         return False
     return isinstance(doc, dict) and doc.get("schema") == "binpick.meta"
-
-
-def output_names(images: list[dict], unique_stem: bool = False, reserved: set[str] = frozenset()) -> dict[int, str]:
-    """Image id -> file name in a written folder: the basename, or `NNNNNN_<basename>` when that
-    clashes with an earlier one (by stem too with `unique_stem`, for one JSON per image) or with
-    a `reserved` name (stem)."""
-    def key(n: str) -> str:
-        return Path(n).stem if unique_stem else n
-
-    used: set[str] = set(reserved)
-    out = {}
-    for im in images:
-        base = Path(str(im.get("file_name") or im.get("source") or f"{im['id']:06d}.png").replace("\\", "/")).name
-        name, k = base, 0
-        while key(name) in used:
-            k += 1
-            name = f"{im['id']:06d}_{base}" if k == 1 else f"{im['id']:06d}_{k}_{base}"
-        used.add(key(name))
-        out[im["id"]] = name
-    return out
 
 
 def copy_image(im: dict, target: Path) -> int:

@@ -68,6 +68,8 @@ class Params:
                 raise ValueError(f"{name}: expected [low, high] with low <= high")
         if self.augment_scale[0] <= 0 or self.augment_contrast[0] <= 0 or self.augment_exposure_gamma[0] <= 0:
             raise ValueError("augment_scale: expected positive scale, contrast and gamma ranges")
+        if self.augment_noise_std[0] < 0:
+            raise ValueError("augment_noise_std: expected non-negative noise levels")
 
 
 # format -> (module in binpick_cli.formats, reader, writer); modules load only when used
@@ -138,10 +140,11 @@ def merge(sets: list[LabelSet], sources: list[Path]) -> LabelSet:
 
 def split(ls: LabelSet, ratios: tuple[float, ...], names: tuple[str, ...], seed: int,
           stratify: bool) -> dict[str, LabelSet]:
-    """Disjoint subsets of images by ratio (largest-remainder rounding per group), seeded.
+    """Disjoint subsets of images by ratio (largest-remainder rounding of the total), seeded.
 
-    With `stratify`, images are grouped by their most frequent category and each group is split
-    by the ratios, so every class keeps its share in every split."""
+    With `stratify`, images are grouped by their most frequent category, shuffled within their
+    group and interleaved in proportion to the group sizes before the one cut, so every class keeps
+    its share in every split and no split comes out empty because of per-class rounding."""
     rng = np.random.default_rng(seed)
     by_image = ls.annotations_by_image()
     groups: dict[object, list[int]] = {}
@@ -152,18 +155,21 @@ def split(ls: LabelSet, ratios: tuple[float, ...], names: tuple[str, ...], seed:
             key = max(set(cats), key=lambda c: (cats.count(c), -c)) if cats else -1
         groups.setdefault(key, []).append(im["id"])
     weights = np.asarray(ratios, float) / sum(ratios)
-    assign: dict[int, str] = {}
-    for key in sorted(groups, key=lambda k: (k is None, k if k is not None else 0)):
+    ranked = []  # (position in [0, 1) within its group, group order, image id)
+    for g, key in enumerate(sorted(groups, key=lambda k: (k is None, k if k is not None else 0))):
         ids = [groups[key][i] for i in rng.permutation(len(groups[key]))]
-        exact = weights * len(ids)
-        counts = np.floor(exact).astype(int)
-        for i in np.argsort(-(exact - counts), kind="stable")[: len(ids) - counts.sum()]:
-            counts[i] += 1
-        start = 0
-        for name, n in zip(names, counts):
-            for image_id in ids[start:start + n]:
-                assign[image_id] = name
-            start += n
+        ranked += [((r + 0.5) / len(ids), g, image_id) for r, image_id in enumerate(ids)]
+    order = [image_id for _, _, image_id in sorted(ranked)]
+    exact = weights * len(order)
+    counts = np.floor(exact).astype(int)
+    for i in np.argsort(-(exact - counts), kind="stable")[: len(order) - counts.sum()]:
+        counts[i] += 1
+    assign: dict[int, str] = {}
+    start = 0
+    for name, n in zip(names, counts):
+        for image_id in order[start:start + n]:
+            assign[image_id] = name
+        start += n
     out = {}
     for name in names[: len(ratios)]:
         images = [dict(im, split=name) for im in ls.images if assign[im["id"]] == name]
@@ -242,8 +248,10 @@ def augment(ls: LabelSet, params: Params, seed: int, work_dir: Path) -> LabelSet
             out.images.append(new)
             for a in by_image.get(im["id"], []):
                 b = dict(a, id=next_ann, image_id=next_image)
-                b.pop("npz_row", None)
-                b.pop("inst_mask_value", None)
+                # links to the source frame and pixel-unit extras that no longer describe the copy
+                for key in ("npz_row", "inst_mask_value", "px_count_visib", "px_count_all", "px_count_valid",
+                            "bbox_obj", "dope_projected_cuboid"):
+                    b.pop(key, None)
                 if a.get("segmentation"):
                     b["segmentation"] = _scale_segmentation(a["segmentation"], h, w, h2, w2)
                     rle = dict(b["segmentation"], counts=b["segmentation"]["counts"].encode("ascii"))
@@ -294,6 +302,11 @@ def run(sources: list[str | Path], out: str | Path, params: Params, seed: int = 
     writer = _codec(params.to_format)[1]
     with atomic_dir(out) as tmp, tempfile.TemporaryDirectory(prefix="binpick-convert-") as work:
         outputs, report = compute(sources, params, seed, Path(work))
+        if params.operation == "split" and params.to_format.startswith("yolo"):
+            # YOLO keeps splits itself (images/<split>/, data.yaml train/val/test): one dataset
+            parts = list(outputs.values())
+            outputs = {"": LabelSet(categories=parts[0].categories, images=[im for p in parts for im in p.images],
+                                    annotations=[a for p in parts for a in p.annotations], info=parts[0].info)}
         for name, ls in outputs.items():
             dst = tmp / name if name else tmp
             dst.mkdir(exist_ok=True)
