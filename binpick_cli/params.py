@@ -35,14 +35,13 @@ def _coerce(value: Any, tp: Any, where: str, source: str | None) -> Any:
     if origin is typing.Union or (origin is not None and str(origin) == "<class 'types.UnionType'>"):
         if value is None and type(None) in args:
             return None
-        errors = []
         for arg in args:
             if arg is type(None):
                 continue
             try:
                 return _coerce(value, arg, where, source)
-            except InputError as exc:
-                errors.append(exc)
+            except InputError:
+                pass
         raise fail(" or ".join(_type_name(a) for a in args))
     if tp is bool:
         if isinstance(value, bool):

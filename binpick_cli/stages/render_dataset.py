@@ -23,7 +23,7 @@ from typing import Callable, Iterator
 import numpy as np
 
 from binpick_cli import params as params_mod
-from binpick_cli.errors import InputError
+from binpick_cli.errors import InputError, StageError
 from binpick_cli.formats import camera as camera_fmt
 from binpick_cli.formats import dataset as dataset_fmt
 from binpick_cli.formats import object_model
@@ -383,20 +383,24 @@ def encode(rf: RenderedFrame, categories: dict[int, dict], preview: bool, compre
 
     from binpick_cli.render.preview import overlay
 
-    files = {}
     # Huffman-only PNG with the "up" filter: noisy renders compress as well as with zlib's defaults,
     # 2-3x faster
     fast = [cv2.IMWRITE_PNG_COMPRESSION, 1, cv2.IMWRITE_PNG_STRATEGY, cv2.IMWRITE_PNG_STRATEGY_HUFFMAN_ONLY,
             cv2.IMWRITE_PNG_FILTER, cv2.IMWRITE_PNG_FILTER_UP]
-    ok, png = cv2.imencode(".png", cv2.cvtColor(rf.rgb, cv2.COLOR_RGB2BGR), fast)
-    files[rf.image["file_name"]] = png.tobytes()
+
+    def png(rgb: np.ndarray) -> bytes:
+        ok, data = cv2.imencode(".png", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR), fast)
+        if not ok:
+            raise StageError(f"OpenCV could not encode image {rf.image_id} as PNG")
+        return data.tobytes()
+
+    files = {rf.image["file_name"]: png(rf.rgb)}
     buf = io.BytesIO()
     dataset_fmt.save_frame(buf, rf.frame, compress=compress_frames)
     files[rf.image["frame_file"]] = buf.getvalue()
     if preview:
         img = overlay(rf.rgb, rf.frame.inst_mask, rf.frame.K, rf.annotations, rf.frame.T_cam_from_obj, categories)
-        ok, png = cv2.imencode(".png", cv2.cvtColor(img, cv2.COLOR_RGB2BGR), fast)
-        files[f"preview/{rf.image_id:06d}.png"] = png.tobytes()
+        files[f"preview/{rf.image_id:06d}.png"] = png(img)
     return files
 
 
