@@ -16,6 +16,7 @@ from binpick_cli.errors import InputError
 from binpick_cli.formats import categories as categories_fmt
 from binpick_cli.formats import via
 from binpick_cli.formats.label_set import LabelSet, Report, check, mask_of
+from label_asserts import assert_same_instances
 
 H, W = 48, 64
 KP = ["corner_1", "corner_2", "corner_3", "corner_4"]
@@ -151,21 +152,6 @@ def test_without_categories(tmp_path):
         via.read(_write_project(tmp_path / "kp", _project()), Report(), None)
 
 
-def _same_instances(a: LabelSet, b: LabelSet) -> None:
-    assert [Path(im["file_name"]).name for im in a.images] == [im["file_name"] for im in b.images]
-    ia, ib = a.annotations_by_image(), b.annotations_by_image()
-    for im_a, im_b in zip(a.images, b.images):
-        xa, xb = ia[im_a["id"]], ib[im_b["id"]]
-        assert len(xa) == len(xb)
-        for p, q in zip(xa, xb):
-            assert p["category_id"] == q["category_id"]
-            ma, mb = mask_of(p["segmentation"], H, W), mask_of(q["segmentation"], H, W)
-            assert (ma & mb).sum() / (ma | mb).sum() >= 0.98
-            kp, kq = np.reshape(p["keypoints"], (-1, 3)), np.reshape(q["keypoints"], (-1, 3))
-            assert np.array_equal(kp[:, 2] > 0, kq[:, 2] > 0)
-            assert np.abs(kp[:, :2] - kq[:, :2]).max(initial=0) <= 0.01
-
-
 def test_round_trip(tmp_path, cats):
     ls = via.read(_write_project(tmp_path / "src", _project()), Report(), cats)
     out = tmp_path / "out"
@@ -175,7 +161,7 @@ def test_round_trip(tmp_path, cats):
     doc = json.loads((out / "via_project.json").read_text())
     assert set(doc["_via_attributes"]["region"]) == {"class", "keypoint", "instance"}
     back = via.read(out, Report(), cats)
-    _same_instances(ls, back)
+    assert_same_instances(ls, back, H, W)
     assert [a["segmentation"] for a in back.annotations] == [a["segmentation"] for a in ls.annotations]
 
 
@@ -208,7 +194,7 @@ def test_round_trip_rle_and_multipart(tmp_path, cats):
     via.write(ls, out)
     back = via.read(out / "via_project.json", Report(), cats)
     assert len(back.annotations) == 2
-    _same_instances(ls, back)
+    assert_same_instances(ls, back, H, W)
     assert back.annotations[1]["segmentation"] == [[float(v) for v in p] for p in ls.annotations[1]["segmentation"]]
 
 
