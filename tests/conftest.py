@@ -20,3 +20,15 @@ def shared_real() -> Path:
             pytest.fail(f"BINPICK_REQUIRE_SHARED=1 but {SHARED_REAL} is missing")
         pytest.skip("../shared/data/real not present")
     return SHARED_REAL
+
+
+@pytest.fixture(scope="session")
+def tiny_usb_dataset(tmp_path_factory) -> Path:
+    """Six rendered 128 x 96 frames of 3-5 usb_packs (seed 0): a dataset folder for network tests."""
+    from binpick_cli.stages import render_dataset
+
+    out = tmp_path_factory.mktemp("tiny_usb") / "ds"
+    p = render_dataset.Params(num_images=6, min_objects=3, max_objects=5, image_width_px=128, image_height_px=96,
+                              camera_height_m=(0.45, 0.5), workers=1, preview_images=0)
+    render_dataset.run(out, p, seed=0)
+    return out

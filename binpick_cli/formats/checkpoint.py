@@ -8,7 +8,9 @@ A plain dict of tensors, numbers, strings and lists saved with `torch.save`, so 
   state_dict                 weights to run (the EMA weights when training used EMA)
   categories                 COCO categories of the training set, in class-index order (class i
                              = categories[i]); each with keypoints, skeleton, and where known
-                             kpt_oks_sigmas / flip_pairs
+                             kpt_oks_sigmas / flip_pairs. The network predicts K =
+                             config.num_keypoints slots; a category with fewer keypoints uses the
+                             first len(keypoints) slots (infer drops the rest)
   input_size                 square network input side, px (images are letterboxed to it)
   normalisation              {"scale": 1/255, "pad_value": 114}: x = rgb_uint8 * scale, RGB order
   kpt_perms                  per class, list of keypoint permutations (0-based, identity first)
@@ -90,9 +92,9 @@ def validate(d: Any, source: str | Path) -> Checkpoint:
     for i, c in enumerate(cats):
         if not isinstance(c, dict) or not isinstance(c.get("name"), str) or not isinstance(c.get("id"), int):
             raise InputError("expected a COCO category with id and name", file=source, field=f"categories[{i}]")
-        if cfg.has_kpt and len(c.get("keypoints", [])) != cfg.num_keypoints:
-            raise InputError(f"expected {cfg.num_keypoints} keypoint names", file=source,
-                             field=f"categories[{i}].keypoints")
+        if len(c.get("keypoints", [])) > cfg.num_keypoints:
+            raise InputError(f"expected at most {cfg.num_keypoints} keypoint names (config.num_keypoints)",
+                             file=source, field=f"categories[{i}].keypoints")
     size = d["input_size"]
     if not isinstance(size, int) or size < 32 or size % 32:
         raise InputError(f"expected a multiple of 32, got {size!r}", file=source, field="input_size")

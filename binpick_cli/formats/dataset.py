@@ -229,6 +229,54 @@ def merge(shard_dirs: Iterable[str | Path], out: str | Path, meta: dict | None =
     return Path(out)
 
 
+def keypoint_symmetries(dataset_dir: str | Path | None, coco_doc: dict) -> dict[int, np.ndarray]:
+    """Keypoint permutations per category id: (P, K) int64, identity first (see geometry/symmetry.py
+    for the convention: `gt[p]` is an equally valid label of ground truth `gt`).
+
+    A category's own `kpt_perms` (lists of 0-based indices) wins; else the discrete symmetries of
+    `objects/<supercategory>/object.yaml` in the dataset folder, class by category name; identity
+    only when neither is there (a plain COCO file, a category of an unknown object)."""
+    from binpick_cli.formats import object_model
+    from binpick_cli.geometry.symmetry import keypoint_permutations
+
+    source = Path(dataset_dir) / "coco.json" if dataset_dir is not None else "coco.json"
+    models: dict[str, object_model.ObjectModel | None] = {}
+    out: dict[int, np.ndarray] = {}
+    for i, c in enumerate(coco_doc["categories"]):
+        names = list(c.get("keypoints") or [])
+        k = len(names)
+        identity = np.arange(k, dtype=np.int64)[None]
+        if "kpt_perms" in c:
+            perms = c["kpt_perms"]
+            rows = []
+            for j, row in enumerate(perms if isinstance(perms, list) else [None]):
+                if (not isinstance(row, list) or not all(isinstance(v, int) and not isinstance(v, bool) for v in row)
+                        or sorted(row) != list(range(k))):
+                    raise InputError(f"expected lists that are permutations of 0..{k - 1}", file=source,
+                                     field=f"categories[{i}].kpt_perms" + (f"[{j}]" if isinstance(perms, list) else ""))
+                if row not in rows:
+                    rows.append(row)
+            rows = [list(range(k))] + [r for r in rows if r != list(range(k))]
+            out[c["id"]] = np.array(rows, dtype=np.int64).reshape(-1, k)
+            continue
+        out[c["id"]] = identity
+        sup = c.get("supercategory")
+        if dataset_dir is None or k == 0 or not isinstance(sup, str) or Path(sup).name != sup or sup == "..":
+            continue
+        folder = Path(dataset_dir) / "objects" / sup
+        if sup not in models:
+            models[sup] = object_model.load(folder) if (folder / "object.yaml").is_file() else None
+        model = models[sup]
+        cls = next((oc for oc in model.classes if oc.name == c["name"]), None) if model is not None else None
+        if cls is None:
+            continue
+        if list(cls.keypoint_names) != names:
+            raise InputError(f"keypoints {list(cls.keypoint_names)} of class {c['name']!r} in {folder / 'object.yaml'} "
+                             f"differ from the category's {names}", file=source, field=f"categories[{i}].keypoints")
+        out[c["id"]] = keypoint_permutations(cls.keypoints_obj, model.symmetries_discrete)
+    return out
+
+
 # -- LabelSet bridge (annotate-convert) ----------------------------------------------------------------
 def read_labelset(src: str | Path, report, categories: list[dict] | None = None):
     """A binpick dataset folder as a LabelSet (images' `source` and frame npz paths resolved)."""

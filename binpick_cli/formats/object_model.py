@@ -42,13 +42,15 @@ class ObjectClass:
 
     view_normal_obj: (3,) unit vector in the object frame; the class of an instance is the one whose
     normal points most towards the camera (None: the only class). keypoints_obj: (K,3) metres.
-    skeleton: 1-based keypoint index pairs (COCO convention)."""
+    skeleton: 1-based keypoint index pairs (COCO convention). kpt_oks_sigmas: (K,) COCO OKS
+    sigmas (unitless, relative to the instance scale sqrt(area)), None when not declared."""
 
     name: str
     view_normal_obj: np.ndarray | None
     keypoint_names: tuple[str, ...]
     keypoints_obj: np.ndarray
     skeleton: tuple[tuple[int, int], ...]
+    kpt_oks_sigmas: tuple[float, ...] | None = None
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -151,6 +153,11 @@ def validate(doc: Any, source: Path) -> dict:
         pts = _array(_req(kp, "points", source, pre + "keypoints."), (len(names), 3), source, pre + "keypoints.points") \
             if names else np.zeros((0, 3))
         del pts
+        sig = kp.get("oks_sigmas")
+        if sig is not None and (not isinstance(sig, list) or len(sig) != len(names) or not all(
+                isinstance(v, (int, float)) and not isinstance(v, bool) and np.isfinite(v) and v > 0 for v in sig)):
+            raise InputError(f"expected {len(names)} positive numbers (one per keypoint)", file=source,
+                             field=pre + "keypoints.oks_sigmas")
         for j, pair in enumerate(c.get("skeleton", [])):
             if (not isinstance(pair, list) or len(pair) != 2
                     or not all(isinstance(k, int) and 1 <= k <= len(names) for k in pair)):
@@ -204,7 +211,9 @@ def load(name_or_path: str | Path) -> ObjectModel:
             normal = normal / np.linalg.norm(normal)
         classes.append(ObjectClass(name=str(c["name"]), view_normal_obj=normal,
                                    keypoint_names=tuple(str(n) for n in kp["names"]), keypoints_obj=pts,
-                                   skeleton=tuple(tuple(int(k) for k in pair) for pair in c.get("skeleton", []))))
+                                   skeleton=tuple(tuple(int(k) for k in pair) for pair in c.get("skeleton", [])),
+                                   kpt_oks_sigmas=None if kp.get("oks_sigmas") is None
+                                   else tuple(float(v) for v in kp["oks_sigmas"])))
     sym = doc.get("symmetry") or {}
     disc = np.asarray(sym.get("discrete", []) or np.zeros((0, 4, 4)), dtype=np.float64).reshape(-1, 4, 4).copy()
     disc[:, :3, 3] *= s

@@ -27,8 +27,11 @@ def categories(models: list[ObjectModel]) -> tuple[list[dict], dict[tuple[int, i
         for ci, c in enumerate(m.classes):
             cid = len(cats) + 1
             ids[(mi, ci)] = cid
-            cats.append({"id": cid, "name": c.name, "supercategory": m.name,
-                         "keypoints": list(c.keypoint_names), "skeleton": [list(e) for e in c.skeleton]})
+            cat = {"id": cid, "name": c.name, "supercategory": m.name,
+                   "keypoints": list(c.keypoint_names), "skeleton": [list(e) for e in c.skeleton]}
+            if c.kpt_oks_sigmas is not None:
+                cat["kpt_oks_sigmas"] = list(c.kpt_oks_sigmas)
+            cats.append(cat)
     return cats, ids
 
 

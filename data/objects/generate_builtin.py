@@ -14,6 +14,14 @@ import yaml
 
 HERE = Path(__file__).resolve().parent
 
+# COCO OKS sigma of every built-in keypoint (evaluate: OKS = exp(-d^2 / (2 area (2 sigma)^2))).
+# The keypoints are exact rendered corners (and the cuboid centre), not a person's clicks, so they
+# get a tighter sigma than the 1/K Ultralytics assumes for custom keypoints (0.25 for 4 corners);
+# 0.05 lies within COCO's human range (eyes 0.025 ... hips 0.107). For a 100 x 60 px pack (area
+# 6000 px^2) OKS 0.5 is a 9 px error and OKS 0.95 a 2.5 px error, so keypoint mAP50-95 rewards
+# pixel-level corners, which is what a pose from four corners needs.
+OKS_SIGMA = 0.05
+
 
 def box_faces(size, atlas=None):
     """Quads of an axis-aligned box centred at the origin, with UVs.
@@ -151,9 +159,10 @@ def make_usb_pack() -> None:
         "mass_kg": 0.035, "friction": 0.5,
         "classes": [
             {"name": "usb_pack_front", "view_normal_obj": [0, 0, 1],
-             "keypoints": {"names": list(names), "points": front}, "skeleton": [list(e) for e in skel]},
+             "keypoints": {"names": list(names), "points": front, "oks_sigmas": [OKS_SIGMA] * len(names)},
+             "skeleton": [list(e) for e in skel]},
             {"name": "usb_pack_back", "view_normal_obj": [0, 0, -1],
-             "keypoints": {"names": names, "points": back}, "skeleton": skel},
+             "keypoints": {"names": names, "points": back, "oks_sigmas": [OKS_SIGMA] * len(names)}, "skeleton": skel},
         ],
         # Symmetries of the shape; the texture tells sides and ends apart.
         "symmetry": {"discrete": [rot180(2), rot180(0), rot180(1)]},
@@ -169,7 +178,8 @@ def make_cuboid(name: str, size, mass_kg: float, color, description: str) -> Non
         "schema": "binpick.object", "schema_version": 1, "name": name, "unit": "m",
         "description": description, "mesh": "mesh.obj", "color_rgb": color,
         "mass_kg": mass_kg, "friction": 0.5,
-        "classes": [{"name": name, "keypoints": {"names": names, "points": pts}, "skeleton": skel}],
+        "classes": [{"name": name, "keypoints": {"names": names, "points": pts, "oks_sigmas": [OKS_SIGMA] * len(names)},
+                     "skeleton": skel}],
         "symmetry": {"discrete": box_symmetries(size)},
     })
 
@@ -220,7 +230,8 @@ def make_l_bracket() -> None:
         "description": "Sheet-metal L-bracket (80 x 40 x 50 mm, 6 mm thick): a concave industrial part for CAD registration.",
         "mesh": "mesh.obj", "collision_mesh": "collision.obj", "color_rgb": [0.62, 0.64, 0.68],
         "mass_kg": 0.09, "friction": 0.4,
-        "classes": [{"name": "l_bracket", "keypoints": {"names": kp_names, "points": kp},
+        "classes": [{"name": "l_bracket", "keypoints": {"names": kp_names, "points": kp,
+                                                      "oks_sigmas": [OKS_SIGMA] * len(kp_names)},
                      "skeleton": [[1, 2], [1, 3], [2, 4], [3, 4], [3, 5], [4, 6], [5, 6]]}],
         # mirror y -> -y is not a proper rotation; the half turn about z swaps ends only with a mirror.
         # The half turn about the x axis is not a symmetry either (the upright leg moves), so none.

@@ -1,0 +1,68 @@
+"""`binpick train`: thin wrapper over binpick_cli.stages.train."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated, Optional
+
+import typer
+
+from binpick_cli.cli import common, console
+
+HELP = """Train the multi-task network (boxes + instance masks + keypoints in one pass) on a dataset.
+
+DATASET is a dataset folder (render-dataset or annotate-convert output), or a split folder with
+train/ and val/ (annotate-convert --split). Defaults follow paper 000: Adam, lr 0.002, input 640,
+no pretrained weights; stops at --epochs, below loss_threshold, or after `patience` epochs without
+a better validation fitness. RUN_DIR gets last.pt (with what --resume needs), best.pt, results.csv
+(every loss part and validation metric per epoch) and results.png. Until the run ends it lives in
+RUN_DIR.partial; `--resume` continues an interrupted run with identical results.
+
+Several processes (GPUs or CPU workers) through PyTorch DDP:
+
+  torchrun --nproc_per_node 2 -m binpick_cli train ds -o run
+
+Examples:
+
+  binpick train data/usb -o runs/usb --imgsz 320 --epochs 50
+
+  binpick train data/splits -o runs/usb --set scale=s --set mosaic=0.5
+
+  binpick train data/usb -o runs/usb --imgsz 320 --epochs 50 --resume
+"""
+
+
+def register(app: typer.Typer) -> None:
+    @app.command("train", help=HELP)
+    def train(
+        dataset: Annotated[Path, typer.Argument(help="Training dataset folder (or a split folder with train/ and val/).")],
+        out: common.Out,
+        val: Annotated[Optional[Path], typer.Option("--val", help="Validation dataset folder.")] = None,
+        epochs: Annotated[Optional[int], typer.Option("--epochs", help="Maximum epochs (param epochs).")] = None,
+        imgsz: Annotated[Optional[int], typer.Option("--imgsz", help="Square input size, a multiple of 32 (param input_size).")] = None,
+        batch_size: Annotated[Optional[int], typer.Option("--batch-size", help="Images per step, all processes together.")] = None,
+        resume: Annotated[bool, typer.Option("--resume", help="Continue the interrupted run in RUN_DIR.partial.")] = False,
+        params_file: common.ParamsFile = None,
+        set_: common.Set = None,
+        print_params: common.PrintParams = False,
+        seed: common.Seed = 0,
+        device: common.Device = "cpu",
+        verbose: common.Verbose = 0,
+        quiet: common.Quiet = False,
+    ) -> None:
+        from binpick_cli.stages import train as stage
+
+        sets = list(set_ or [])
+        for key, value in (("epochs", epochs), ("input_size", imgsz), ("batch_size", batch_size)):
+            if value is not None:
+                sets.append(f"{key}={value}")
+        p = common.resolve(stage.Params, params_file, sets, print_params, verbose, quiet, device)
+        if p is None:
+            return
+        rank0 = stage.world_size() == 1 or int(__import__("os").environ.get("RANK", "0")) == 0
+        with console.progress("training") as bar:
+            result = stage.run(dataset, out, p, seed=seed, device=device, val=val, resume=resume,
+                               progress=bar if rank0 else None, log=console.info if rank0 else None)
+        if rank0:
+            console.info(f"stopped after {result.epochs_done} epochs ({result.stop_reason}); best epoch "
+                         f"{result.best_epoch}; wrote {out}")

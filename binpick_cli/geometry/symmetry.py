@@ -1,0 +1,54 @@
+"""Keypoint permutations from an object's symmetries, for symmetry-aware keypoint loss and matching.
+
+Convention: a permutation row `p` says that the symmetry S (T_obj_from_obj) carries keypoint i onto
+keypoint p[i] (S @ kp_i = kp_p[i]). An instance at pose T looks the same at pose T @ S, under which
+keypoint i sits where keypoint p[i] sits at T; so the equally valid label of a ground truth `gt`
+(K, ...) is `gt[p]`.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+def _match(mapped: np.ndarray, points: np.ndarray, tol_m: float) -> np.ndarray | None:
+    """Index j of the keypoint each mapped point lands on (within tol_m), or None unless a bijection."""
+    if len(points) == 0:
+        return np.zeros(0, np.int64)
+    d = np.linalg.norm(mapped[:, None, :] - points[None, :, :], axis=-1)  # (K, K) m
+    j = np.argmin(d, axis=1)
+    if np.any(d[np.arange(len(points)), j] > tol_m) or len(set(j.tolist())) != len(points):
+        return None
+    return j.astype(np.int64)
+
+
+def keypoint_permutations(points_obj: np.ndarray, symmetries: np.ndarray, tol_m: float = 1e-5) -> np.ndarray:
+    """(P, K) int64: the identity first, then one row per distinct permutation that a symmetry
+    (S, 4, 4) T_obj_from_obj maps the keypoint set (K, 3) m onto. Symmetries that move a keypoint
+    off the set (e.g. a half turn that carries the front face's corners to the back face) give none.
+    Only discrete symmetries: a continuous axis has no finite permutation set."""
+    pts = np.asarray(points_obj, dtype=np.float64).reshape(-1, 3)
+    k = len(pts)
+    rows = [np.arange(k, dtype=np.int64)]
+    for T in np.asarray(symmetries, dtype=np.float64).reshape(-1, 4, 4):
+        p = _match(pts @ T[:3, :3].T + T[:3, 3], pts, tol_m)
+        if p is not None and not any(np.array_equal(p, r) for r in rows):
+            rows.append(p)
+    return np.stack(rows)
+
+
+def mirror_flip_index(points_obj: np.ndarray, tol_m: float = 1e-5) -> np.ndarray | None:
+    """(K,) int64: the keypoint that keypoint i becomes after a horizontal image flip, or None.
+
+    A flipped image shows the mirror image of the part; it labels like the part itself only if a
+    reflection of the object maps the keypoints onto each other. Tries the reflections through the
+    object's x = 0, y = 0 and z = 0 planes in that order and returns the first that maps the set
+    onto itself (a reflection, so the result is an involution)."""
+    pts = np.asarray(points_obj, dtype=np.float64).reshape(-1, 3)
+    for axis in range(3):
+        mirror = np.ones(3)
+        mirror[axis] = -1.0
+        p = _match(pts * mirror, pts, tol_m)
+        if p is not None:
+            return p
+    return None

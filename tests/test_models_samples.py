@@ -1,0 +1,106 @@
+"""Training samples: letterbox, augmentation and collation keep image, masks, boxes and keypoints
+consistent (exact ground truth from a drawn rectangle)."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from binpick_cli.models import samples
+from binpick_cli.models.preprocess import PAD_VALUE
+
+
+def rect_sample(h=60, w=100, box=(20.0, 10.0, 60.0, 40.0), cls=0) -> samples.Sample:
+    """One white rectangle on black; keypoints at its corners TL, TR, BR, BL (COCO continuous px)."""
+    x0, y0, x1, y1 = box
+    img = np.zeros((h, w, 3), np.uint8)
+    img[int(y0):int(y1), int(x0):int(x1)] = 255
+    mask = (img[..., 0] > 0).astype(np.uint8)[None]
+    kp = np.array([[[x0, y0, 2], [x1, y0, 2], [x1, y1, 2], [x0, y1, 2]]], dtype=np.float64)
+    return samples.Sample(image=img, cls=np.array([cls]), boxes_xyxy=np.array([box], float), kpts=kp, masks=mask)
+
+
+FLIP = np.array([[1, 0, 3, 2]])  # mirror: TL <-> TR, BR <-> BL
+
+
+def test_letterbox_maps_everything_alike():
+    s = samples.prepare(rect_sample(), 64, None, samples.NO_AUGMENT, None)
+    # 100x60 -> scale 0.64, 64x38 inside, padded 13 rows on top
+    sc, pad_y = 0.64, 13
+    np.testing.assert_allclose(s.boxes_xyxy[0], [20 * sc, 10 * sc + pad_y, 60 * sc, 40 * sc + pad_y], atol=1e-9)
+    np.testing.assert_allclose(s.kpts[0, :, :2], [[12.8, 19.4], [38.4, 19.4], [38.4, 38.6], [12.8, 38.6]], atol=1e-9)
+    assert s.image.shape == (64, 64, 3) and s.masks.shape == (1, 16, 16)
+    assert (s.image[:pad_y - 1] == PAD_VALUE).all() and s.image[30, 25, 0] == 255
+    ys, xs = np.nonzero(s.masks[0])
+    # the mask at 1/4 resolution covers the box to within one coarse cell
+    np.testing.assert_allclose([xs.min() * 4, ys.min() * 4, (xs.max() + 1) * 4, (ys.max() + 1) * 4],
+                               s.boxes_xyxy[0], atol=4.0)
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_augmented_geometry_stays_consistent(seed):
+    p = dataclasses.replace(samples.AugmentParams(), fliplr=0.5, scale=0.4, translate=0.15)
+    s = samples.prepare(rect_sample(), 128, np.random.default_rng(seed), p, FLIP)
+    if not len(s.cls):
+        return
+    box = s.boxes_xyxy[0]
+    kp = s.kpts[0]
+    vis = kp[:, 2] > 0
+    # keypoints stay the rectangle's corners, in TL, TR, BR, BL order even after a flip
+    if vis.all():
+        np.testing.assert_allclose(kp[[0, 3], 0], box[0], atol=1e-6)
+        np.testing.assert_allclose(kp[[1, 2], 0], box[2], atol=1e-6)
+        np.testing.assert_allclose(kp[[0, 1], 1], box[1], atol=1e-6)
+        np.testing.assert_allclose(kp[[2, 3], 1], box[3], atol=1e-6)
+    ys, xs = np.nonzero(s.masks[0])
+    np.testing.assert_allclose([xs.min() * 4, ys.min() * 4, (xs.max() + 1) * 4, (ys.max() + 1) * 4], box, atol=4.0)
+    # the bright pixels of the image are where the box says (photometric changes keep the contrast)
+    inner = s.image[int(box[1]) + 2:int(box[3]) - 2, int(box[0]) + 2:int(box[2]) - 2].astype(float).mean()
+    assert inner > s.image.astype(float).mean()
+
+
+def test_augmentation_is_a_function_of_the_rng():
+    p = samples.AugmentParams()
+    a = samples.prepare(rect_sample(), 64, np.random.default_rng(5), p, FLIP)
+    b = samples.prepare(rect_sample(), 64, np.random.default_rng(5), p, FLIP)
+    c = samples.prepare(rect_sample(), 64, np.random.default_rng(6), p, FLIP)
+    assert np.array_equal(a.image, b.image) and np.array_equal(a.kpts, b.kpts)
+    assert not np.array_equal(a.image, c.image)
+
+
+def test_instances_pushed_out_of_view_are_dropped():
+    p = dataclasses.replace(samples.NO_AUGMENT, translate=0.0)
+    s = rect_sample(box=(0.0, 0.0, 4.0, 60.0))
+    M = np.array([[1.0, 0, -3.5], [0, 1.0, 0]])  # only half a pixel column stays in view
+    out = samples.warp(s, M, 64, None, p)
+    assert len(out.cls) == 0 and out.kpts.shape == (0, 4, 3) and out.masks.shape == (0, 16, 16)
+
+
+def test_keypoints_leaving_the_image_become_unlabelled():
+    s = rect_sample(box=(20.0, 10.0, 60.0, 40.0))
+    M = np.array([[1.0, 0, -30.0], [0, 1.0, 0]])  # the left corners fall off the image
+    out = samples.warp(s, M, 64, None, samples.NO_AUGMENT)
+    np.testing.assert_array_equal(out.kpts[0, :, 2], [0, 2, 2, 0])
+    assert (out.kpts[0, [0, 3]] == 0).all()
+
+
+def test_mosaic_keeps_every_instance_in_its_quadrant():
+    parts = [rect_sample(cls=i) for i in range(4)]
+    m = samples.mosaic4(parts, 128)
+    assert sorted(m.cls.tolist()) == [0, 1, 2, 3] and m.masks.shape == (4, 128, 128)
+    for c, box in zip(m.cls, m.boxes_xyxy):
+        qx, qy = c % 2, c // 2
+        assert qx * 64 <= box[0] < box[2] <= (qx + 1) * 64 and qy * 64 <= box[1] < box[3] <= (qy + 1) * 64
+        ys, xs = np.nonzero(m.masks[list(m.cls).index(c)])
+        np.testing.assert_allclose([xs.min(), ys.min(), xs.max() + 1, ys.max() + 1], box, atol=1.0)
+
+
+def test_collate_layout():
+    a = samples.prepare(rect_sample(), 64, None, samples.NO_AUGMENT, None)
+    b = samples.prepare(rect_sample(box=(5.0, 5.0, 30.0, 30.0), cls=1), 64, None, samples.NO_AUGMENT, None)
+    imgs, t = samples.collate([a, b])
+    assert imgs.shape == (2, 3, 64, 64) and float(imgs.max()) <= 1.0
+    assert t["batch_idx"].tolist() == [0, 1] and t["cls"].tolist() == [0, 1]
+    assert t["boxes"].shape == (2, 4) and t["kpts"].shape == (2, 4, 3) and t["masks"].shape == (2, 16, 16)

@@ -1,0 +1,181 @@
+"""train: resume equivalence, stopping rules, run-folder contract, DDP on gloo, bad input."""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from binpick_cli.cli.app import main
+from binpick_cli.errors import InputError, StageError
+from binpick_cli.formats import checkpoint as ckpt_fmt
+from binpick_cli.stages import train as stage
+
+REPO = Path(__file__).resolve().parents[1]
+
+TINY = dict(input_size=64, batch_size=2, epochs=2, workers=0, warmup_epochs=0.5, patience=0)
+
+
+def tiny(**kw) -> stage.Params:
+    return stage.Params(**{**TINY, **kw})
+
+
+def cli(*args: str) -> int:
+    try:
+        main(list(args))
+    except SystemExit as e:
+        return int(e.code or 0)
+    return 0
+
+
+def weights(path: Path) -> dict:
+    return ckpt_fmt.load(path).state_dict
+
+
+def test_run_folder_contract(tiny_usb_dataset, tmp_path):
+    out = tmp_path / "run"
+    res = stage.run(tiny_usb_dataset, out, tiny(), seed=1)
+    assert sorted(p.name for p in out.iterdir()) == ["best.pt", "last.pt", "meta.json", "results.csv", "results.png"]
+    assert not stage.partial_dir(out).exists()
+    assert res.epochs_done == 2 and res.stop_reason == "epochs"
+    rows = list(csv.DictReader(open(out / "results.csv")))
+    assert [r["epoch"] for r in rows] == ["1", "2"]
+    for part in ("box", "cls", "dfl", "kpt", "kobj", "seg", "total"):
+        assert np.isfinite(float(rows[-1][f"train/{part}"]))
+    best = ckpt_fmt.load(out / "best.pt")
+    assert best.train is None and best.input_size == 64
+    assert [c["name"] for c in best.categories] == ["usb_pack_front", "usb_pack_back"]
+    # the front class knows the pack's 180-degree turn as a keypoint permutation
+    assert [2, 3, 0, 1] in best.kpt_perms[0]
+    ckpt_fmt.build_model(best)  # enough to rebuild the network alone
+    last = ckpt_fmt.load(out / "last.pt")
+    assert last.train["epoch"] == 2 and last.train["step"] == 0
+    meta = json.loads((out / "meta.json").read_text())
+    assert meta["stage"] == "train" and meta["stop_reason"] == "epochs"
+
+
+class Kill(Exception):
+    pass
+
+
+def test_resume_after_a_kill_mid_epoch_gives_the_same_weights(tiny_usb_dataset, tmp_path):
+    p = tiny(save_every_steps=1, epochs=2)
+    ref = tmp_path / "ref"
+    stage.run(tiny_usb_dataset, ref, p, seed=3)
+
+    out = tmp_path / "run"
+
+    def killer(done, total):
+        if done == 5:  # mid-epoch 2 (3 steps per epoch): step 5 is done but not yet saved
+            raise Kill
+
+    with pytest.raises(Kill):
+        stage.run(tiny_usb_dataset, out, p, seed=3, progress=killer)
+    assert not out.exists() and (stage.partial_dir(out) / "last.pt").is_file()
+    assert ckpt_fmt.load(stage.partial_dir(out) / "last.pt").train["step"] == 1
+    stage.run(tiny_usb_dataset, out, p, seed=3, resume=True)
+    a, b = weights(ref / "last.pt"), weights(out / "last.pt")
+    assert a.keys() == b.keys()
+    for k in a:
+        torch.testing.assert_close(a[k], b[k], rtol=1e-5, atol=1e-6, msg=k)
+    ra = list(csv.DictReader(open(ref / "results.csv")))
+    rb = list(csv.DictReader(open(out / "results.csv")))
+    for x, y in zip(ra, rb):
+        for k in x:
+            if k.startswith("train/") and k != "train/images_per_s":
+                assert float(x[k]) == pytest.approx(float(y[k]), rel=1e-4), k
+
+
+def test_resume_refuses_other_parameters(tiny_usb_dataset, tmp_path):
+    out = tmp_path / "run"
+    with pytest.raises(Kill):
+        stage.run(tiny_usb_dataset, out, tiny(save_every_steps=1), seed=0,
+                  progress=lambda d, t: (_ for _ in ()).throw(Kill) if d == 2 else None)
+    with pytest.raises(InputError, match="differ"):
+        stage.run(tiny_usb_dataset, out, tiny(save_every_steps=1, lr=0.01), seed=0, resume=True)
+    with pytest.raises(InputError, match="nothing to resume|no interrupted run"):
+        stage.run(tiny_usb_dataset, tmp_path / "other", tiny(), seed=0, resume=True)
+
+
+def test_loss_threshold_and_max_steps_stop_early(tiny_usb_dataset, tmp_path):
+    res = stage.run(tiny_usb_dataset, tmp_path / "a", tiny(epochs=5, loss_threshold=1e6), seed=0)
+    assert res.stop_reason == "loss_threshold" and res.epochs_done == 1
+    res = stage.run(tiny_usb_dataset, tmp_path / "b", tiny(epochs=5, max_steps=4), seed=0)
+    assert res.stop_reason == "max_steps" and res.steps_done == 4
+
+
+def test_nan_loss_stops_and_keeps_the_last_good_checkpoint(tiny_usb_dataset, tmp_path, monkeypatch):
+    from binpick_cli.models import loss as loss_mod
+
+    real = loss_mod.MultiTaskLoss.__call__
+    calls = {"n": 0}
+
+    def poisoned(self, out, targets):
+        total, parts = real(self, out, targets)
+        calls["n"] += 1
+        return (total * float("nan") if calls["n"] == 3 else total), parts
+
+    monkeypatch.setattr(loss_mod.MultiTaskLoss, "__call__", poisoned)
+    out = tmp_path / "run"
+    with pytest.raises(StageError, match="loss became nan at epoch 1, step 3"):
+        stage.run(tiny_usb_dataset, out, tiny(save_every_steps=1), seed=0)
+    assert not out.exists()
+    assert ckpt_fmt.load(stage.partial_dir(out) / "last.pt").train["step"] == 2
+
+
+def _copy(ds: Path, dst: Path) -> Path:
+    shutil.copytree(ds, dst)
+    return dst
+
+
+def test_bad_datasets_exit_2_and_leave_nothing(tiny_usb_dataset, tmp_path):
+    coco = json.loads((tiny_usb_dataset / "coco.json").read_text())
+
+    empty = _copy(tiny_usb_dataset, tmp_path / "empty")
+    d = dict(coco, annotations=[])
+    (empty / "coco.json").write_text(json.dumps(d))
+    bad_kp = _copy(tiny_usb_dataset, tmp_path / "badkp")
+    d = json.loads(json.dumps(coco))
+    d["annotations"][0]["keypoints"] = d["annotations"][0]["keypoints"][:9]
+    (bad_kp / "coco.json").write_text(json.dumps(d))
+    broken = _copy(tiny_usb_dataset, tmp_path / "broken")
+    (broken / coco["images"][1]["file_name"]).write_bytes(b"\x89PNG not really")
+    for ds, needle in ((empty, "no annotations"), (bad_kp, "expected 12 values"), (broken, "cannot decode")):
+        out = tmp_path / f"run_{ds.name}"
+        with pytest.raises(InputError, match=needle):
+            stage.run(ds, out, tiny(), seed=0)
+        assert not out.exists() and not stage.partial_dir(out).exists()
+        assert not [p for p in tmp_path.iterdir() if p.name.startswith(f".run_{ds.name}")]
+        assert cli("train", str(ds), "-o", str(out), "--set", "input_size=64", "-q") == 2
+
+
+def test_cli_help_and_tiny_run(tiny_usb_dataset, tmp_path, capsys):
+    assert cli("train", "--help") == 0
+    assert "--resume" in capsys.readouterr().out
+    out = tmp_path / "run"
+    assert cli("train", str(tiny_usb_dataset), "-o", str(out), "--imgsz", "64", "--epochs", "1",
+               "--batch-size", "3", "--set", "workers=0", "-q") == 0
+    assert (out / "best.pt").is_file()
+    assert cli("train", str(tiny_usb_dataset), "-o", str(tmp_path / "x"), "--imgsz", "65") == 2
+
+
+def test_ddp_two_cpu_processes_on_gloo(tiny_usb_dataset, tmp_path):
+    out = tmp_path / "run"
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2", "--master_port", "29531",
+           "-m", "binpick_cli", "train", str(tiny_usb_dataset), "-o", str(out), "--imgsz", "64", "--epochs", "1",
+           "--batch-size", "4", "--set", "workers=0", "-q"]
+    r = subprocess.run(cmd, env=env, cwd=REPO, capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr[-3000:]
+    meta = json.loads((out / "meta.json").read_text())
+    assert meta["world_size"] == 2
+    last = ckpt_fmt.load(out / "last.pt")
+    assert last.train["epoch"] == 1
