@@ -7,13 +7,13 @@ BIN := $(VENV)/bin
 TORCH_PIN ?= torch==2.13.0
 PYTEST_ARGS ?=
 
-.PHONY: setup test demo bench bench-render clean help
+.PHONY: setup test demo bench bench-render bench-network clean help
 
 help:
 	@echo "make setup    create .venv and install binpick with everything it needs"
 	@echo "make test     run the test suite"
 	@echo "make demo     render a small dataset of the default object with preview overlays (demo_out/)"
-	@echo "make bench    run every benchmark (make bench-render: render-dataset only)"
+	@echo "make bench    run every benchmark (make bench-render / bench-network: one stage)"
 
 setup: $(VENV)/.installed
 
@@ -40,10 +40,15 @@ test: setup
 demo: setup
 	$(MAKE) -f pipelines/demo.mk BIN=$(abspath $(BIN))
 
-bench: bench-render
+bench: bench-render bench-network
 
 bench-render: setup
 	$(BIN)/python benchmarks/bench_render.py
+
+# latency (multi-task vs single-task variants), training throughput; add an accuracy entry with
+# BENCH_NETWORK_ARGS="--accuracy-run RUN_DIR --accuracy-val VAL_DATASET --accuracy-name NAME"
+bench-network: setup
+	$(BIN)/python benchmarks/bench_network.py $(BENCH_NETWORK_ARGS)
 
 clean:
 	rm -rf demo_out benchmarks/work .pytest_cache

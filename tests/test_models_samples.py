@@ -104,3 +104,22 @@ def test_collate_layout():
     assert imgs.shape == (2, 3, 64, 64) and float(imgs.max()) <= 1.0
     assert t["batch_idx"].tolist() == [0, 1] and t["cls"].tolist() == [0, 1]
     assert t["boxes"].shape == (2, 4) and t["kpts"].shape == (2, 4, 3) and t["masks"].shape == (2, 16, 16)
+
+
+def test_images_without_instances_and_datasets_without_keypoints():
+    empty = samples.Sample(image=np.zeros((60, 100, 3), np.uint8), cls=np.zeros(0, np.int64),
+                           boxes_xyxy=np.zeros((0, 4)), kpts=np.zeros((0, 4, 3)), masks=np.zeros((0, 60, 100), np.uint8))
+    s = samples.prepare(empty, 64, np.random.default_rng(0), samples.AugmentParams(), FLIP)
+    assert s.kpts.shape == (0, 4, 3) and s.masks.shape == (0, 16, 16)
+    no_kpt = rect_sample()
+    no_kpt.kpts = np.zeros((1, 0, 3))
+    a = samples.prepare(no_kpt, 64, np.random.default_rng(0), samples.AugmentParams(), None)
+    m = samples.mosaic4([no_kpt, empty_like(no_kpt), no_kpt, no_kpt], 64)
+    imgs, t = samples.collate([a, samples.prepare(m, 64, None, samples.NO_AUGMENT, None)])
+    assert t["kpts"].shape == (4, 0, 3) and t["masks"].shape == (4, 16, 16)
+
+
+def empty_like(s: samples.Sample) -> samples.Sample:
+    k = s.kpts.shape[1]
+    return samples.Sample(image=s.image, cls=np.zeros(0, np.int64), boxes_xyxy=np.zeros((0, 4)),
+                          kpts=np.zeros((0, k, 3)), masks=np.zeros((0,) + s.image.shape[:2], np.uint8))

@@ -179,3 +179,32 @@ def test_ddp_two_cpu_processes_on_gloo(tiny_usb_dataset, tmp_path):
     assert meta["world_size"] == 2
     last = ckpt_fmt.load(out / "last.pt")
     assert last.train["epoch"] == 1
+
+
+def test_seg_only_and_keypointless_categories_give_loadable_checkpoints(tiny_usb_dataset, tmp_path):
+    res = stage.run(tiny_usb_dataset, tmp_path / "seg", tiny(epochs=1, tasks=("det", "seg")), seed=0)
+    ck = ckpt_fmt.load(tmp_path / "seg" / "best.pt")
+    assert ck.config.tasks == ("det", "seg") and not any(c.get("keypoints") for c in ck.categories)
+    ckpt_fmt.build_model(ck)
+    assert res.epochs_done == 1
+    # a dataset whose second category has no keypoints: K = 4 slots, the back class uses none
+    ds = _copy(tiny_usb_dataset, tmp_path / "mixed")
+    coco = json.loads((ds / "coco.json").read_text())
+    for c in coco["categories"]:
+        if c["id"] == 2:
+            c["keypoints"], c["skeleton"] = [], []
+            c.pop("kpt_oks_sigmas", None)
+    for a in coco["annotations"]:
+        if a["category_id"] == 2:
+            a["keypoints"], a["num_keypoints"] = [], 0
+    (ds / "coco.json").write_text(json.dumps(coco))
+    shutil.rmtree(ds / "objects")  # no object models: identity permutations, no flips
+    stage.run(ds, tmp_path / "mixed_run", tiny(epochs=1), seed=0)
+    ck = ckpt_fmt.load(tmp_path / "mixed_run" / "best.pt")
+    assert ck.config.num_keypoints == 4 and ck.categories[1]["keypoints"] == []
+
+
+@pytest.mark.parametrize("setting", ["val_every_epochs=0", "lambda_seg=-1", "tasks=[det, det]", "workers=-1"])
+def test_bad_parameters_exit_2(tiny_usb_dataset, tmp_path, setting):
+    assert cli("train", str(tiny_usb_dataset), "-o", str(tmp_path / "run"), "--set", setting, "-q") == 2
+    assert not (tmp_path / "run").exists()

@@ -83,7 +83,7 @@ def validate(d: Any, source: str | Path) -> Checkpoint:
             raise InputError("missing", file=source, field=key)
     try:
         cfg = NetConfig.from_dict(d["config"])
-    except ValueError as e:
+    except (ValueError, TypeError) as e:  # TypeError: e.g. tasks that are not a list
         raise InputError(str(e), file=source, field="config") from None
     cats = d["categories"]
     if not isinstance(cats, list) or len(cats) != cfg.num_classes:
@@ -92,7 +92,7 @@ def validate(d: Any, source: str | Path) -> Checkpoint:
     for i, c in enumerate(cats):
         if not isinstance(c, dict) or not isinstance(c.get("name"), str) or not isinstance(c.get("id"), int):
             raise InputError("expected a COCO category with id and name", file=source, field=f"categories[{i}]")
-        if len(c.get("keypoints", [])) > cfg.num_keypoints:
+        if not isinstance(c.get("keypoints", []), list) or len(c.get("keypoints", [])) > cfg.num_keypoints:
             raise InputError(f"expected at most {cfg.num_keypoints} keypoint names (config.num_keypoints)",
                              file=source, field=f"categories[{i}].keypoints")
     size = d["input_size"]
@@ -104,7 +104,9 @@ def validate(d: Any, source: str | Path) -> Checkpoint:
                          field="kpt_perms")
     k = cfg.num_keypoints
     for i, plist in enumerate(perms):
-        if not isinstance(plist, list) or not plist or any(sorted(p) != list(range(k)) for p in plist):
+        if (not isinstance(plist, list) or not plist or plist[0] != list(range(k))
+                or any(not isinstance(p, list) or any(type(v) is not int for v in p) or sorted(p) != list(range(k))
+                       for p in plist)):
             raise InputError(f"expected permutations of range({k}), identity first", file=source,
                              field=f"kpt_perms[{i}]")
     if not isinstance(d["state_dict"], dict):

@@ -81,13 +81,15 @@ def warp(sample: Sample, M: np.ndarray, size: int, flip_index: np.ndarray | None
     img = cv2.warpAffine(sample.image, _cv_affine(M), (size, size), flags=cv2.INTER_LINEAR,
                          borderMode=cv2.BORDER_CONSTANT, borderValue=(PAD_VALUE,) * 3)
     ms = size // mask_stride
-    Mm = M / mask_stride
     n = len(sample.cls)
     masks = np.zeros((n, ms, ms), dtype=np.uint8)
     for i in range(n):
-        # linear interpolation + 0.5 threshold keeps area-correct edges at the coarse resolution
-        m = cv2.warpAffine(sample.masks[i].astype(np.float32), _cv_affine(Mm), (ms, ms), flags=cv2.INTER_LINEAR,
+        # warped at input resolution, then area-averaged down: a direct warp to the coarse grid
+        # would point-sample (alias) the mask; the 0.5 threshold keeps the area right
+        m = cv2.warpAffine(sample.masks[i].astype(np.float32), _cv_affine(M), (size, size), flags=cv2.INTER_LINEAR,
                            borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+        if mask_stride > 1:
+            m = cv2.resize(m, (ms, ms), interpolation=cv2.INTER_AREA)
         masks[i] = m > 0.5
     corners = sample.boxes_xyxy[:, [0, 1, 2, 1, 2, 3, 0, 3]].reshape(n, 4, 2)
     wc = _warp_points(M, corners.reshape(-1, 2)).reshape(n, 4, 2)
@@ -98,7 +100,7 @@ def warp(sample: Sample, M: np.ndarray, size: int, flip_index: np.ndarray | None
     keep = (wh.min(1) >= params.min_box_px) & (np.prod(wh, 1) >= params.min_visible_fraction * np.maximum(area_full, 1e-9))
     kpts = sample.kpts.copy()
     if kpts.shape[1]:
-        kpts[..., :2] = _warp_points(M, kpts[..., :2].reshape(-1, 2)).reshape(kpts.shape[0], -1, 2)
+        kpts[..., :2] = _warp_points(M, kpts[..., :2].reshape(-1, 2)).reshape(kpts.shape[:-1] + (2,))
         outside = (kpts[..., 0] < 0) | (kpts[..., 0] > size) | (kpts[..., 1] < 0) | (kpts[..., 1] > size)
         kpts[outside | (kpts[..., 2] <= 0)] = 0.0
         if flip_index is not None:
@@ -151,11 +153,10 @@ def mosaic4(samples: list[Sample], size: int) -> Sample:
         img = np.where(cv2.warpAffine(np.ones(s.image.shape[:2], np.uint8), _cv_affine(M), (size, size))[..., None] > 0,
                        sub.image, img)
         parts.append(sub)
-    k = samples[0].kpts.shape[1]
     return Sample(image=img, cls=np.concatenate([p.cls for p in parts]),
-                  boxes_xyxy=np.concatenate([p.boxes_xyxy for p in parts]).reshape(-1, 4),
-                  kpts=np.concatenate([p.kpts for p in parts]).reshape(-1, k, 3),
-                  masks=np.concatenate([p.masks for p in parts]).reshape(-1, size, size))
+                  boxes_xyxy=np.concatenate([p.boxes_xyxy for p in parts]),
+                  kpts=np.concatenate([p.kpts for p in parts]),
+                  masks=np.concatenate([p.masks for p in parts]))
 
 
 def prepare(sample: Sample, size: int, rng: np.random.Generator | None, params: AugmentParams,
@@ -177,14 +178,12 @@ def collate(samples: list[Sample]):
     import torch
 
     imgs = torch.from_numpy(np.stack([s.image.transpose(2, 0, 1) for s in samples])).float().div_(255.0)
-    k = samples[0].kpts.shape[1]
-    ms = samples[0].image.shape[0] // MASK_STRIDE
     bidx = np.concatenate([np.full(len(s.cls), i) for i, s in enumerate(samples)]).astype(np.int64)
     targets = {
         "batch_idx": torch.from_numpy(bidx),
         "cls": torch.from_numpy(np.concatenate([s.cls for s in samples]).astype(np.int64)),
-        "boxes": torch.from_numpy(np.concatenate([s.boxes_xyxy for s in samples]).reshape(-1, 4).astype(np.float32)),
-        "kpts": torch.from_numpy(np.concatenate([s.kpts for s in samples]).reshape(-1, k, 3).astype(np.float32)),
-        "masks": torch.from_numpy(np.concatenate([s.masks for s in samples]).reshape(-1, ms, ms).astype(np.float32)),
+        "boxes": torch.from_numpy(np.concatenate([s.boxes_xyxy for s in samples]).astype(np.float32)),
+        "kpts": torch.from_numpy(np.concatenate([s.kpts for s in samples]).astype(np.float32)),
+        "masks": torch.from_numpy(np.concatenate([s.masks for s in samples]).astype(np.float32)),
     }
     return imgs, targets

@@ -111,6 +111,16 @@ class Params:
                 raise ValueError(f"{name}: expected a probability in [0, 1], got {getattr(self, name)}")
         if self.in_channels != 3:
             raise ValueError("in_channels: only RGB (3) datasets are supported so far")
+        if len(set(self.tasks)) != len(self.tasks):
+            raise ValueError(f"tasks: expected distinct names, got {list(self.tasks)}")
+        for name in ("val_every_epochs", "tal_topk"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name}: expected >= 1, got {getattr(self, name)}")
+        for name in ("workers", "max_steps", "save_every_steps", "patience", "max_time_s", "loss_threshold",
+                     "warmup_epochs", "weight_decay", "kpt_loss_sigma", "lambda_box", "lambda_cls", "lambda_dfl",
+                     "lambda_kpt", "lambda_kobj", "lambda_seg"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"{name}: expected >= 0, got {getattr(self, name)}")
 
     def augment(self):
         from binpick_cli.models.samples import AugmentParams
@@ -233,7 +243,8 @@ def load_train_set(root: str | Path, categories: list[dict] | None = None, check
     kpt_perms, flips = [], []
     for i, c in enumerate(cats):
         k_c = len(c.get("keypoints", []))
-        rows = np.asarray(perms_by_cat.get(c["id"], np.arange(k_c)[None]), dtype=np.int64).reshape(-1, k_c)
+        rows = np.asarray(perms_by_cat.get(c["id"], np.arange(k_c)[None]), dtype=np.int64)
+        rows = rows.reshape(len(rows), k_c)
         full = np.tile(np.arange(K), (len(rows), 1))
         full[:, :k_c] = rows
         kpt_perms.append(full.tolist())
@@ -419,9 +430,13 @@ def _make_optimizer(model, p: Params):
 
 
 def _checkpoint(model_ema, ts: TrainSet, cfg, p: Params, train_state: dict | None):
+    cats, perms = ts.categories, ts.kpt_perms
+    if not cfg.has_kpt:  # a model without the keypoint head predicts none: say so
+        drop = ("keypoints", "skeleton", "kpt_oks_sigmas", "flip_pairs")
+        cats = [{k: v for k, v in c.items() if k not in drop} for c in cats]
+        perms = [[[]] for _ in cats]
     return ckpt_fmt.Checkpoint(config=cfg, state_dict={k: v.detach().cpu().clone() for k, v in model_ema.state_dict().items()},
-                               categories=ts.categories, input_size=p.input_size, kpt_perms=ts.kpt_perms,
-                               train=train_state)
+                               categories=cats, input_size=p.input_size, kpt_perms=perms, train=train_state)
 
 
 def _validate(ema_model, val: TrainSet, p: Params, device, criterion, seed: int) -> dict[str, float]:
@@ -447,8 +462,8 @@ def _validate(ema_model, val: TrainSet, p: Params, device, criterion, seed: int)
             batch = [prepare(read_sample(val, r), p.input_size, None, NO_AUGMENT, None) for r in recs]
             imgs, targets = collate(batch)
             imgs = imgs.to(device)
-            _, parts = criterion(ema_model(imgs), {k: v.to(device) for k, v in targets.items()})
-            for k, v in parts.items():
+            total, parts = criterion(ema_model(imgs), {k: v.to(device) for k, v in targets.items()})
+            for k, v in {**parts, "total": total}.items():
                 sums[k] = sums.get(k, 0.0) + float(v) * len(recs)
             n += len(recs)
             pred, proto = export(imgs)
@@ -556,32 +571,44 @@ def compute(train_set: TrainSet, val_set: TrainSet | None, p: Params, work_dir: 
     data = _TorchData(train_set, p.input_size, seed, p.augment(), train=True)
     n = len(train_set.images)
     per_rank_bs = max(p.batch_size // world, 1)
-    steps_per_epoch = math.ceil(math.ceil(n / world) / per_rank_bs)
+    per_rank_n = math.ceil(n / world)
+    steps_per_epoch = math.ceil(per_rank_n / per_rank_bs)
     total_steps = p.epochs * steps_per_epoch
     if p.max_steps:
         total_steps = min(total_steps, p.max_steps)
     csv_path = work_dir / "results.csv"
-    stop_reason = "epochs"
+    stop_reason = "epochs"  # also when resuming a run whose epochs are all done
     steps_done = start_epoch * steps_per_epoch + start_step
 
-    def save_last(epoch: int, step: int) -> None:
+    def save_last(epoch: int, step: int, partial: dict | None = None) -> None:
         if rank:
             return
         state = {"model": {k: v.detach().cpu().clone() for k, v in model.state_dict().items()},
                  "ema": {k: v.detach().cpu().clone() for k, v in ema.module.state_dict().items()},
-                 "ema_updates": ema.updates, "optimizer": optimizer.state_dict(), "epoch": epoch, "step": step,
-                 "history": history, "best_fitness": best_fitness, "best_epoch": best_epoch,
-                 "params": params_mod.to_dict(p), "seed": seed}
+                 "ema_updates": ema.updates, "optimizer": optimizer.state_dict(), "scaler": scaler.state_dict(),
+                 "epoch": epoch, "step": step, "history": history, "best_fitness": best_fitness,
+                 "best_epoch": best_epoch, "params": _resume_key(p), "seed": seed,
+                 # the epoch's running sums so far, so a resumed epoch logs the same means
+                 "partial_sums": partial}
         ckpt_fmt.save(work_dir / "last.pt", _checkpoint(ema.module, train_set, cfg, p, state))
 
+    def fail(msg: str):
+        have = (work_dir / "last.pt").is_file()
+        raise StageError(msg + (f"; the last good checkpoint is {work_dir / 'last.pt'}" if have else
+                                "; no checkpoint was saved yet") + "; try a lower lr")
+
+    if resume is not None and resume.get("scaler"):
+        scaler.load_state_dict(resume["scaler"])
     t_start = time.perf_counter()
     for epoch in range(start_epoch, p.epochs):
+        # every rank gets ceil(n / world) samples (the order wrapped around, as DistributedSampler
+        # does), so all ranks run the same number of steps and no collective waits forever
         order = epoch_order(seed, epoch, n)
-        mine = order[rank::world]
+        padded = np.resize(order, per_rank_n * world)
+        mine = padded[rank::world]
         batches = [[(epoch, int(world * (b * per_rank_bs + j) + rank), int(idx))
                     for j, idx in enumerate(mine[b * per_rank_bs:(b + 1) * per_rank_bs])]
                    for b in range(steps_per_epoch)]
-        batches = [b for b in batches if b]
         first = start_step if epoch == start_epoch else 0
         loader = torch.utils.data.DataLoader(data, batch_sampler=batches[first:], collate_fn=_collate,
                                              num_workers=p.workers, persistent_workers=False)
@@ -604,14 +631,17 @@ def compute(train_set: TrainSet, val_set: TrainSet | None, p: Params, work_dir: 
             with torch.autocast(device_type=dev.type, dtype=torch.float16, enabled=use_amp):
                 out = net(imgs)
                 loss, parts = criterion(out, targets)
+            where = f"at epoch {epoch + 1}, step {bi + 1}"
             if not torch.isfinite(loss):
-                raise StageError(f"loss became {float(loss.detach())} at epoch {epoch + 1}, step {bi + 1} "
-                                 f"({', '.join(f'{k}={float(v):.4g}' for k, v in parts.items())}); the last good "
-                                 f"checkpoint is {work_dir / 'last.pt'}; try a lower lr")
+                fail(f"loss became {float(loss.detach())} {where} "
+                     f"({', '.join(f'{k}={float(v):.4g}' for k, v in parts.items())})")
             optimizer.zero_grad(set_to_none=True)
             scaler.scale(loss).backward()
             scaler.unscale_(optimizer)
-            torch.nn.utils.clip_grad_norm_(model.parameters(), p.grad_clip_norm)
+            grad_norm = torch.nn.utils.clip_grad_norm_(model.parameters(), p.grad_clip_norm)
+            if not use_amp and not torch.isfinite(grad_norm):
+                # (with AMP the scaler skips such steps and lowers its scale instead)
+                fail(f"gradients became {float(grad_norm)} {where}")
             scaler.step(optimizer)
             scaler.update()
             ema.update(model)
@@ -624,13 +654,15 @@ def compute(train_set: TrainSet, val_set: TrainSet | None, p: Params, work_dir: 
             if progress and not rank:
                 progress(steps_done, total_steps)
             if p.save_every_steps and (bi + 1) % p.save_every_steps == 0 and bi + 1 < len(batches):
-                save_last(epoch, bi + 1)
-                if not rank:
-                    # the epoch's running means so far, so a resumed epoch logs the same figures
-                    _save_partial_sums(work_dir, sums, counted)
+                save_last(epoch, bi + 1, {"sums": dict(sums), "counted": counted})
             if p.max_steps and steps_done >= p.max_steps:
                 break
         elapsed = time.perf_counter() - t0
+        if world > 1:  # the logged losses are the mean over all ranks' steps
+            t = torch.tensor([sums[k] for k in (*LOSS_PARTS, "total")] + [counted, images_seen], dtype=torch.float64)
+            dist.all_reduce(t)
+            sums = dict(zip((*LOSS_PARTS, "total"), t[:-2].tolist()))
+            counted, images_seen = int(t[-2]), int(t[-1])
         row: dict[str, Any] = {"epoch": epoch + 1, "lr": optimizer.param_groups[1]["lr"]}
         for k in (*criterion_parts(cfg), "total"):
             row[f"train/{k}"] = sums[k] / max(counted, 1)
@@ -638,38 +670,51 @@ def compute(train_set: TrainSet, val_set: TrainSet | None, p: Params, work_dir: 
         if val_set is not None and not rank and ((epoch + 1) % p.val_every_epochs == 0 or epoch + 1 == p.epochs):
             row.update(_validate(ema.module, val_set, p, dev, criterion, seed))
         fitness = _fitness({k: v for k, v in row.items() if k.startswith("val/")}, row["train/total"])
+        stop_reason = None
+        if p.max_steps and steps_done >= p.max_steps:
+            stop_reason = "max_steps"
+        elif p.max_time_s and time.perf_counter() - t_start >= p.max_time_s:
+            stop_reason = "max_time"
+        elif p.loss_threshold and row["train/total"] < p.loss_threshold:
+            stop_reason = "loss_threshold"
+        improved = fitness > best_fitness
+        if world > 1:  # rank 0 decides (it alone validates, and clocks differ): all ranks follow
+            code = STOP_REASONS.index(stop_reason) if stop_reason else -1
+            t = torch.tensor([fitness, float(improved), float(code)], dtype=torch.float64)
+            dist.broadcast(t, 0)
+            fitness, improved, code = float(t[0]), bool(t[1]), int(t[2])
+            stop_reason = STOP_REASONS[code] if code >= 0 else None
         row["fitness"] = fitness
         history.append(row)
-        if world > 1:
-            dist.barrier()
-        if fitness > best_fitness:
+        if improved:
             best_fitness, best_epoch = fitness, epoch + 1
             if not rank:
                 ckpt_fmt.save(work_dir / "best.pt", _checkpoint(ema.module, train_set, cfg, p, None))
-        save_last(epoch + 1, 0)
-        if not rank:
+        if stop_reason is None and p.patience and epoch + 1 - best_epoch >= p.patience:
+            stop_reason = "patience"
+        if not rank:  # the CSV first: a kill after last.pt must not lose this row
             _write_csv(csv_path, history)
-            (work_dir / "partial_sums.json").unlink(missing_ok=True)
+        save_last(epoch + 1, 0)
         log(f"epoch {epoch + 1}/{p.epochs}: loss {row['train/total']:.4f} "
             + " ".join(f"{k[6:]} {v:.3f}" for k, v in row.items() if k.startswith("train/") and k[6:] in LOSS_PARTS)
             + "".join(f", {k[4:]} {v:.3f}" for k, v in row.items() if k.endswith("_mAP50"))
             + f", {row['train/images_per_s']:.1f} img/s")
-        if p.max_steps and steps_done >= p.max_steps:
-            stop_reason = "max_steps"
+        if stop_reason:
             break
-        if p.max_time_s and time.perf_counter() - t_start >= p.max_time_s:
-            stop_reason = "max_time"
-            break
-        if p.loss_threshold and row["train/total"] < p.loss_threshold:
-            stop_reason = "loss_threshold"
-            break
-        if p.patience and epoch + 1 - best_epoch >= p.patience:
-            stop_reason = "patience"
-            break
+    else:
+        stop_reason = "epochs"
     if world > 1:
         dist.barrier()
     return TrainResult(epochs_done=len(history), steps_done=steps_done, stop_reason=stop_reason, history=history,
                        best_epoch=best_epoch, best_fitness=best_fitness)
+
+
+STOP_REASONS = ("epochs", "max_steps", "max_time", "loss_threshold", "patience")
+
+
+def _resume_key(p: Params) -> dict:
+    """What a resumed run must share with the interrupted one (workers changes no result)."""
+    return {k: v for k, v in params_mod.to_dict(p).items() if k != "workers"}
 
 
 def criterion_parts(cfg) -> tuple[str, ...]:
@@ -679,10 +724,6 @@ def criterion_parts(cfg) -> tuple[str, ...]:
     if cfg.has_seg:
         parts.append("seg")
     return tuple(parts)
-
-
-def _save_partial_sums(work_dir: Path, sums: dict, counted: int) -> None:
-    write_json(work_dir / "partial_sums.json", {"sums": sums, "counted": counted})
 
 
 def _write_csv(path: Path, history: list[dict]) -> None:
@@ -743,8 +784,6 @@ def run(dataset: str | Path, out: str | Path, params: Params, seed: int = 0, dev
         log: Callable[[str], None] | None = None) -> TrainResult:
     """Train on DATASET (optionally validate on VAL) into the run folder OUT: last.pt, best.pt,
     results.csv, results.png, meta.json. Interrupted runs stay in OUT.partial for --resume."""
-    import torch
-
     out = Path(out)
     train_dir, val_dir = _split_dirs(Path(dataset), Path(val) if val else None)
     rank = int(os.environ.get("RANK", "0"))
@@ -761,14 +800,9 @@ def run(dataset: str | Path, out: str | Path, params: Params, seed: int = 0, dev
             raise InputError("checkpoint holds no training state", file=last, field="train")
         state = dict(ck.train)
         saved = state.get("params", {})
-        if saved != params_mod.to_dict(params) or state.get("seed") != seed:
+        if saved != _resume_key(params) or state.get("seed") != seed:
             raise InputError("parameters or seed differ from the interrupted run's; resume with the same ones",
                              file=last, field="train.params")
-        partial = work / "partial_sums.json"
-        if partial.is_file() and state["step"]:
-            import json
-
-            state["partial_sums"] = json.loads(partial.read_text())
     ts = load_train_set(train_dir)
     vs = load_train_set(val_dir, categories=ts.categories) if val_dir else None
     # fail on undecodable images before any work
@@ -799,8 +833,13 @@ def world_size() -> int:
 
 
 def read_header_check(rec: ImageRecord) -> None:
+    """Decode once before training, so a bad image stops the run at once with its name (not
+    mid-epoch, from inside a data-loader worker)."""
     import cv2
 
     img = cv2.imread(str(rec.path), cv2.IMREAD_UNCHANGED)
     if img is None:
         raise InputError("cannot decode the image", file=rec.path)
+    if img.shape[:2] != (rec.height, rec.width):
+        raise InputError(f"image is {img.shape[1]}x{img.shape[0]}, coco.json says {rec.width}x{rec.height}",
+                         file=rec.path, field="width/height")

@@ -1,0 +1,246 @@
+"""Benchmark of the multi-task network (paper 000 Tables 2 and 3), measured side by side in one run.
+
+1. Latency at batch 1, 640 and 320 px, on this CPU: the multi-task model (boxes + masks +
+   keypoints), the seg-only and pose-only variants built by the same code, and the two single-task
+   models run in sequence. Forward pass alone (ExportModule: network + decode), and full `infer`
+   (letterbox + forward + NMS / mask / keypoint post-processing + RLE encoding) on rendered
+   640x480 frames. Full infer uses the shipped checkpoint's predictions so the number of
+   detections is realistic; each single-task variant post-processes the same detections with only
+   the fields it has (masks or keypoints). Goal: multi-task <= 0.60x the sequential pair and
+   <= 1.15x seg-only. Parameters and GFLOPs of each variant.
+2. Training throughput (images/s) at 320 on CPU: `train` on a rendered usb_pack dataset for a
+   fixed number of steps (batch 16), the first steps excluded.
+3. Accuracy (--accuracy-run RUN --accuracy-val VAL [NAME]): evaluates a finished training run
+   (best.pt) on a held-out rendered set through `infer` + `evaluate`, and reports box, mask and
+   keypoint P / R / mAP50 / mAP50-95 next to paper 000 Table 1's numbers.
+
+Writes benchmarks/results/network.json (merging accuracy entries from earlier runs).
+
+Usage: .venv/bin/python benchmarks/bench_network.py [--repeats N] [--model data/models/usb_pack.pt]
+       [--accuracy-run RUN_DIR --accuracy-val VAL_DATASET --accuracy-name usb_pack]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import shutil
+import statistics
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+HERE = Path(__file__).resolve().parent
+REPO = HERE.parent
+sys.path.insert(0, str(REPO))
+
+RESULTS = HERE / "results" / "network.json"
+PAPER_TABLE1 = {"bbox": {"P": 0.953, "R": 0.952, "mAP50": 0.954}, "segm": {"P": 0.871, "R": 0.872, "mAP50": 0.800},
+                "keypoints": {"P": 0.901, "R": 0.864, "mAP50": 0.926}}
+GOALS = {"bbox": 0.97, "segm": 0.90, "keypoints": 0.95}
+
+
+def _median_ms(fn, repeats: int) -> float:
+    fn()  # warm-up
+    fn()
+    ts = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        ts.append(time.perf_counter() - t0)
+    return 1e3 * statistics.median(ts)
+
+
+def variants(nc: int, k: int):
+    import torch
+
+    from binpick_cli.models.config import NetConfig
+    from binpick_cli.models.net import ExportModule, MultiTaskNet
+
+    out = {}
+    for name, tasks in (("multitask", ("det", "seg", "kpt")), ("seg_only", ("det", "seg")), ("pose_only", ("det", "kpt"))):
+        torch.manual_seed(0)
+        net = MultiTaskNet(NetConfig(num_classes=nc, num_keypoints=k if "kpt" in tasks else 0, tasks=tasks)).eval()
+        out[name] = (net, ExportModule(net).eval())
+    return out
+
+
+def latency(repeats: int, frames: list[np.ndarray], model_path: Path | None) -> dict:
+    """Forward and full-infer latency (ms, median) per variant and size."""
+    import torch
+
+    from binpick_cli.models.net import count_params, gflops
+    from binpick_cli.models.postprocess import postprocess
+    from binpick_cli.models.preprocess import letterbox, to_tensor_layout
+    from binpick_cli.stages import infer as infer_stage
+
+    nc, k = 2, 4
+    vs = variants(nc, k)
+    res: dict = {"params": {n: count_params(net) for n, (net, _) in vs.items()},
+                 "gflops_640": {n: round(gflops(net, 640), 3) for n, (net, _) in vs.items()}}
+    trained = infer_stage.load_model(model_path) if model_path and model_path.is_file() else None
+    for size in (640, 320):
+        x = torch.from_numpy(np.stack([to_tensor_layout(letterbox(frames[0], size)[0])]))
+        fwd = {}
+        with torch.inference_mode():
+            for name, (_, exp) in vs.items():
+                fwd[name] = _median_ms(lambda e=exp: e(x), repeats)
+            seg, pose = vs["seg_only"][1], vs["pose_only"][1]
+            fwd["sequential_seg_then_pose"] = _median_ms(lambda: (seg(x), pose(x)), repeats)
+        # full infer: the same realistic detections for every variant (from the trained model where
+        # shipped, else from the untrained multi-task net at a threshold that keeps ~20 per frame)
+        if trained is not None and trained.input_size != size:
+            src = infer_stage.load_model(model_path, input_size=size)
+        else:
+            src = trained
+        per_frame = []
+        for img in frames:
+            square, lb = letterbox(img, size)
+            xt = to_tensor_layout(square)[None]
+            if src is not None:
+                pred, proto = src.forward(xt)
+                conf = 0.25
+            else:
+                with torch.inference_mode():
+                    pred, proto = (t.numpy() for t in vs["multitask"][1](torch.from_numpy(xt)))
+                conf = float(np.sort(pred[0, :, 4:4 + nc].max(1))[-20])
+            per_frame.append((img, xt, lb, pred, proto, conf))
+        A = per_frame[0][3].shape[1]
+        n_det = []
+
+        def post(pred, proto, lb, conf, drop_kpt: bool, drop_seg: bool):
+            if drop_kpt:
+                pred = np.concatenate([pred[..., :4 + nc], pred[..., 4 + nc + 3 * k:]], -1)
+            if drop_seg:
+                pred, proto = pred[..., :pred.shape[-1] - proto.shape[1]], proto[:, :0]
+            dets = postprocess(pred, proto, [lb], nc, conf, 0.7, 300)
+            cats = [{"id": i + 1, "name": f"c{i}", "keypoints": [] if drop_kpt else [f"k{j}" for j in range(k)]}
+                    for i in range(nc)]
+            infer_stage.to_results(dets[0], 0, cats)
+            return len(dets[0])
+
+        full = {}
+        with torch.inference_mode():
+            for name, (_, exp) in vs.items():
+                def one(name=name, exp=exp):
+                    for img, xt, lb, pred, proto, conf in per_frame:
+                        sq, lb2 = letterbox(img, size)
+                        exp(torch.from_numpy(to_tensor_layout(sq)[None]))
+                        n = post(pred, proto, lb2, conf, name == "seg_only", name == "pose_only")
+                        if name == "multitask":
+                            n_det.append(n)
+                full[name] = _median_ms(one, max(repeats // 4, 3)) / len(per_frame)
+
+            def seq():
+                for img, xt, lb, pred, proto, conf in per_frame:
+                    sq, lb2 = letterbox(img, size)
+                    t = torch.from_numpy(to_tensor_layout(sq)[None])
+                    vs["seg_only"][1](t)
+                    post(pred, proto, lb2, conf, True, False)
+                    vs["pose_only"][1](t)
+                    post(pred, proto, lb2, conf, False, True)
+            full["sequential_seg_then_pose"] = _median_ms(seq, max(repeats // 4, 3)) / len(per_frame)
+        res[f"forward_ms_{size}"] = {n: round(v, 2) for n, v in fwd.items()}
+        res[f"infer_ms_{size}"] = {n: round(v, 2) for n, v in full.items()}
+        res[f"ratios_{size}"] = {
+            "forward_multitask_vs_sequential": round(fwd["multitask"] / fwd["sequential_seg_then_pose"], 3),
+            "forward_multitask_vs_seg_only": round(fwd["multitask"] / fwd["seg_only"], 3),
+            "infer_multitask_vs_sequential": round(full["multitask"] / full["sequential_seg_then_pose"], 3),
+            "infer_multitask_vs_seg_only": round(full["multitask"] / full["seg_only"], 3)}
+        res[f"detections_per_frame_{size}"] = round(float(np.mean(n_det)), 1) if n_det else 0
+        res[f"anchors_{size}"] = A
+    res["detections_from"] = str(model_path) if trained is not None else "untrained net, top 20 scores"
+    return res
+
+
+def throughput(dataset: Path, steps: int) -> dict:
+    from binpick_cli.stages import train as train_stage
+
+    work = Path(tempfile.mkdtemp(prefix="bench-train-"))
+    try:
+        p = train_stage.Params(input_size=320, batch_size=16, epochs=1, max_steps=2, workers=1, patience=0)
+        t0 = time.perf_counter()
+        train_stage.run(dataset, work / "warm", p, seed=0)
+        warm = time.perf_counter() - t0
+        p = train_stage.Params(input_size=320, batch_size=16, epochs=1, max_steps=2 + steps, workers=1, patience=0)
+        t0 = time.perf_counter()
+        train_stage.run(dataset, work / "run", p, seed=0)
+        total = time.perf_counter() - t0
+    finally:
+        shutil.rmtree(work, ignore_errors=True)
+    # the difference of the two runs removes start-up, checkpointing and the first two steps
+    return {"images_per_s_320_batch16": round(16 * steps / (total - warm), 2), "steps_timed": steps}
+
+
+def accuracy(run_dir: Path, val: Path) -> dict:
+    from binpick_cli.formats import checkpoint as ckpt_fmt
+    from binpick_cli.stages import evaluate as evaluate_stage
+    from binpick_cli.stages import infer as infer_stage
+
+    work = Path(tempfile.mkdtemp(prefix="bench-acc-"))
+    try:
+        infer_stage.run(run_dir / "best.pt", val, work / "pred.json", infer_stage.Params(conf_threshold=0.001))
+        m = evaluate_stage.run(val, work / "pred.json", work / "metrics.json", evaluate_stage.Params())
+    finally:
+        shutil.rmtree(work, ignore_errors=True)
+    meta = json.loads((run_dir / "meta.json").read_text())
+    rows = (run_dir / "results.csv").read_text().splitlines()
+    table = {}
+    for task, d in m["tasks"].items():
+        o = d["overall"]
+        table[task] = {"P": o["P"], "R": o["R"], "mAP50": o["mAP50"], "mAP50_95": o["mAP50_95"],
+                       "per_class": {c["name"]: {k: c.get(k) for k in ("P", "R", "mAP50", "mAP50_95")}
+                                     for c in d.get("classes", [])},
+                       "goal_mAP50": GOALS.get(task), "paper000_table1": PAPER_TABLE1.get(task)}
+    ck = ckpt_fmt.load(run_dir / "best.pt")
+    return {"run": str(run_dir), "val": str(val), "val_images": m["images"], "metrics": table,
+            "epochs_done": meta.get("epochs_done"), "best_epoch": meta.get("best_epoch"),
+            "stop_reason": meta.get("stop_reason"), "train_params": meta.get("params"),
+            "classes": ck.class_names, "csv_rows": len(rows) - 1}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--repeats", type=int, default=20)
+    ap.add_argument("--frames", type=int, default=8)
+    ap.add_argument("--train-steps", type=int, default=12)
+    ap.add_argument("--model", type=Path, default=REPO / "data" / "models" / "usb_pack.pt")
+    ap.add_argument("--accuracy-run", type=Path)
+    ap.add_argument("--accuracy-val", type=Path)
+    ap.add_argument("--accuracy-name", default="usb_pack")
+    ap.add_argument("--skip-speed", action="store_true", help="only the accuracy part")
+    args = ap.parse_args()
+
+    import torch
+
+    from binpick_cli.stages import render_dataset
+    from binpick_cli.stages import infer as infer_stage
+
+    res = json.loads(RESULTS.read_text()) if RESULTS.is_file() else {}
+    res.update({"benchmark": "network", "statistic": "median",
+                "machine": {"cpus": torch.get_num_threads(), "python": platform.python_version(),
+                            "torch": torch.__version__, "platform": platform.platform()}})
+    if not args.skip_speed:
+        work = Path(tempfile.mkdtemp(prefix="bench-net-"))
+        try:
+            ds = work / "ds"
+            render_dataset.run(ds, render_dataset.Params(num_images=max(args.frames, 32), workers=1, preview_images=0), seed=5)
+            frames = [infer_stage.read_image(p) for p in sorted((ds / "rgb").glob("*.png"))[:args.frames]]
+            res["latency"] = latency(args.repeats, frames, args.model)
+            res["training"] = throughput(ds, args.train_steps)
+        finally:
+            shutil.rmtree(work, ignore_errors=True)
+        res["goals"] = {"infer_multitask_vs_sequential": 0.60, "infer_multitask_vs_seg_only": 1.15}
+    if args.accuracy_run:
+        res.setdefault("accuracy", {})[args.accuracy_name] = accuracy(args.accuracy_run, args.accuracy_val)
+    RESULTS.parent.mkdir(parents=True, exist_ok=True)
+    RESULTS.write_text(json.dumps(res, indent=1) + "\n")
+    print(json.dumps({k: v for k, v in res.items() if k in ("latency", "training", "accuracy")}, indent=1))
+
+
+if __name__ == "__main__":
+    main()
