@@ -157,34 +157,58 @@ def latency(repeats: int, frames: list[np.ndarray], model_path: Path | None) -> 
     return res
 
 
-def throughput(dataset: Path, steps: int) -> dict:
+def throughput(dataset: Path, steps: int, batch: int = 16) -> dict:
+    """Training images/s at 320: the time between consecutive steps of the same epoch (so epoch
+    ends, with their checkpoints and data-loader start-up, are not counted), median over steps."""
     from binpick_cli.stages import train as train_stage
 
+    n_images = len(json.loads((dataset / "coco.json").read_text())["images"])
+    per_epoch = -(-n_images // batch)
+    stamps: list[tuple[int, float]] = []
     work = Path(tempfile.mkdtemp(prefix="bench-train-"))
     try:
-        p = train_stage.Params(input_size=320, batch_size=16, epochs=1, max_steps=2, workers=1, patience=0)
-        t0 = time.perf_counter()
-        train_stage.run(dataset, work / "warm", p, seed=0)
-        warm = time.perf_counter() - t0
-        p = train_stage.Params(input_size=320, batch_size=16, epochs=1, max_steps=2 + steps, workers=1, patience=0)
-        t0 = time.perf_counter()
-        train_stage.run(dataset, work / "run", p, seed=0)
-        total = time.perf_counter() - t0
+        p = train_stage.Params(input_size=320, batch_size=batch, epochs=1000, max_steps=steps + 1, workers=1,
+                               patience=0)
+        train_stage.run(dataset, work / "run", p, seed=0, progress=lambda d, t: stamps.append((d, time.perf_counter())))
     finally:
         shutil.rmtree(work, ignore_errors=True)
-    # the difference of the two runs removes start-up, checkpointing and the first two steps
-    return {"images_per_s_320_batch16": round(16 * steps / (total - warm), 2), "steps_timed": steps}
+    dts = [t1 - t0 for (d0, t0), (d1, t1) in zip(stamps, stamps[1:])
+           if (d0 - 1) // per_epoch == (d1 - 1) // per_epoch and d0 > 1]
+    return {"images_per_s_320_batch16": round(batch / statistics.median(dts), 2), "steps_timed": len(dts),
+            "note": "median step time inside one epoch of 640x480 frames with 8-20 parts, the first step "
+                    "excluded; one data-loader worker process, augmentation on"}
+
+
+def _with_sigma(val: Path, dst: Path, sigma_of_k) -> Path:
+    """A view of dataset `val` whose categories carry other OKS sigmas (images and object models
+    linked, not copied)."""
+    dst.mkdir()
+    coco = json.loads((val / "coco.json").read_text())
+    for c in coco["categories"]:
+        if c.get("keypoints"):
+            c["kpt_oks_sigmas"] = [sigma_of_k(len(c["keypoints"]))] * len(c["keypoints"])
+    (dst / "coco.json").write_text(json.dumps(coco))
+    for name in ("rgb", "objects", "frames"):
+        if (val / name).exists():
+            (dst / name).symlink_to((val / name).resolve())
+    return dst
 
 
 def accuracy(run_dir: Path, val: Path) -> dict:
+    """Metrics of best.pt on `val`; keypoints also with Ultralytics' sigma 1/K, the one paper 000's
+    Table 1 was measured with (its tool's default for non-human keypoints)."""
     from binpick_cli.formats import checkpoint as ckpt_fmt
     from binpick_cli.stages import evaluate as evaluate_stage
     from binpick_cli.stages import infer as infer_stage
 
     work = Path(tempfile.mkdtemp(prefix="bench-acc-"))
     try:
+        t0 = time.perf_counter()
         infer_stage.run(run_dir / "best.pt", val, work / "pred.json", infer_stage.Params(conf_threshold=0.001))
+        infer_s = time.perf_counter() - t0
         m = evaluate_stage.run(val, work / "pred.json", work / "metrics.json", evaluate_stage.Params())
+        ul = _with_sigma(val, work / "val_sigma_1_over_k", lambda k: 1.0 / k)
+        m_ul = evaluate_stage.run(ul, work / "pred.json", work / "metrics_ul.json", evaluate_stage.Params())
     finally:
         shutil.rmtree(work, ignore_errors=True)
     meta = json.loads((run_dir / "meta.json").read_text())
@@ -196,8 +220,13 @@ def accuracy(run_dir: Path, val: Path) -> dict:
                        "per_class": {c["name"]: {k: c.get(k) for k in ("P", "R", "mAP50", "mAP50_95")}
                                      for c in d.get("classes", [])},
                        "goal_mAP50": GOALS.get(task), "paper000_table1": PAPER_TABLE1.get(task)}
+    if "keypoints" in m_ul["tasks"]:
+        o = m_ul["tasks"]["keypoints"]["overall"]
+        table["keypoints_sigma_1_over_k"] = {"P": o["P"], "R": o["R"], "mAP50": o["mAP50"], "mAP50_95": o["mAP50_95"],
+                                             "paper000_table1": PAPER_TABLE1["keypoints"]}
     ck = ckpt_fmt.load(run_dir / "best.pt")
     return {"run": str(run_dir), "val": str(val), "val_images": m["images"], "metrics": table,
+            "infer_wall_s_conf_0.001": round(infer_s, 1),
             "epochs_done": meta.get("epochs_done"), "best_epoch": meta.get("best_epoch"),
             "stop_reason": meta.get("stop_reason"), "train_params": meta.get("params"),
             "classes": ck.class_names, "csv_rows": len(rows) - 1}
@@ -207,12 +236,13 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--repeats", type=int, default=20)
     ap.add_argument("--frames", type=int, default=8)
-    ap.add_argument("--train-steps", type=int, default=12)
+    ap.add_argument("--train-steps", type=int, default=10)
     ap.add_argument("--model", type=Path, default=REPO / "data" / "models" / "usb_pack.pt")
     ap.add_argument("--accuracy-run", type=Path)
     ap.add_argument("--accuracy-val", type=Path)
     ap.add_argument("--accuracy-name", default="usb_pack")
     ap.add_argument("--skip-speed", action="store_true", help="only the accuracy part")
+    ap.add_argument("--only-training", action="store_true", help="only the training-throughput part")
     args = ap.parse_args()
 
     import torch
@@ -228,9 +258,12 @@ def main() -> None:
         work = Path(tempfile.mkdtemp(prefix="bench-net-"))
         try:
             ds = work / "ds"
-            render_dataset.run(ds, render_dataset.Params(num_images=max(args.frames, 32), workers=1, preview_images=0), seed=5)
+            # enough frames that the timed training steps lie inside one epoch (steady state)
+            render_dataset.run(ds, render_dataset.Params(num_images=max(args.frames, 16 * (args.train_steps + 2)),
+                                                         preview_images=0), seed=5)
             frames = [infer_stage.read_image(p) for p in sorted((ds / "rgb").glob("*.png"))[:args.frames]]
-            res["latency"] = latency(args.repeats, frames, args.model)
+            if not args.only_training:
+                res["latency"] = latency(args.repeats, frames, args.model)
             res["training"] = throughput(ds, args.train_steps)
         finally:
             shutil.rmtree(work, ignore_errors=True)

@@ -208,3 +208,34 @@ def test_seg_only_and_keypointless_categories_give_loadable_checkpoints(tiny_usb
 def test_bad_parameters_exit_2(tiny_usb_dataset, tmp_path, setting):
     assert cli("train", str(tiny_usb_dataset), "-o", str(tmp_path / "run"), "--set", setting, "-q") == 2
     assert not (tmp_path / "run").exists()
+
+
+NO_AUG = dict(brightness=0, contrast=0, exposure_gamma=(1.0, 1.0), hsv_h=0, hsv_s=0, hsv_v=0, noise_std=0,
+              scale_jitter=0, translate=0, fliplr=0)
+
+
+def test_tiny_model_overfits_a_handful_of_rendered_images(tmp_path):
+    """Two rendered 128 px images of 2-3 packs: every loss falls, and infer + evaluate on the
+    training images reach mAP50 >= 0.9 for boxes
+    and keypoints (masks too): the whole chain (targets, assigner, loss, decode, NMS, masks, COCO
+    results, OKS with the object's sigmas and symmetry) is consistent."""
+    from binpick_cli.stages import evaluate as evaluate_stage
+    from binpick_cli.stages import infer as infer_stage
+    from binpick_cli.stages import render_dataset
+
+    ds = tmp_path / "ds"
+    render_dataset.run(ds, render_dataset.Params(num_images=2, min_objects=2, max_objects=3, image_width_px=128,
+                                                 image_height_px=96, camera_height_m=(0.2, 0.22), workers=1,
+                                                 preview_images=0), seed=0)
+    # 400 full-batch steps; cosine decay to lr/100 lets BatchNorm's running statistics (used by
+    # infer) settle on the final weights. last.pt only every 100 epochs: writing it dominates tiny epochs
+    p = stage.Params(input_size=128, batch_size=2, epochs=400, workers=0, patience=0, warmup_epochs=3,
+                     lrf=0.01, schedule="cosine", save_period_epochs=100, **NO_AUG)
+    res = stage.run(ds, tmp_path / "run", p, seed=0)
+    first, last = res.history[0], res.history[-1]
+    for part in ("box", "cls", "dfl", "kpt", "kobj", "seg"):
+        assert last[f"train/{part}"] < first[f"train/{part}"], part
+    infer_stage.run(tmp_path / "run" / "last.pt", ds, tmp_path / "pred.json", infer_stage.Params(conf_threshold=0.001))
+    m = evaluate_stage.run(ds, tmp_path / "pred.json", tmp_path / "metrics.json", evaluate_stage.Params())
+    got = {t: d["overall"]["mAP50"] for t, d in m["tasks"].items()}
+    assert got["bbox"] >= 0.9 and got["keypoints"] >= 0.9 and got["segm"] >= 0.9, got

@@ -2,8 +2,10 @@
 
 Paper 000 §3.1 defaults: Adam, lr 0.002, no pretrained weights, loss eq. 1 with weights λ1..λ6,
 stop when the epoch's mean L_all falls below `loss_threshold` (Algorithm 1) or at `epochs`, or
-early when the validation fitness has not improved for `patience` epochs. Linear warm-up then a
-linear (or cosine) decay to lr * lrf, EMA weights, AMP on CUDA only, gradient-norm clipping.
+early when the validation fitness has not improved for `patience` epochs, or at `max_steps` /
+`max_time_s` (checked at epoch ends). Linear warm-up then a linear (or cosine) decay to lr * lrf,
+EMA weights, AMP on CUDA only, gradient-norm clipping. The keypoint loss uses Ultralytics' OKS
+sigma 1/K (see loss_sigmas), not the tighter evaluation sigmas of the object model.
 
 Determinism and resume: the sample order of epoch e is a permutation drawn from (seed, e) and every
 sample's augmentation from (seed, e, position), so no state hides in data-loader workers. `last.pt`
@@ -12,7 +14,8 @@ the position; `--resume` continues from it and ends with the weights of an unint
 
 The run folder appears only when training ends: until then it is RUN_DIR.partial (what --resume
 reads). Multi-process: launched by torchrun (WORLD_SIZE > 1), PyTorch DDP on gloo (CPU) or NCCL
-(CUDA); each rank takes every WORLD_SIZE-th sample of the epoch's order, rank 0 writes files.
+(CUDA); each rank takes every WORLD_SIZE-th sample of the epoch's order (wrapped to equal shares),
+rank 0 validates, decides when to stop and writes files.
 """
 
 from __future__ import annotations
@@ -64,6 +67,7 @@ class Params:
     val_every_epochs: int = 1
     val_conf_threshold: float = 0.001
     save_every_steps: int = 0
+    save_period_epochs: int = 1
     workers: int = 1
     lambda_box: float = 7.5
     lambda_cls: float = 0.5
@@ -113,7 +117,7 @@ class Params:
             raise ValueError("in_channels: only RGB (3) datasets are supported so far")
         if len(set(self.tasks)) != len(self.tasks):
             raise ValueError(f"tasks: expected distinct names, got {list(self.tasks)}")
-        for name in ("val_every_epochs", "tal_topk"):
+        for name in ("val_every_epochs", "tal_topk", "save_period_epochs"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name}: expected >= 1, got {getattr(self, name)}")
         for name in ("workers", "max_steps", "save_every_steps", "patience", "max_time_s", "loss_threshold",
@@ -266,12 +270,7 @@ def read_sample(ts: TrainSet, rec: ImageRecord):
 
     from binpick_cli.models.samples import Sample
 
-    bgr = cv2.imread(str(rec.path), cv2.IMREAD_COLOR)
-    if bgr is None:
-        raise InputError("cannot decode the image", file=rec.path)
-    if bgr.shape[:2] != (rec.height, rec.width):
-        raise InputError(f"image is {bgr.shape[1]}x{bgr.shape[0]}, coco.json says {rec.width}x{rec.height}",
-                         file=rec.path, field="width/height")
+    bgr = decode_image(rec)
     h, w = rec.height, rec.width
     index = ts.cat_index
     n = len(rec.anns)
@@ -667,9 +666,12 @@ def compute(train_set: TrainSet, val_set: TrainSet | None, p: Params, work_dir: 
         for k in (*criterion_parts(cfg), "total"):
             row[f"train/{k}"] = sums[k] / max(counted, 1)
         row["train/images_per_s"] = images_seen / max(elapsed, 1e-9)
-        if val_set is not None and not rank and ((epoch + 1) % p.val_every_epochs == 0 or epoch + 1 == p.epochs):
+        validated = val_set is not None and ((epoch + 1) % p.val_every_epochs == 0 or epoch + 1 == p.epochs)
+        if validated and not rank:
             row.update(_validate(ema.module, val_set, p, dev, criterion, seed))
-        fitness = _fitness({k: v for k, v in row.items() if k.startswith("val/")}, row["train/total"])
+        # with a validation set only validated epochs compete for best.pt; without one, the training loss
+        fitness = (_fitness({k: v for k, v in row.items() if k.startswith("val/")}, row["train/total"])
+                   if validated or val_set is None else -math.inf)
         stop_reason = None
         if p.max_steps and steps_done >= p.max_steps:
             stop_reason = "max_steps"
@@ -684,7 +686,8 @@ def compute(train_set: TrainSet, val_set: TrainSet | None, p: Params, work_dir: 
             dist.broadcast(t, 0)
             fitness, improved, code = float(t[0]), bool(t[1]), int(t[2])
             stop_reason = STOP_REASONS[code] if code >= 0 else None
-        row["fitness"] = fitness
+        if fitness > -math.inf:
+            row["fitness"] = fitness
         history.append(row)
         if improved:
             best_fitness, best_epoch = fitness, epoch + 1
@@ -694,7 +697,8 @@ def compute(train_set: TrainSet, val_set: TrainSet | None, p: Params, work_dir: 
             stop_reason = "patience"
         if not rank:  # the CSV first: a kill after last.pt must not lose this row
             _write_csv(csv_path, history)
-        save_last(epoch + 1, 0)
+        if stop_reason or epoch + 1 == p.epochs or (epoch + 1) % p.save_period_epochs == 0:
+            save_last(epoch + 1, 0)
         log(f"epoch {epoch + 1}/{p.epochs}: loss {row['train/total']:.4f} "
             + " ".join(f"{k[6:]} {v:.3f}" for k, v in row.items() if k.startswith("train/") and k[6:] in LOSS_PARTS)
             + "".join(f", {k[4:]} {v:.3f}" for k, v in row.items() if k.endswith("_mAP50"))
@@ -712,9 +716,13 @@ def compute(train_set: TrainSet, val_set: TrainSet | None, p: Params, work_dir: 
 STOP_REASONS = ("epochs", "max_steps", "max_time", "loss_threshold", "patience")
 
 
-def _resume_key(p: Params) -> dict:
-    """What a resumed run must share with the interrupted one (workers changes no result)."""
-    return {k: v for k, v in params_mod.to_dict(p).items() if k != "workers"}
+RESUME_FREE = ("workers", "max_time_s")  # change no step's result: a resumed run may set them anew
+
+
+def _resume_key(p: Params | dict) -> dict:
+    """What a resumed run must share with the interrupted one."""
+    d = params_mod.to_dict(p) if isinstance(p, Params) else p
+    return {k: v for k, v in d.items() if k not in RESUME_FREE}
 
 
 def criterion_parts(cfg) -> tuple[str, ...]:
@@ -800,14 +808,14 @@ def run(dataset: str | Path, out: str | Path, params: Params, seed: int = 0, dev
             raise InputError("checkpoint holds no training state", file=last, field="train")
         state = dict(ck.train)
         saved = state.get("params", {})
-        if saved != _resume_key(params) or state.get("seed") != seed:
+        if _resume_key(saved) != _resume_key(params) or state.get("seed") != seed:
             raise InputError("parameters or seed differ from the interrupted run's; resume with the same ones",
                              file=last, field="train.params")
     ts = load_train_set(train_dir)
     vs = load_train_set(val_dir, categories=ts.categories) if val_dir else None
     # fail on undecodable images before any work
     for rec in ts.images + (vs.images if vs else []):
-        read_header_check(rec)
+        decode_image(rec)
     if rank:  # other DDP ranks train alongside; rank 0 alone writes and renames the run folder
         return compute(ts, vs, params, work, seed=seed, device=device, resume=state, progress=progress, log=log)
     with atomic_dir(out) as final:  # checks that OUT may be replaced before any training
@@ -832,14 +840,16 @@ def world_size() -> int:
     return int(os.environ.get("WORLD_SIZE", "1"))
 
 
-def read_header_check(rec: ImageRecord) -> None:
-    """Decode once before training, so a bad image stops the run at once with its name (not
+def decode_image(rec: ImageRecord):
+    """(H,W,3) uint8 BGR of a record's image, checked against its size in coco.json. run() calls
+    it on every image before training, so a bad image stops the run at once with its name (not
     mid-epoch, from inside a data-loader worker)."""
     import cv2
 
-    img = cv2.imread(str(rec.path), cv2.IMREAD_UNCHANGED)
-    if img is None:
+    bgr = cv2.imread(str(rec.path), cv2.IMREAD_COLOR)
+    if bgr is None:
         raise InputError("cannot decode the image", file=rec.path)
-    if img.shape[:2] != (rec.height, rec.width):
-        raise InputError(f"image is {img.shape[1]}x{img.shape[0]}, coco.json says {rec.width}x{rec.height}",
+    if bgr.shape[:2] != (rec.height, rec.width):
+        raise InputError(f"image is {bgr.shape[1]}x{bgr.shape[0]}, coco.json says {rec.width}x{rec.height}",
                          file=rec.path, field="width/height")
+    return bgr
