@@ -239,3 +239,13 @@ def test_tiny_model_overfits_a_handful_of_rendered_images(tmp_path):
     m = evaluate_stage.run(ds, tmp_path / "pred.json", tmp_path / "metrics.json", evaluate_stage.Params())
     got = {t: d["overall"]["mAP50"] for t, d in m["tasks"].items()}
     assert got["bbox"] >= 0.9 and got["keypoints"] >= 0.9 and got["segm"] >= 0.9, got
+
+
+def test_an_early_stop_still_validates_and_writes_best(tiny_usb_dataset, tmp_path):
+    out = tmp_path / "run"
+    res = stage.run(tiny_usb_dataset, out, tiny(epochs=10, max_steps=4, val_every_epochs=5), seed=0,
+                    val=tiny_usb_dataset)
+    assert res.stop_reason == "max_steps" and res.epochs_done == 2
+    rows = list(csv.DictReader(open(out / "results.csv")))
+    assert rows[0]["val/bbox_mAP50"] == "" and rows[1]["val/bbox_mAP50"] != ""
+    assert res.best_epoch == 2 and (out / "best.pt").is_file()

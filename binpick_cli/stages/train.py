@@ -666,12 +666,6 @@ def compute(train_set: TrainSet, val_set: TrainSet | None, p: Params, work_dir: 
         for k in (*criterion_parts(cfg), "total"):
             row[f"train/{k}"] = sums[k] / max(counted, 1)
         row["train/images_per_s"] = images_seen / max(elapsed, 1e-9)
-        validated = val_set is not None and ((epoch + 1) % p.val_every_epochs == 0 or epoch + 1 == p.epochs)
-        if validated and not rank:
-            row.update(_validate(ema.module, val_set, p, dev, criterion, seed))
-        # with a validation set only validated epochs compete for best.pt; without one, the training loss
-        fitness = (_fitness({k: v for k, v in row.items() if k.startswith("val/")}, row["train/total"])
-                   if validated or val_set is None else -math.inf)
         stop_reason = None
         if p.max_steps and steps_done >= p.max_steps:
             stop_reason = "max_steps"
@@ -679,13 +673,23 @@ def compute(train_set: TrainSet, val_set: TrainSet | None, p: Params, work_dir: 
             stop_reason = "max_time"
         elif p.loss_threshold and row["train/total"] < p.loss_threshold:
             stop_reason = "loss_threshold"
-        improved = fitness > best_fitness
-        if world > 1:  # rank 0 decides (it alone validates, and clocks differ): all ranks follow
-            code = STOP_REASONS.index(stop_reason) if stop_reason else -1
-            t = torch.tensor([fitness, float(improved), float(code)], dtype=torch.float64)
+        if world > 1:  # rank 0 decides (clocks differ): all ranks follow
+            t = torch.tensor([STOP_REASONS.index(stop_reason) if stop_reason else -1], dtype=torch.int64)
             dist.broadcast(t, 0)
-            fitness, improved, code = float(t[0]), bool(t[1]), int(t[2])
-            stop_reason = STOP_REASONS[code] if code >= 0 else None
+            stop_reason = STOP_REASONS[int(t[0])] if int(t[0]) >= 0 else None
+        # the last epoch is always validated, so a run that stops early still has a best.pt
+        validated = val_set is not None and ((epoch + 1) % p.val_every_epochs == 0 or epoch + 1 == p.epochs
+                                             or stop_reason is not None)
+        if validated and not rank:
+            row.update(_validate(ema.module, val_set, p, dev, criterion, seed))
+        # with a validation set only validated epochs compete for best.pt; without one, the training loss
+        fitness = (_fitness({k: v for k, v in row.items() if k.startswith("val/")}, row["train/total"])
+                   if validated or val_set is None else -math.inf)
+        improved = fitness > best_fitness
+        if world > 1:  # rank 0 alone validates: its fitness is everyone's
+            t = torch.tensor([fitness, float(improved)], dtype=torch.float64)
+            dist.broadcast(t, 0)
+            fitness, improved = float(t[0]), bool(t[1])
         if fitness > -math.inf:
             row["fitness"] = fitness
         history.append(row)
@@ -693,7 +697,7 @@ def compute(train_set: TrainSet, val_set: TrainSet | None, p: Params, work_dir: 
             best_fitness, best_epoch = fitness, epoch + 1
             if not rank:
                 ckpt_fmt.save(work_dir / "best.pt", _checkpoint(ema.module, train_set, cfg, p, None))
-        if stop_reason is None and p.patience and epoch + 1 - best_epoch >= p.patience:
+        if stop_reason is None and p.patience and best_epoch > 0 and epoch + 1 - best_epoch >= p.patience:
             stop_reason = "patience"
         if not rank:  # the CSV first: a kill after last.pt must not lose this row
             _write_csv(csv_path, history)
