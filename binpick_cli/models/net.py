@@ -168,16 +168,21 @@ class ExportModule(nn.Module):
         self.train(net.training)
 
     def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        d = self.net.decode(self.net(x))
-        parts = [d["boxes"], d["scores"]]
-        if "kpts" in d:
-            parts.append(d["kpts"].flatten(2))
-        if "coef" in d:
-            parts.append(d["coef"])
-            proto = d["proto"]
-        else:
-            proto = x[:, :0, ::4, ::4]  # (B, 0, S/4, S/4): same layout, traceable without a constant
-        return torch.cat(parts, -1), proto
+        return pack_outputs(self.net.decode(self.net(x)), x)
+
+
+def pack_outputs(d: dict[str, torch.Tensor], x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """MultiTaskNet.decode's dict -> ExportModule's (pred, proto) layout; x is the network input
+    (only its shape is used, for the empty proto of a net without the seg task)."""
+    parts = [d["boxes"], d["scores"]]
+    if "kpts" in d:
+        parts.append(d["kpts"].flatten(2))
+    if "coef" in d:
+        parts.append(d["coef"])
+        proto = d["proto"]
+    else:
+        proto = x[:, :0, ::4, ::4]  # (B, 0, S/4, S/4): same layout, traceable without a constant
+    return torch.cat(parts, -1), proto
 
 
 def count_params(model: nn.Module) -> int:

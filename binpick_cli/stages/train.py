@@ -266,8 +266,8 @@ def load_train_set(root: str | Path, categories: list[dict] | None = None, check
 def read_sample(ts: TrainSet, rec: ImageRecord):
     """Decode one image and its instances into a models.samples.Sample (image resolution)."""
     import cv2
-    from pycocotools import mask as mask_utils
 
+    from binpick_cli.formats.label_set import mask_of
     from binpick_cli.models.samples import Sample
 
     bgr = decode_image(rec)
@@ -286,16 +286,8 @@ def read_sample(ts: TrainSet, rec: ImageRecord):
         if kp:
             kpts[i, :len(kp) // 3] = np.asarray(kp, dtype=np.float64).reshape(-1, 3)
         seg = a.get("segmentation")
-        if isinstance(seg, list) and seg:
-            rle = mask_utils.merge(mask_utils.frPyObjects(seg, h, w))
-        elif isinstance(seg, dict) and isinstance(seg.get("counts"), list):
-            rle = mask_utils.frPyObjects(seg, h, w)
-        elif isinstance(seg, dict):
-            rle = seg
-        else:
-            rle = None
-        if rle is not None:
-            masks[i] = mask_utils.decode(rle)
+        if seg:
+            masks[i] = mask_of(seg, h, w)
         else:  # no mask: the box stands in for it
             masks[i, int(y):int(math.ceil(y + bh)), int(x):int(math.ceil(x + bw))] = 1
     kpts[kpts[..., 2] <= 0] = 0.0
@@ -366,16 +358,6 @@ class TrainResult:
     best_fitness: float
 
 
-def _device(device: str):
-    import torch
-
-    if device == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    if device.startswith("cuda") and not torch.cuda.is_available():
-        raise InputError("CUDA is not available on this machine", field="--device")
-    return torch.device(device)
-
-
 class _EMA:
     """Exponential moving average of the weights (Ultralytics ModelEMA: decay ramps up with tau)."""
 
@@ -443,7 +425,7 @@ def _validate(ema_model, val: TrainSet, p: Params, device, criterion, seed: int)
     post-processing and evaluate's COCO evaluation: the same code users run."""
     import torch
 
-    from binpick_cli.models.net import ExportModule
+    from binpick_cli.models.net import pack_outputs
     from binpick_cli.models.postprocess import postprocess
     from binpick_cli.models.preprocess import letterbox_params
     from binpick_cli.models.samples import NO_AUGMENT, collate, prepare
@@ -453,7 +435,6 @@ def _validate(ema_model, val: TrainSet, p: Params, device, criterion, seed: int)
     n = 0
     results: list[dict] = []
     ema_model.eval()
-    export = ExportModule(ema_model)
     nc = len(val.categories)
     with torch.no_grad():
         for start in range(0, len(val.images), p.batch_size):
@@ -461,11 +442,12 @@ def _validate(ema_model, val: TrainSet, p: Params, device, criterion, seed: int)
             batch = [prepare(read_sample(val, r), p.input_size, None, NO_AUGMENT, None) for r in recs]
             imgs, targets = collate(batch)
             imgs = imgs.to(device)
-            total, parts = criterion(ema_model(imgs), {k: v.to(device) for k, v in targets.items()})
+            out = ema_model(imgs)
+            total, parts = criterion(out, {k: v.to(device) for k, v in targets.items()})
             for k, v in {**parts, "total": total}.items():
                 sums[k] = sums.get(k, 0.0) + float(v) * len(recs)
             n += len(recs)
-            pred, proto = export(imgs)
+            pred, proto = pack_outputs(ema_model.decode(out), imgs)
             lbs = [letterbox_params((r.height, r.width), p.input_size) for r in recs]
             dets = postprocess(pred.float().cpu().numpy(), proto.float().cpu().numpy(), lbs, nc,
                                p.val_conf_threshold, 0.7, 300)
@@ -533,7 +515,9 @@ def compute(train_set: TrainSet, val_set: TrainSet | None, p: Params, work_dir: 
     log = log or (lambda s: None)
     world = int(os.environ.get("WORLD_SIZE", "1"))
     rank = int(os.environ.get("RANK", "0"))
-    dev = _device(device)
+    from binpick_cli.stages.infer import resolve_device
+
+    dev = torch.device(resolve_device(device))
     if world > 1:
         if dev.type == "cuda":
             dev = torch.device(f"cuda:{int(os.environ.get('LOCAL_RANK', '0'))}")
