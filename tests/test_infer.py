@@ -118,7 +118,9 @@ def cli(*args: str) -> tuple[int, str, str]:
     from binpick_cli.cli.app import main
 
     out, err = io.StringIO(), io.StringIO()
-    old = console.console.file
+    # rich's Console.file reads sys.stderr when none was set; restore "none set" (None), not the
+    # stream of the moment, or later tests' messages go to this test's long-gone capture
+    old = console.console._file
     console.console.file = err
     try:
         with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
