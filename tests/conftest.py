@@ -32,3 +32,15 @@ def tiny_usb_dataset(tmp_path_factory) -> Path:
                               camera_height_m=(0.45, 0.5), workers=1, preview_images=0)
     render_dataset.run(out, p, seed=0)
     return out
+
+
+@pytest.fixture(scope="session")
+def pose_usb_dataset(tmp_path_factory) -> Path:
+    """Two rendered 320 x 240 frames of 3-5 usb_packs (seed 1) with depth: pose tests."""
+    from binpick_cli.stages import render_dataset
+
+    out = tmp_path_factory.mktemp("pose_usb") / "ds"
+    p = render_dataset.Params(num_images=2, min_objects=3, max_objects=5, image_width_px=320, image_height_px=240,
+                              camera_height_m=(0.45, 0.55), workers=1, preview_images=0)
+    render_dataset.run(out, p, seed=1)
+    return out

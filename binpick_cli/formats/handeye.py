@@ -1,0 +1,82 @@
+"""Hand-eye calibration: `handeye.json` (binpick.handeye v1), written by calibrate-handeye, read by
+estimate-pose, rank-grasps and simulate-pick. See FORMATS.md.
+
+The contract every reader relies on: `setup` (eye_in_hand / eye_to_hand) and the solved transform,
+`T_flange_from_cam` (eye-in-hand: the camera on the flange) or `T_base_from_cam` (eye-to-hand: a
+fixed camera), metres. Intrinsics `K` / `dist`, per-method results and residuals are optional here
+(calibrate-handeye writes them; a hand-written file may omit them).
+
+Robot poses (`binpick.robot_poses` v1): the flange pose at each capture,
+{"poses": [{"image_id": 3, "T_base_from_flange": 4x4}, ...]}, or one "T_base_from_flange" for
+every image (a camera that did not move between captures).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from binpick_cli.errors import InputError
+from binpick_cli.formats.atomic import write_json
+from binpick_cli.formats.document import check_header, read_document
+from binpick_cli.formats.poses import check_transform
+
+SCHEMA = "binpick.handeye"
+SCHEMA_VERSION = 1
+ROBOT_POSES_SCHEMA = "binpick.robot_poses"
+ROBOT_POSES_SCHEMA_VERSION = 1
+SETUP_KEY = {"eye_in_hand": "T_flange_from_cam", "eye_to_hand": "T_base_from_cam"}
+
+
+def validate(doc: Any, source: str | Path) -> dict:
+    check_header(doc, SCHEMA, SCHEMA_VERSION, source)
+    setup = doc.get("setup")
+    if setup not in SETUP_KEY:
+        raise InputError(f"expected one of {', '.join(SETUP_KEY)}, got {setup!r}", file=source, field="setup")
+    key = SETUP_KEY[setup]
+    if key not in doc:
+        raise InputError(f"missing: a {setup} calibration gives {key}", file=source, field=key)
+    check_transform(doc[key], source, key)
+    if "K" in doc:
+        K = doc["K"]
+        if not (isinstance(K, list) and np.asarray(K, dtype=object).shape == (3, 3)):
+            raise InputError("expected a 3x3 list", file=source, field="K")
+    if "dist" in doc and not (isinstance(doc["dist"], list) and len(doc["dist"]) in (4, 5, 8, 12, 14)):
+        raise InputError("expected OpenCV distortion coefficients (k1, k2, p1, p2[, k3...])", file=source, field="dist")
+    return doc
+
+
+def load(path: str | Path) -> dict:
+    return validate(read_document(Path(path)), path)
+
+
+def save(path: str | Path, doc: dict) -> None:
+    validate(doc, path)
+    write_json(path, doc)
+
+
+def transform(doc: dict) -> np.ndarray:
+    """The solved transform (4,4): T_flange_from_cam or T_base_from_cam by `setup`."""
+    return np.asarray(doc[SETUP_KEY[doc["setup"]]], dtype=np.float64)
+
+
+def load_robot_poses(path: str | Path) -> dict[int | None, np.ndarray]:
+    """{image_id: T_base_from_flange (4,4)}; the key None holds a pose for every image."""
+    doc = check_header(read_document(Path(path)), ROBOT_POSES_SCHEMA, ROBOT_POSES_SCHEMA_VERSION, path)
+    out: dict[int | None, np.ndarray] = {}
+    if "T_base_from_flange" in doc:
+        check_transform(doc["T_base_from_flange"], path, "T_base_from_flange")
+        out[None] = np.asarray(doc["T_base_from_flange"], dtype=np.float64)
+    poses = doc.get("poses", [])
+    if not isinstance(poses, list):
+        raise InputError("expected a list", file=path, field="poses")
+    for i, rec in enumerate(poses):
+        if not isinstance(rec, dict) or not isinstance(rec.get("image_id"), int) or isinstance(rec.get("image_id"), bool):
+            raise InputError("expected {image_id: int, T_base_from_flange: 4x4}", file=path, field=f"poses[{i}]")
+        check_transform(rec.get("T_base_from_flange"), path, f"poses[{i}].T_base_from_flange")
+        out[rec["image_id"]] = np.asarray(rec["T_base_from_flange"], dtype=np.float64)
+    if not out:
+        raise InputError("expected T_base_from_flange or a non-empty poses list", file=path, field="poses")
+    return out

@@ -1,0 +1,200 @@
+"""`planar-keypoints`: the 6D pose of a planar part from four keypoints and depth (paper 000 §2.4,
+eqs. 5-9), with the keypoints lifted to 3D robustly: a plane fitted to the instance's masked depth
+points (seeded RANSAC, then least-squares refits on the inliers) and each keypoint's viewing ray
+intersected with it, instead of reading single-pixel depth at a corner (which is often on the edge,
+or off the part).
+
+Paper -> code. With P1..P4 the lifted keypoints in the camera frame,
+u_x = (P2 - P1)/|P2 - P1| (eq. 6), v_y = P4 - P1 (eq. 7), u_z = u_x x v_y / |u_x x v_y| (eq. 8),
+u_y = u_z x u_x (eq. 9). The paper's OCT (eq. 5) "maps the object's local frame to the camera
+frame": it is `T_cam_from_pickup` here, the 4x4 whose rotation columns are u_x, u_y, u_z (eq. 5
+prints them on the diagonal, which only makes sense read as columns) and whose translation is the
+pickup point P_offset = the keypoints' centroid + `pickup_offset_m` along u_z (the face normal,
+pointing out of the visible face, i.e. towards the camera). The same construction applied to the
+class's model keypoints gives `T_obj_from_pickup` (with zero offset), so
+`T_cam_from_obj = T_cam_from_kpts @ inv(T_obj_from_kpts)`: the pose of the model's own frame,
+exact whenever the keypoints and the plane are. Eq. 10 (OBT = OCT.CTT.TBT) is the robot-frame
+composition in geometry/chain.py.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+
+from binpick_cli.geometry import camera as cam_geom
+from binpick_cli.geometry import transforms
+from binpick_cli.pose.observation import Observation, PoseEstimate, View
+
+
+@dataclasses.dataclass(frozen=True)
+class PlanarParams:
+    plane_inlier_threshold_m: float = 0.003  # RANSAC inlier distance to the plane
+    plane_ransac_iterations: int = 200
+    plane_refits: int = 3  # least-squares refits on inliers, threshold from the residuals' MAD
+    min_plane_points: int = 30
+    min_inlier_fraction: float = 0.3  # of the masked points; below it the mask is not one plane
+    min_keypoint_weight: float = 0.0  # keypoints with weight <= it are missing
+    max_ray_angle_deg: float = 85.0  # a ray this close to parallel to the plane gives no point
+    pickup_offset_m: float = 0.0  # along the face normal (towards the camera), for T_cam_from_pickup
+    frame: str = "edges"  # edges: paper eqs. 6-9 from P1, P2, P4; all: least-squares fit of every keypoint
+
+    def __post_init__(self) -> None:
+        if self.frame not in ("edges", "all"):
+            raise ValueError(f"frame: expected edges or all, got {self.frame!r}")
+        if not self.plane_inlier_threshold_m > 0:
+            raise ValueError("plane_inlier_threshold_m: expected a positive number")
+        if self.plane_ransac_iterations < 1 or self.min_plane_points < 3:
+            raise ValueError("plane_ransac_iterations: expected >= 1 (and min_plane_points >= 3)")
+
+
+def fit_plane(points: np.ndarray, p: PlanarParams, seed: int = 0) -> tuple[np.ndarray, float, np.ndarray, float]:
+    """Robust plane through points (N,3) metres: (unit normal n (3,), offset d, inlier mask (N,),
+    inlier RMS in metres) with n . x + d = 0, n oriented towards the camera origin (d > 0)."""
+    pts = np.asarray(points, dtype=np.float64)
+    rng = np.random.default_rng(seed)
+    n_pts = len(pts)
+    best_count, best = -1, None
+    tri = rng.integers(0, n_pts, size=(p.plane_ransac_iterations, 3))
+    a, b, c = pts[tri[:, 0]], pts[tri[:, 1]], pts[tri[:, 2]]
+    normals = np.cross(b - a, c - a)
+    norm = np.linalg.norm(normals, axis=1)
+    good = norm > 1e-12
+    normals[good] /= norm[good, None]
+    # score hypotheses on a fixed subsample: the count ranks them, the refit below is on all points
+    sub = pts if n_pts <= 2000 else pts[rng.choice(n_pts, 2000, replace=False)]
+    for i in np.nonzero(good)[0]:
+        count = int((np.abs((sub - a[i]) @ normals[i]) < p.plane_inlier_threshold_m).sum())
+        if count > best_count:
+            best_count, best = count, (normals[i], -float(normals[i] @ a[i]))
+    if best is None:
+        raise ValueError("degenerate point set")
+    n, d = best
+    inliers = np.abs(pts @ n + d) < p.plane_inlier_threshold_m
+    threshold = p.plane_inlier_threshold_m
+    for _ in range(max(1, p.plane_refits)):
+        if inliers.sum() < 3:
+            break
+        q = pts[inliers]
+        centroid = q.mean(0)
+        _, _, vt = np.linalg.svd(q - centroid, full_matrices=False)
+        n = vt[2]
+        d = -float(n @ centroid)
+        resid = np.abs(pts @ n + d)
+        mad = float(np.median(resid[inliers])) * 1.4826
+        threshold = min(p.plane_inlier_threshold_m, max(3.0 * mad, 1e-5))
+        inliers = resid < threshold
+    if d < 0:
+        n, d = -n, -d
+    rms = float(np.sqrt(np.mean((pts[inliers] @ n + d) ** 2))) if inliers.any() else float("inf")
+    return n, d, inliers, rms
+
+
+def rays(view: View, uv_px: np.ndarray) -> np.ndarray:
+    """Viewing-ray directions (N,3) (z = 1) of OpenCV pixels (N,2), undistorted with view.dist."""
+    uv = np.asarray(uv_px, dtype=np.float64).reshape(-1, 2)
+    if np.any(np.asarray(view.dist) != 0):
+        import cv2
+
+        xy = cv2.undistortPoints(uv.reshape(-1, 1, 2), np.asarray(view.K, np.float64),
+                                 np.asarray(view.dist, np.float64)).reshape(-1, 2)
+    else:
+        K = np.asarray(view.K, dtype=np.float64)
+        xy = np.stack([(uv[:, 0] - K[0, 2]) / K[0, 0], (uv[:, 1] - K[1, 2]) / K[1, 1]], axis=1)
+    return np.concatenate([xy, np.ones((len(xy), 1))], axis=1)
+
+
+def lift_to_plane(view: View, uv_px: np.ndarray, n: np.ndarray, d: float, max_ray_angle_deg: float = 85.0
+                  ) -> tuple[np.ndarray, np.ndarray]:
+    """Camera-frame points (N,3) where the pixels' rays meet the plane n . x + d = 0, and a (N,)
+    bool of rays that meet it in front of the camera at less than max_ray_angle_deg from its normal."""
+    r = rays(view, uv_px)
+    denom = r @ n
+    cos = np.abs(denom) / np.linalg.norm(r, axis=1)
+    ok = cos > np.cos(np.radians(max_ray_angle_deg))
+    s = np.where(ok, -d / np.where(ok, denom, 1.0), 0.0)
+    ok &= s > 0
+    return r * s[:, None], ok
+
+
+def edge_frame(P: np.ndarray) -> np.ndarray:
+    """T (4,4) of paper 000 eqs. 6-9 from four points P (4,3) (P1..P4): rotation columns u_x, u_y,
+    u_z, origin at the points' centroid. Raises ValueError for collinear points."""
+    P = np.asarray(P, dtype=np.float64)
+    u_x = P[1] - P[0]
+    nx = np.linalg.norm(u_x)
+    v_y = P[3] - P[0]
+    cz = np.cross(u_x, v_y)
+    if nx < 1e-12 or np.linalg.norm(cz) < 1e-12 * max(1.0, nx * np.linalg.norm(v_y)):
+        raise ValueError("keypoints P1, P2, P4 are collinear")
+    u_x = u_x / nx
+    u_z = cz / np.linalg.norm(cz)
+    u_y = np.cross(u_z, u_x)
+    return transforms.make_T(np.stack([u_x, u_y, u_z], axis=1), P.mean(0))
+
+
+def kabsch(src: np.ndarray, dst: np.ndarray) -> np.ndarray:
+    """Rigid T (4,4) minimising sum |T src_i - dst_i|^2 for points (N,3), N >= 3 not collinear."""
+    cs, cd = src.mean(0), dst.mean(0)
+    u, _, vt = np.linalg.svd((src - cs).T @ (dst - cd))
+    s = np.diag([1.0, 1.0, np.sign(np.linalg.det(vt.T @ u.T))])
+    R = vt.T @ s @ u.T
+    return transforms.make_T(R, cd - R @ cs)
+
+
+def estimate(view: View, obs: Observation, model, p: PlanarParams, seed: int = 0) -> PoseEstimate:
+    """Pose of a planar part: plane from the masked depth, keypoints lifted onto it, frame by
+    eqs. 6-9 (or a least-squares fit of all keypoints, `frame: all`). quality: plane_rms_m,
+    plane_inlier_fraction, num_points, num_keypoints, keypoint_fit_rms_m (lifted keypoints against
+    the model's after the fit: the planar part's shape check)."""
+    kpts_obj = np.asarray(model.classes[obs.class_index].keypoints_obj, dtype=np.float64)
+    kp = np.asarray(obs.keypoints_px, dtype=np.float64).reshape(-1, 3)
+    if len(kpts_obj) < 3 or len(kp) != len(kpts_obj):
+        return PoseEstimate.failed("too_few_keypoints", num_keypoints=float(len(kp)))
+    if p.frame == "edges" and len(kpts_obj) < 4:
+        return PoseEstimate.failed("too_few_keypoints", num_keypoints=float(len(kp)))
+    pts, _ = cam_geom.depth_to_points(view.K, view.depth_m, obs.mask)
+    if len(pts) < p.min_plane_points:
+        return PoseEstimate.failed("too_few_points", num_points=float(len(pts)))
+    try:
+        n, d, inliers, rms = fit_plane(pts, p, seed)
+    except ValueError:
+        return PoseEstimate.failed("no_plane", num_points=float(len(pts)))
+    frac = float(inliers.mean())
+    quality = {"plane_rms_m": rms, "plane_inlier_fraction": frac, "num_points": float(len(pts))}
+    if frac < p.min_inlier_fraction:
+        return PoseEstimate.failed("no_plane", **quality)
+    lifted, hit = lift_to_plane(view, kp[:, :2], n, d, p.max_ray_angle_deg)
+    usable = hit & (kp[:, 2] > p.min_keypoint_weight)
+    quality["num_keypoints"] = float(usable.sum())
+    try:
+        if p.frame == "edges":
+            if not usable[[0, 1, 3]].all():
+                return PoseEstimate.failed("missing_keypoints", **quality)
+
+            def four(P: np.ndarray) -> np.ndarray:
+                # P3 only enters the origin (the centroid): when it is missing, the parallelogram's
+                # fourth corner stands in for it on both sides, so the pose stays exact
+                return P[:4] if usable[2] else np.stack([P[0], P[1], P[1] + P[3] - P[0], P[3]])
+
+            T_cam_from_kpts = edge_frame(four(lifted))
+            T_obj_from_kpts = edge_frame(four(kpts_obj))
+            T_cam_from_obj = T_cam_from_kpts @ transforms.invert(T_obj_from_kpts)
+            fit_idx = np.array([0, 1, 2, 3] if usable[2] else [0, 1, 3])
+        else:
+            if usable.sum() < 3:
+                return PoseEstimate.failed("missing_keypoints", **quality)
+            fit_idx = np.nonzero(usable)[0]
+            T_cam_from_obj = kabsch(kpts_obj[fit_idx], lifted[fit_idx])
+            T_obj_from_kpts = edge_frame(kpts_obj[:4]) if len(kpts_obj) >= 4 else transforms.make_T(t=kpts_obj.mean(0))
+    except ValueError:
+        return PoseEstimate.failed("degenerate_keypoints", **quality)
+    if T_cam_from_obj[2, 3] <= 0:
+        return PoseEstimate.failed("behind_camera", **quality)
+    pred = transforms.apply(T_cam_from_obj, kpts_obj[fit_idx])
+    quality["keypoint_fit_rms_m"] = float(np.sqrt(np.mean(np.sum((pred - lifted[fit_idx]) ** 2, axis=1))))
+    T_cam_from_pickup = T_cam_from_obj @ T_obj_from_kpts
+    T_cam_from_pickup[:3, 3] += p.pickup_offset_m * T_cam_from_pickup[:3, 2]
+    return PoseEstimate(T_cam_from_obj, True, None, quality, {"T_cam_from_pickup": T_cam_from_pickup,
+                                                            "plane_normal_cam": n})
