@@ -238,3 +238,217 @@ def write(ls: LabelSet, dst: Path) -> None:
         write_json(folder / "scene_gt.json", sd["gt"])
         write_json(folder / "scene_camera.json", sd["cam"])
         write_json(folder / "scene_gt_info.json", sd["info"])
+
+
+# -- BOP pose evaluation inputs (binpick evaluate BOP_FOLDER results.csv) ------------------------------
+# Everything below returns metres: BOP's millimetres are converted as the files are read.
+RESULT_COLUMNS = ("scene_id", "im_id", "obj_id", "score", "R", "t", "time")
+
+
+def _pose_mm(R, t, source: Path, field: str) -> np.ndarray:
+    """T_cam_from_obj (4,4) metres from BOP's cam_R_m2c (9 values, row-major) and cam_t_m2c (3, mm)."""
+    try:
+        R = np.asarray(R, dtype=np.float64).reshape(3, 3)
+        t = np.asarray(t, dtype=np.float64).reshape(3)
+    except (TypeError, ValueError):
+        raise InputError("expected R as 9 numbers and t as 3 numbers (mm)", file=source, field=field) from None
+    if not (np.all(np.isfinite(R)) and np.all(np.isfinite(t))):
+        raise InputError("expected finite numbers", file=source, field=field)
+    T = np.eye(4)
+    T[:3, :3], T[:3, 3] = R, t * MM
+    return T
+
+
+def pose_scenes(src: str | Path) -> tuple[Path, list[Path]]:
+    """(dataset root, scene folders) of a BOP folder given as its root (with test/ or another split
+    folder of scenes), a split folder, or one scene folder. The root is where models_eval/,
+    models/ and test_targets_bop19.json are looked up (the first ancestor that has models)."""
+    src = Path(src)
+    if not src.is_dir():
+        raise InputError("expected a BOP folder (root, split or scene)", file=src, field="DATASET")
+    if (src / "scene_gt.json").is_file() or any((p / "scene_gt.json").is_file() for p in src.iterdir() if p.is_dir()):
+        scenes = _scenes(src)
+    else:
+        splits = [src / "test"] if (src / "test").is_dir() else sorted(p for p in src.iterdir() if p.is_dir())
+        scenes = []
+        for split in splits:
+            scenes += [p for p in sorted(split.iterdir()) if p.is_dir() and (p / "scene_gt.json").is_file()]
+        if not scenes:
+            raise InputError("no BOP scene: expected test/SCENE/scene_gt.json (or scene folders) here",
+                             file=src, field="DATASET")
+    root = src
+    for cand in (src, src.parent, src.parent.parent, src.parent.parent.parent):
+        if (cand / "models_eval").is_dir() or (cand / "models").is_dir():
+            root = cand
+            break
+    return root, scenes
+
+
+def read_scene_gt(scene: Path) -> dict[int, list[dict]]:
+    """{im_id: [{obj_id, T_cam_from_obj (4,4) m}]} of a scene's scene_gt.json, in gt-index order."""
+    path = Path(scene) / "scene_gt.json"
+    doc = read_document(path)
+    if not isinstance(doc, dict):
+        raise InputError("expected a mapping of image ids", file=path)
+    out = {}
+    for key, gts in doc.items():
+        if not str(key).isdigit() or not isinstance(gts, list):
+            raise InputError("expected an image id with a list of ground truths", file=path, field=str(key))
+        rows = []
+        for gi, gt in enumerate(gts):
+            field = f"{key}[{gi}]"
+            if not isinstance(gt, dict) or not all(k in gt for k in ("obj_id", "cam_R_m2c", "cam_t_m2c")):
+                raise InputError("expected obj_id, cam_R_m2c, cam_t_m2c", file=path, field=field)
+            rows.append({"obj_id": int(gt["obj_id"]), "T_cam_from_obj": _pose_mm(gt["cam_R_m2c"], gt["cam_t_m2c"], path, field)})
+        out[int(key)] = rows
+    return out
+
+
+def read_scene_gt_info(scene: Path) -> dict[int, list[dict]]:
+    """{im_id: [{visib_fract, bbox_visib, ...}]} of scene_gt_info.json ({} when the file is absent)."""
+    path = Path(scene) / "scene_gt_info.json"
+    if not path.is_file():
+        return {}
+    doc = read_document(path)
+    if not isinstance(doc, dict):
+        raise InputError("expected a mapping of image ids", file=path)
+    return {int(k): list(v) for k, v in doc.items()}
+
+
+def read_scene_camera(scene: Path) -> dict[int, dict]:
+    """{im_id: {K (3,3) px, depth_scale}} of scene_camera.json."""
+    path = Path(scene) / "scene_camera.json"
+    doc = read_document(path)
+    if not isinstance(doc, dict):
+        raise InputError("expected a mapping of image ids", file=path)
+    out = {}
+    for key, cam in doc.items():
+        try:
+            K = np.asarray(cam["cam_K"], dtype=np.float64).reshape(3, 3)
+        except (KeyError, TypeError, ValueError):
+            raise InputError("expected cam_K as 9 numbers", file=path, field=f"{key}.cam_K") from None
+        out[int(key)] = {"K": K, "depth_scale": float(cam.get("depth_scale", 1.0))}
+    return out
+
+
+def image_width(root: Path, scene: Path, cam: dict) -> int:
+    """Image width (px) of a scene: root/camera.json `width`, else the first rgb/gray/depth image of
+    the scene, else 2·cx rounded."""
+    cam_file = Path(root) / "camera.json"
+    if cam_file.is_file():
+        doc = read_document(cam_file)
+        if isinstance(doc, dict) and isinstance(doc.get("width"), int):
+            return int(doc["width"])
+    for sub in ("rgb", "gray", "depth"):
+        folder = Path(scene) / sub
+        if folder.is_dir():
+            for p in sorted(folder.iterdir()):
+                im = cv2.imread(str(p), cv2.IMREAD_UNCHANGED)
+                if im is not None:
+                    return int(im.shape[1])
+    return int(round(2 * float(cam["K"][0, 2])))
+
+
+def read_models_info(path: Path) -> dict[int, dict]:
+    """{obj_id: {diameter_m, symmetries_discrete (S,4,4) T_obj_from_obj m, symmetries_continuous
+    [{axis (3,), offset_m (3,)}]}} of a models_info.json (lengths in mm in the file)."""
+    path = Path(path)
+    doc = read_document(path)
+    if not isinstance(doc, dict):
+        raise InputError("expected a mapping of object ids", file=path)
+    out = {}
+    for key, info in doc.items():
+        if not str(key).isdigit() or not isinstance(info, dict):
+            raise InputError("expected an object id with a mapping", file=path, field=str(key))
+        d = info.get("diameter")
+        if not isinstance(d, (int, float)) or not d > 0:
+            raise InputError("expected a positive diameter (mm)", file=path, field=f"{key}.diameter")
+        try:
+            disc = np.asarray(info.get("symmetries_discrete", []), dtype=np.float64).reshape(-1, 4, 4).copy()
+        except ValueError:
+            raise InputError("expected 4x4 matrices (16 numbers each)", file=path,
+                             field=f"{key}.symmetries_discrete") from None
+        disc[:, :3, 3] *= MM
+        cont = [{"axis": np.asarray(c["axis"], dtype=np.float64),
+                 "offset_m": np.asarray(c.get("offset", [0, 0, 0]), dtype=np.float64) * MM}
+                for c in info.get("symmetries_continuous", [])]
+        out[int(key)] = {"diameter_m": float(d) * MM, "symmetries_discrete": disc, "symmetries_continuous": cont}
+    return out
+
+
+def models_folder(root: Path) -> Path:
+    """models_eval/ (BOP's resampled meshes for error computation) or else models/ under the root."""
+    for name in ("models_eval", "models"):
+        if (Path(root) / name / "models_info.json").is_file():
+            return Path(root) / name
+    raise InputError("no models_eval/models_info.json or models/models_info.json", file=root, field="DATASET")
+
+
+def read_model_points(path: Path) -> np.ndarray:
+    """Vertices (V,3) in metres of a BOP model PLY (mm), via open3d."""
+    import open3d as o3d
+
+    path = Path(path)
+    if not path.is_file():
+        raise InputError("model file not found", file=path, field="models")
+    with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error):
+        pts = np.asarray(o3d.io.read_point_cloud(str(path)).points, dtype=np.float64)
+    if pts.ndim != 2 or len(pts) == 0:
+        raise InputError("the mesh has no vertices", file=path, field="vertex")
+    if not np.all(np.isfinite(pts)):
+        raise InputError("non-finite vertex coordinates", file=path, field="vertex")
+    return pts * MM
+
+
+def read_targets(path: Path) -> list[dict]:
+    """BOP'19 test targets [{scene_id, im_id, obj_id, inst_count}] (test_targets_bop19.json)."""
+    path = Path(path)
+    doc = read_document(path)
+    if not isinstance(doc, list):
+        raise InputError("expected a list of targets", file=path)
+    out = []
+    for i, t in enumerate(doc):
+        if not isinstance(t, dict) or not all(isinstance(t.get(k), int) for k in ("scene_id", "im_id", "obj_id", "inst_count")):
+            raise InputError("expected integer scene_id, im_id, obj_id, inst_count", file=path, field=f"[{i}]")
+        out.append({k: int(t[k]) for k in ("scene_id", "im_id", "obj_id", "inst_count")})
+    return out
+
+
+def read_results_csv(path: Path) -> list[dict]:
+    """BOP'19 pose results (`scene_id,im_id,obj_id,score,R,t,time`, R 9 row-major values and t 3
+    values in mm, space-separated): [{scene_id, im_id, obj_id, score, T_cam_from_obj (4,4) m, time_s,
+    row}] in file order (`row` = 0-based data row). A header line, when present, must name these
+    columns; a row with other columns is an InputError naming the line."""
+    path = Path(path)
+    try:
+        lines = path.read_text().splitlines()
+    except (OSError, UnicodeDecodeError) as exc:
+        raise InputError(f"not a readable text file ({exc})", file=path) from None
+    out = []
+    for n, line in enumerate(lines, start=1):
+        if not line.strip():
+            continue
+        cells = [c.strip() for c in line.split(",")]
+        if n == 1 and not cells[0].lstrip("-").isdigit():
+            if tuple(cells) != RESULT_COLUMNS:
+                raise InputError(f"expected the header {','.join(RESULT_COLUMNS)}, got {line.strip()!r}",
+                                 file=path, field="line 1")
+            continue
+        field = f"line {n}"
+        if len(cells) != len(RESULT_COLUMNS):
+            raise InputError(f"expected {len(RESULT_COLUMNS)} columns ({','.join(RESULT_COLUMNS)}), got {len(cells)}",
+                             file=path, field=field)
+        try:
+            scene_id, im_id, obj_id = int(cells[0]), int(cells[1]), int(cells[2])
+            score = float(cells[3])
+            R = [float(v) for v in cells[4].split()]
+            t = [float(v) for v in cells[5].split()]
+            time_s = float(cells[6])
+        except ValueError:
+            raise InputError("expected integers scene_id, im_id, obj_id and numbers score, R, t, time",
+                             file=path, field=field) from None
+        if len(R) != 9 or len(t) != 3 or not np.isfinite(score):
+            raise InputError(f"expected 9 values in R and 3 in t, got {len(R)} and {len(t)}", file=path, field=field)
+        out.append({"scene_id": scene_id, "im_id": im_id, "obj_id": obj_id, "score": score,
+                    "T_cam_from_obj": _pose_mm(R, t, path, field), "time_s": time_s, "row": len(out)})
+    return out

@@ -109,8 +109,11 @@ def validate(doc: Any, source: str | Path) -> dict:
                 if not isinstance(cgp, dict) or cgp.get("verdict") not in CGP_VERDICTS:
                     raise InputError(f"expected verdict one of {', '.join(CGP_VERDICTS)}", file=source,
                                      field=f"{ipre}.cgp.verdict")
-                if not _num(cgp.get("D0_m")):
-                    raise InputError("expected a number (metres)", file=source, field=f"{ipre}.cgp.D0_m")
+                if cgp.get("failure") is not None and not isinstance(cgp["failure"], str):
+                    raise InputError("expected a reason (string) or null", file=source, field=f"{ipre}.cgp.failure")
+                if not _num(cgp.get("D0_m")) and not (cgp.get("D0_m") is None and cgp.get("failure")):
+                    raise InputError("expected a number (metres; null only with a failure)", file=source,
+                                     field=f"{ipre}.cgp.D0_m")
     return doc
 
 

@@ -10,6 +10,10 @@ Keypoints: OKS with each category's own sigmas (`kpt_oks_sigmas`; COCO's 17 huma
 COCO's 17-keypoint person), and the OKS between a detection and a ground truth is the best over the
 category's keypoint permutations (formats.dataset.keypoint_symmetries), so a pack turned by its
 symmetry is not counted as a miss. With the identity alone every number equals pycocotools'.
+
+Poses: a second argument that is a binpick poses.json (`schema: binpick.poses`) or a BOP'19 results
+CSV goes to the pose evaluation instead (stages/evaluate_poses.py, parameters `PoseParams`, output
+binpick.pose_metrics); `kind_of` tells which, `params_class` gives the parameter class.
 """
 
 from __future__ import annotations
@@ -57,6 +61,22 @@ class Params:
             raise ValueError("default_kpt_oks_sigma: expected a positive number")
         if not self.tasks or any(t not in TASKS for t in self.tasks) or len(set(self.tasks)) != len(self.tasks):
             raise ValueError(f"tasks: expected distinct names from {', '.join(TASKS)}, got {list(self.tasks)}")
+
+
+def kind_of(predictions: str | Path) -> str:
+    """"coco" (COCO results), "poses" (binpick poses.json) or "bop" (a BOP'19 results CSV)."""
+    from binpick_cli.stages import evaluate_poses
+
+    return evaluate_poses.kind_of(predictions)
+
+
+def params_class(predictions: str | Path) -> type:
+    """The parameter class of the evaluation that `predictions` gets: Params or PoseParams."""
+    if kind_of(predictions) == "coco":
+        return Params
+    from binpick_cli.stages.evaluate_poses import PoseParams
+
+    return PoseParams
 
 
 @dataclasses.dataclass
@@ -511,9 +531,19 @@ def write_plots(curves: dict[str, dict[str, Any]], folder: Path) -> list[Path]:
 def run(dataset: str | Path, predictions: str | Path, out: str | Path, params: Params, plots: str | Path | None = None,
         seed: int | None = None, warn: Callable[[str], None] | None = None) -> dict:
     """Evaluate `predictions` against `dataset`; write metrics JSON `out` (+ `<out>.meta.json`) and,
-    with `plots`, a folder of PR curves, each atomically. Bad input raises before anything is written."""
+    with `plots`, a folder of PR curves, each atomically. Bad input raises before anything is written.
+
+    A poses.json or a BOP results CSV (kind_of) is a pose evaluation instead: evaluate_poses.run,
+    with `params` a PoseParams, writing binpick.pose_metrics."""
     from binpick_cli.formats.atomic import atomic_dir, write_json
     from binpick_cli.formats.provenance import make_meta
+
+    if kind_of(predictions) != "coco":
+        from binpick_cli.stages import evaluate_poses
+
+        if not isinstance(params, evaluate_poses.PoseParams):
+            raise InputError(f"a pose evaluation takes PoseParams, got {type(params).__name__}", field="params")
+        return evaluate_poses.run(dataset, predictions, out, params, plots=plots, seed=seed, warn=warn)
 
     gt, folder, coco_path = load_dataset(dataset)
     if not Path(predictions).is_file():

@@ -1,0 +1,122 @@
+"""Pose metrics (`binpick.pose_metrics` v1 JSON), written by `binpick evaluate` for a poses.json or a
+BOP results CSV; FORMATS.md has the field table.
+
+  {schema: binpick.pose_metrics, schema_version: 1, source: poses | bop_csv, images,
+   params: {auc_max_m, add_fraction_of_diameter, iou_match, mssd_thresholds, mspd_thresholds_px, ...},
+   overall: GROUP,
+   classes: [{name, category_id, GROUP...}],             # by the ground truth's category
+   objects: [{name, diameter_m, symmetric, GROUP...}],   # by object model
+   warnings: [str]}
+  GROUP = {counts: {targets, estimates, matched, misses, false_positives, failed, ignored},
+           failures: {reason: count},
+           te_median_m, te_mean_m, re_median_deg, re_mean_deg, normal_median_deg, normal_mean_deg,
+           add_mean_m, adds_mean_m, mssd_median_m, mspd_median_px,       # over matched poses
+           auc_add, auc_adds, auc, within_diameter_fraction,             # over targets (miss = fail)
+           AR_MSSD, AR_MSPD, AR}                                         # BOP'19 recalls over targets
+
+Errors are non-negative numbers or null (no matched pose); rates are in [0, 1] or null (no target).
+Metres and degrees, pixels for MSPD.
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+from typing import Any
+
+from binpick_cli.errors import InputError
+from binpick_cli.formats.atomic import write_json
+from binpick_cli.formats.document import check_header, read_document
+
+SCHEMA = "binpick.pose_metrics"
+SCHEMA_VERSION = 1
+SOURCES = ("poses", "bop_csv")
+COUNTS = ("targets", "estimates", "matched", "misses", "false_positives", "failed", "ignored")
+ERRORS = ("te_median_m", "te_mean_m", "re_median_deg", "re_mean_deg", "normal_median_deg", "normal_mean_deg",
+          "add_mean_m", "adds_mean_m", "mssd_median_m", "mspd_median_px")
+RATES = ("auc_add", "auc_adds", "auc", "within_diameter_fraction", "AR_MSSD", "AR_MSPD", "AR")
+
+
+def _is_int(v: Any) -> bool:
+    return isinstance(v, int) and not isinstance(v, bool)
+
+
+def _is_num(v: Any) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+
+
+def _count(v: Any) -> bool:
+    return _is_int(v) and v >= 0
+
+
+def _group(g: Any, source: str | Path, where: str) -> None:
+    if not isinstance(g, dict):
+        raise InputError("expected a mapping", file=source, field=where)
+    counts = g.get("counts")
+    if not isinstance(counts, dict):
+        raise InputError("missing" if "counts" not in g else "expected a mapping", file=source, field=f"{where}.counts")
+    for key in COUNTS:
+        if key not in counts:
+            raise InputError("missing", file=source, field=f"{where}.counts.{key}")
+        if not _count(counts[key]):
+            raise InputError(f"expected a non-negative integer, got {counts[key]!r}", file=source,
+                             field=f"{where}.counts.{key}")
+    failures = g.get("failures")
+    if not isinstance(failures, dict) or not all(isinstance(k, str) and _count(v) for k, v in failures.items()):
+        raise InputError("expected a mapping of reasons to counts", file=source, field=f"{where}.failures")
+    for key in ERRORS:
+        if key not in g:
+            raise InputError("missing", file=source, field=f"{where}.{key}")
+        if g[key] is not None and not (_is_num(g[key]) and g[key] >= 0):
+            raise InputError(f"expected a non-negative number or null, got {g[key]!r}", file=source,
+                             field=f"{where}.{key}")
+    for key in RATES:
+        if key not in g:
+            raise InputError("missing", file=source, field=f"{where}.{key}")
+        if g[key] is not None and not (_is_num(g[key]) and 0.0 <= g[key] <= 1.0):
+            raise InputError(f"expected a number in [0, 1] or null, got {g[key]!r}", file=source,
+                             field=f"{where}.{key}")
+
+
+def validate(doc: Any, source: str | Path) -> dict:
+    """Check a pose-metrics document; raise InputError naming the first bad field."""
+    check_header(doc, SCHEMA, SCHEMA_VERSION, source)
+    if doc.get("source") not in SOURCES:
+        raise InputError(f"expected one of {', '.join(SOURCES)}, got {doc.get('source')!r}", file=source, field="source")
+    if not _count(doc.get("images")):
+        raise InputError("expected a non-negative integer", file=source, field="images")
+    if not isinstance(doc.get("params"), dict):
+        raise InputError("expected a mapping", file=source, field="params")
+    if "overall" not in doc:
+        raise InputError("missing", file=source, field="overall")
+    _group(doc["overall"], source, "overall")
+    for key in ("classes", "objects"):
+        items = doc.get(key)
+        if not isinstance(items, list):
+            raise InputError("missing" if key not in doc else "expected a list", file=source, field=key)
+        for i, g in enumerate(items):
+            where = f"{key}[{i}]"
+            _group(g, source, where)
+            if not isinstance(g.get("name"), str):
+                raise InputError("expected a string", file=source, field=f"{where}.name")
+            if key == "classes" and not _is_int(g.get("category_id")):
+                raise InputError("expected an integer", file=source, field=f"{where}.category_id")
+            if key == "objects":
+                if not (_is_num(g.get("diameter_m")) and g["diameter_m"] > 0):
+                    raise InputError("expected a positive number (metres)", file=source, field=f"{where}.diameter_m")
+                if not isinstance(g.get("symmetric"), bool):
+                    raise InputError("expected true or false", file=source, field=f"{where}.symmetric")
+    warnings = doc.get("warnings", [])
+    if not isinstance(warnings, list) or not all(isinstance(w, str) for w in warnings):
+        raise InputError("expected a list of strings", file=source, field="warnings")
+    return doc
+
+
+def load(path: str | Path) -> dict:
+    return validate(read_document(Path(path)), path)
+
+
+def save(path: str | Path, doc: dict) -> None:
+    """Validate, then write atomically (indented: a person reads it)."""
+    validate(doc, path)
+    write_json(path, doc)
