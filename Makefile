@@ -7,13 +7,13 @@ BIN := $(VENV)/bin
 TORCH_PIN ?= torch==2.13.0
 PYTEST_ARGS ?=
 
-.PHONY: setup test demo bench bench-render bench-network clean help
+.PHONY: setup test demo bench bench-render bench-network bench-pose clean help
 
 help:
 	@echo "make setup    create .venv and install binpick with everything it needs"
 	@echo "make test     run the test suite"
 	@echo "make demo     render a small dataset of the default object with preview overlays (demo_out/)"
-	@echo "make bench    run every benchmark (make bench-render / bench-network: one stage)"
+	@echo "make bench    run every benchmark (make bench-render / bench-network / bench-pose: one stage)"
 
 setup: $(VENV)/.installed
 
@@ -40,7 +40,7 @@ test: setup
 demo: setup
 	$(MAKE) -f pipelines/demo.mk BIN=$(abspath $(BIN))
 
-bench: bench-render bench-network
+bench: bench-render bench-network bench-pose
 
 bench-render: setup
 	$(BIN)/python benchmarks/bench_render.py
@@ -49,6 +49,9 @@ bench-render: setup
 # BENCH_NETWORK_ARGS="--accuracy-run RUN_DIR --accuracy-val VAL_DATASET --accuracy-name NAME"
 bench-network: setup
 	$(BIN)/python benchmarks/bench_network.py $(BENCH_NETWORK_ARGS)
+
+bench-pose: setup
+	$(BIN)/python benchmarks/bench_pose.py $(BENCH_POSE_ARGS)
 
 clean:
 	rm -rf demo_out benchmarks/work .pytest_cache

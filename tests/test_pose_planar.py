@@ -90,7 +90,7 @@ def test_fit_plane_ignores_outliers_and_orients_normal_to_camera():
     assert not inliers[:100].any() and inliers[100:].all()
 
 
-def test_missing_keypoint_p3_is_still_exact_and_missing_p2_fails(pose_usb_dataset):
+def test_missing_keypoints_still_exact_while_two_are_left(pose_usb_dataset):
     model, insts = _instances(pose_usb_dataset)
     view, obs, T_gt, _ = next(i for i in insts if i[3]["visib_fract"] > 0.9 and i[3]["num_keypoints"] == 4)
     kp = obs.keypoints_px.copy()
@@ -98,16 +98,22 @@ def test_missing_keypoint_p3_is_still_exact_and_missing_p2_fails(pose_usb_datase
     est = planar.estimate(view, Observation(obs.object_name, obs.class_index, obs.mask, kp), model, planar.PlanarParams())
     deg, m = _errors(est.T_cam_from_obj, T_gt)
     assert est.ok and deg < 0.05 and m < 1e-4
-    kp[1, 2] = 0
+    kp[1, 2] = 0  # P2 missing too: P1, P4 and the plane's normal still fix the pose
+    est = planar.estimate(view, Observation(obs.object_name, obs.class_index, obs.mask, kp), model, planar.PlanarParams())
+    deg, m = _errors(est.T_cam_from_obj, T_gt)
+    assert est.ok and deg < 0.05 and m < 1e-4 and est.extra["keypoint_frame"] == "all"
+    kp[0, 2] = 0  # one keypoint: a failure, not a made-up pose
     est = planar.estimate(view, Observation(obs.object_name, obs.class_index, obs.mask, kp), model, planar.PlanarParams())
     assert not est.ok and est.failure == "missing_keypoints" and est.T_cam_from_obj is None
-    # frame: all fits the three left by least squares
+    kp[0, 2] = 1
+    # P4 missing: eqs. 6-9 cannot be used, the least-squares fit of the three left is still exact
     kp[1, 2] = kp[2, 2] = 1
     kp[3, 2] = 0
-    est = planar.estimate(view, Observation(obs.object_name, obs.class_index, obs.mask, kp), model,
-                          planar.PlanarParams(frame="all"))
-    deg, m = _errors(est.T_cam_from_obj, T_gt)
-    assert est.ok and deg < 0.05 and m < 1e-4
+    for frame in ("edges", "all"):
+        est = planar.estimate(view, Observation(obs.object_name, obs.class_index, obs.mask, kp), model,
+                              planar.PlanarParams(frame=frame))
+        deg, m = _errors(est.T_cam_from_obj, T_gt)
+        assert est.ok and deg < 0.05 and m < 1e-4 and est.extra["keypoint_frame"] == "all"
 
 
 def test_empty_mask_and_no_depth_are_failures_not_poses(pose_usb_dataset):

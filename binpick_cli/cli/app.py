@@ -34,13 +34,14 @@ def _root(version: bool = typer.Option(False, "--version", callback=_version, is
 
 
 def _register() -> None:
-    from binpick_cli.cli import annotate_convert, evaluate, infer, render_dataset, train
+    from binpick_cli.cli import annotate_convert, estimate_pose, evaluate, infer, render_dataset, train
 
     render_dataset.register(app)
     annotate_convert.register(app)
     train.register(app)
     infer.register(app)
     evaluate.register(app)
+    estimate_pose.register(app)
 
 
 _register()

@@ -52,3 +52,47 @@ def mirror_flip_index(points_obj: np.ndarray, tol_m: float = 1e-5) -> np.ndarray
         if p is not None:
             return p
     return None
+
+
+def symmetry_group(symmetries: np.ndarray, tol: float = 1e-6, max_size: int = 256) -> np.ndarray:
+    """(G, 4, 4): the identity first, then the given symmetries (S, 4, 4) T_obj_from_obj and every
+    product of them, in order of discovery (deterministic), until the set is closed under
+    composition (at most `max_size` members). A symmetry list that omits products (e.g. only the
+    generators of a group) thus still gives one canonical member per symmetry class."""
+    group = [np.eye(4)]
+    for S in np.asarray(symmetries, dtype=np.float64).reshape(-1, 4, 4):
+        if not any(np.allclose(S, G, atol=tol) for G in group):
+            group.append(S.copy())
+    i = 0
+    while i < len(group) and len(group) < max_size:
+        for j in range(len(group)):
+            P = group[i] @ group[j]
+            if not any(np.allclose(P, G, atol=tol) for G in group):
+                group.append(P)
+                if len(group) >= max_size:
+                    break
+        i += 1
+    return np.stack(group)
+
+
+def canonical_pose(T_cam_from_obj: np.ndarray, symmetries_discrete: np.ndarray, tol: float = 1e-9) -> np.ndarray:
+    """The one member of the symmetry class {T @ S : S in the group of `symmetries_discrete`} that a
+    pose estimate reports, so that equivalent poses of a symmetric part read the same.
+
+    Rule: the member whose rotation is closest to the identity, i.e. whose object axes point most
+    nearly along the camera's x, y, z axes (largest trace of R_cam_from_obj, the geodesic distance
+    to the camera frame being arccos((trace - 1) / 2)). Members within `tol` of the best trace are
+    tied; among them the lexicographically largest rotation matrix (row-major, rounded to 9
+    decimals) wins. The group is closed under composition first (`symmetry_group`), so every member
+    of a class maps to the same canonical pose (up to rounding of the matrix products). With no
+    symmetries the pose is returned unchanged (as a float64 copy)."""
+    T = np.asarray(T_cam_from_obj, dtype=np.float64)
+    syms = np.asarray(symmetries_discrete, dtype=np.float64).reshape(-1, 4, 4)
+    if len(syms) == 0:
+        return T.copy()
+    members = T[None] @ symmetry_group(syms)
+    traces = np.trace(members[:, :3, :3], axis1=1, axis2=2)
+    tied = np.flatnonzero(traces >= traces.max() - tol)
+    keys = [tuple(np.round(members[k, :3, :3].ravel(), 9)) for k in tied]
+    best = tied[max(range(len(tied)), key=lambda i: keys[i])]
+    return members[best].copy()

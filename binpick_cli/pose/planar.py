@@ -38,7 +38,9 @@ class PlanarParams:
     min_keypoint_weight: float = 0.0  # keypoints with weight <= it are missing
     max_ray_angle_deg: float = 85.0  # a ray this close to parallel to the plane gives no point
     pickup_offset_m: float = 0.0  # along the face normal (towards the camera), for T_cam_from_pickup
-    frame: str = "edges"  # edges: paper eqs. 6-9 from P1, P2, P4; all: least-squares fit of every keypoint
+    # edges: paper eqs. 6-9 from P1, P2, P4 (a least-squares fit of the others and the plane's normal
+    # when one of them is missing); all: always that fit
+    frame: str = "edges"
 
     def __post_init__(self) -> None:
         if self.frame not in ("edges", "all"):
@@ -145,7 +147,8 @@ def kabsch(src: np.ndarray, dst: np.ndarray) -> np.ndarray:
 
 def estimate(view: View, obs: Observation, model, p: PlanarParams, seed: int = 0) -> PoseEstimate:
     """Pose of a planar part: plane from the masked depth, keypoints lifted onto it, frame by
-    eqs. 6-9 (or a least-squares fit of all keypoints, `frame: all`). quality: plane_rms_m,
+    eqs. 6-9 (or a least-squares fit of the usable keypoints, >= 2, and the plane's normal:
+    `frame: all`, or when P1, P2 or P4 is missing; extra["keypoint_frame"] says which). quality: plane_rms_m,
     plane_inlier_fraction, num_points, num_keypoints, keypoint_fit_rms_m (lifted keypoints against
     the model's after the fit: the planar part's shape check)."""
     kpts_obj = np.asarray(model.classes[obs.class_index].keypoints_obj, dtype=np.float64)
@@ -169,9 +172,8 @@ def estimate(view: View, obs: Observation, model, p: PlanarParams, seed: int = 0
     usable = hit & (kp[:, 2] > p.min_keypoint_weight)
     quality["num_keypoints"] = float(usable.sum())
     try:
-        if p.frame == "edges":
-            if not usable[[0, 1, 3]].all():
-                return PoseEstimate.failed("missing_keypoints", **quality)
+        frame = p.frame if usable[[0, 1, 3]].all() else "all"  # eqs. 6-9 need P1, P2 and P4
+        if frame == "edges":
 
             def four(P: np.ndarray) -> np.ndarray:
                 # P3 only enters the origin (the centroid): when it is missing, the parallelogram's
@@ -183,11 +185,17 @@ def estimate(view: View, obs: Observation, model, p: PlanarParams, seed: int = 0
             T_cam_from_obj = T_cam_from_kpts @ transforms.invert(T_obj_from_kpts)
             fit_idx = np.array([0, 1, 2, 3] if usable[2] else [0, 1, 3])
         else:
-            if usable.sum() < 3:
+            # corners outside the image: the least-squares fit of the (>= 2) others, with the face
+            # normal as one more correspondence (the fitted plane's normal, towards the camera, for
+            # the model's face normal), so that two corners and the plane fix the pose
+            if usable.sum() < 2:
                 return PoseEstimate.failed("missing_keypoints", **quality)
             fit_idx = np.nonzero(usable)[0]
-            T_cam_from_obj = kabsch(kpts_obj[fit_idx], lifted[fit_idx])
-            T_obj_from_kpts = edge_frame(kpts_obj[:4]) if len(kpts_obj) >= 4 else transforms.make_T(t=kpts_obj.mean(0))
+            T_obj_from_kpts = edge_frame(kpts_obj[:4]) if len(kpts_obj) >= 4 else edge_frame(kpts_obj[[0, 1, 2, 2]])
+            arm_m = float(np.linalg.norm(np.ptp(kpts_obj, axis=0))) or 1.0
+            src = np.vstack([kpts_obj[fit_idx], kpts_obj[fit_idx].mean(0) + arm_m * T_obj_from_kpts[:3, 2]])
+            dst = np.vstack([lifted[fit_idx], lifted[fit_idx].mean(0) + arm_m * n])
+            T_cam_from_obj = kabsch(src, dst)
     except ValueError:
         return PoseEstimate.failed("degenerate_keypoints", **quality)
     if T_cam_from_obj[2, 3] <= 0:
@@ -197,4 +205,4 @@ def estimate(view: View, obs: Observation, model, p: PlanarParams, seed: int = 0
     T_cam_from_pickup = T_cam_from_obj @ T_obj_from_kpts
     T_cam_from_pickup[:3, 3] += p.pickup_offset_m * T_cam_from_pickup[:3, 2]
     return PoseEstimate(T_cam_from_obj, True, None, quality, {"T_cam_from_pickup": T_cam_from_pickup,
-                                                            "plane_normal_cam": n})
+                                                            "plane_normal_cam": n, "keypoint_frame": frame})
