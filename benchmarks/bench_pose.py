@@ -136,8 +136,8 @@ def accuracy(images: int) -> dict:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--images", type=int, default=12)
-    ap.add_argument("--speed-scenes", type=int, default=4)
-    ap.add_argument("--repeats", type=int, default=1)
+    ap.add_argument("--speed-scenes", type=int, default=12, help="frames rendered for the speed comparison")
+    ap.add_argument("--repeats", type=int, default=2, help="timed runs per instance and method (best kept)")
     ap.add_argument("--skip-speed", action="store_true")
     ap.add_argument("--skip-real", action="store_true")
     args = ap.parse_args()
@@ -159,7 +159,15 @@ def main() -> None:
         import pose_register
 
         result["register_speed"] = speed = pose_register.speed_benchmark(scenes=args.speed_scenes, repeats=args.repeats)
-        goals["register_time_over_open3d"] = speed["time_ratio"]
+        goals["register_global_time_over_open3d"] = speed["time_ratio"]
+        goals["register_global_speed_success_over_0.95"] = speed["ours"]["success_rate"] / 0.95
+        goals["register_initialised_time_over_open3d"] = speed["time_ratio_initialised"]
+        goals["register_initialised_speed_success_over_0.95"] = speed["ours_initialised"]["success_rate"] / 0.95
+        goals["open3d_success"] = speed["baseline_o3d"]["success_rate"]
+        for key in ("ours", "ours_initialised", "baseline_o3d"):
+            d = speed[key]
+            print(f"speed {key:17s} success {d['success_rate']:.3f}  median {1000 * d['median_time_s']:.0f} ms  "
+                  f"mean {1000 * d['mean_time_s']:.0f} ms", flush=True)
     if not args.skip_real and SHARED_REAL.is_dir():
         import pose_register
 

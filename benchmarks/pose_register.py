@@ -6,7 +6,9 @@
   (RANSACConvergenceCriteria(1_000_000, 0.9999)) against ours (`register_points`), both given the
   same points, the same down-sampled clouds and FPFH features and followed by the same ICP;
   success = rotation error <= 5 deg and translation error <= 5 mm, minimised over the object's
-  symmetries. Reports success rates, median / mean times and time ratios.
+  symmetries. Reports success rates, median / mean times and time ratios. Also timed on the same
+  instances: register initialised from PnP on the ground-truth keypoints (estimate-pose's
+  `register_init=pnp`, end to end: PnP + ICP, the global search where PnP cannot run).
 - `real_data(shared_real)`: LM-O scene 2 image 3 (real Kinect depth, GT poses) and the RealSense
   pipes scan (no GT: fitness / inlier RMSE).
 
@@ -37,6 +39,7 @@ from binpick_cli.geometry.camera import depth_to_points, project_T  # noqa: E402
 from binpick_cli.geometry.symmetry import symmetry_group  # noqa: E402
 from binpick_cli.pose import register as reg  # noqa: E402
 from binpick_cli.pose.observation import Observation, View  # noqa: E402
+from binpick_cli.stages import estimate_pose  # noqa: E402
 
 OBJECTS = ("soap", "tissue", "calcium_tablet")
 
@@ -107,6 +110,15 @@ def load_instances(dataset: Path, min_visib: float = 0.5, clean: bool = False) -
     return out, models
 
 
+def gt_keypoints(inst: Instance, model: ObjectModel) -> np.ndarray:
+    """(K,3) OpenCV-pixel keypoints of class 0 at the GT pose (what render-dataset stores), weight 1
+    inside the image and 0 outside (render-dataset's v = 0)."""
+    uv, _ = project_T(inst.K, inst.T_gt, model.classes[0].keypoints_obj)
+    h, w = inst.depth_m.shape
+    inside = (uv[:, 0] >= -0.5) & (uv[:, 0] < w - 0.5) & (uv[:, 1] >= -0.5) & (uv[:, 1] < h - 0.5)
+    return np.c_[uv, inside.astype(np.float64)]
+
+
 # ------------------------------------------------------------------------------------------
 # baseline: Open3D RANSAC on the same clouds and features
 
@@ -142,11 +154,13 @@ def baseline_o3d(inst: Instance, model: ObjectModel, p: reg.RegisterParams, max_
 
     # source = the scene cloud, target = the model cloud (Open3D's fitness is the share of the
     # source explained, so its confidence-based termination can act); T_obj_from_cam inverted
-    res = R.registration_ransac_based_on_feature_matching(
-        reg._o3d_cloud(q["coarse"], q["cn"]), reg._o3d_cloud(md.points, md.normals), feature(q["cf"]),
-        feature(md.features), True, v * p.ransac_distance_factor, R.TransformationEstimationPointToPoint(False), 3,
-        [R.CorrespondenceCheckerBasedOnEdgeLength(0.9), R.CorrespondenceCheckerBasedOnDistance(v * p.ransac_distance_factor)],
-        R.RANSACConvergenceCriteria(max_iterations, confidence))
+    with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error):  # "too few correspondences
+        res = R.registration_ransac_based_on_feature_matching(  # after mutual filter" is a fallback, not news
+            reg._o3d_cloud(q["coarse"], q["cn"]), reg._o3d_cloud(md.points, md.normals), feature(q["cf"]),
+            feature(md.features), True, v * p.ransac_distance_factor, R.TransformationEstimationPointToPoint(False), 3,
+            [R.CorrespondenceCheckerBasedOnEdgeLength(0.9),
+             R.CorrespondenceCheckerBasedOnDistance(v * p.ransac_distance_factor)],
+            R.RANSACConvergenceCriteria(max_iterations, confidence))
     T0 = np.linalg.inv(np.asarray(res.transformation))
     T, _ = reg.icp_point_to_plane(md, q["fine"], q["fine_n"], T0, p, exact=False)
     T, _ = reg.icp_point_to_plane(md, q["fine"], q["fine_n"], T, p, exact=True,
@@ -163,6 +177,8 @@ def speed_benchmark(scenes: Path | int | None = None, repeats: int = 3, num_imag
     Each method's time per instance is the best of `repeats` runs (the machine is shared); ours is
     run with seed 0. Returns a JSON-ready dict."""
     p = params or reg.RegisterParams()
+    stage_params = estimate_pose.Params(register_init="pnp", **{f"register_{f.name}": getattr(p, f.name)
+                                                               for f in dataclasses.fields(p)})
     tmp = None
     if isinstance(scenes, int):
         num_images, scenes = scenes, None
@@ -191,9 +207,22 @@ def speed_benchmark(scenes: Path | int | None = None, repeats: int = 3, num_imag
         row = {"frame": inst.frame, "row": inst.row, "object": inst.object_name, "num_points": len(inst.points_cam),
                "ours_ok": bool(est.ok), "ours_success": success(ours_T, inst.T_gt, m.symmetries_discrete),
                "ours_rot_err_deg": r_err, "ours_trans_err_m": t_err, "ours_time_s": ours_t,
-               "ours_fitness": est.quality.get("fitness"), "ours_ransac_iterations": est.quality.get("ransac_iterations"), "ours_failure": est.failure, "ours_ransac_fitness": est.quality.get("ransac_fitness")}
+               "ours_fitness": est.quality.get("fitness"), "ours_ransac_iterations": est.quality.get("ransac_iterations"),
+               "ours_failure": est.failure, "ours_ransac_fitness": est.quality.get("ransac_fitness")}
         if baseline:
             row.update(base_success=success(base_T, inst.T_gt, m.symmetries_discrete), base_time_s=base_t)
+        # keypoint initialisation, as estimate-pose runs it with register_init=pnp: PnP on the
+        # ground-truth keypoints that fall inside the image, ICP from its pose (the global search
+        # where PnP cannot run), timed end to end
+        view = View(inst.K, np.zeros(5), inst.depth_m)
+        obs = Observation(m.name, 0, inst.mask, gt_keypoints(inst, m))
+        init_t = math.inf
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            est_i = estimate_pose.solve("register", view, obs, m, stage_params, seed=0)
+            init_t = min(init_t, time.perf_counter() - t0)
+        row.update(init_success=success(est_i.T_cam_from_obj, inst.T_gt, m.symmetries_discrete), init_time_s=init_t,
+                   init_fell_back=est_i.extra.get("init_failure") is not None)
         rows.append(row)
     out: dict = {"instances": len(rows), "repeats": repeats, "params": dataclasses.asdict(p)}
     ot = [r["ours_time_s"] for r in rows]
@@ -207,6 +236,15 @@ def speed_benchmark(scenes: Path | int | None = None, repeats: int = 3, num_imag
         by_obj[name] = {"instances": len(rs), "ours_success_rate": float(np.mean([r["ours_success"] for r in rs]))}
         if baseline:
             by_obj[name]["base_success_rate"] = float(np.mean([r["base_success"] for r in rs]))
+    it = [r["init_time_s"] for r in rows]
+    out["ours_initialised"] = {
+        "success_rate": float(np.mean([r["init_success"] for r in rows])) if rows else None,
+        "fell_back_to_global": int(sum(r["init_fell_back"] for r in rows)),
+        "median_time_s": statistics.median(it) if it else None, "mean_time_s": statistics.fmean(it) if it else None,
+        "how": "estimate-pose register with register_init=pnp: PnP on the ground-truth keypoints inside the image, "
+               "ICP from its pose; the global search where fewer than 4 keypoints are in the image"}
+    for name, d in by_obj.items():
+        d["init_success_rate"] = float(np.mean([r["init_success"] for r in rows if r["object"] == name]))
     out["per_object"] = by_obj
     if baseline and rows:
         bt = [r["base_time_s"] for r in rows]
@@ -217,6 +255,8 @@ def speed_benchmark(scenes: Path | int | None = None, repeats: int = 3, num_imag
         out["time_ratio_median"] = statistics.median(ot) / statistics.median(bt)
         out["time_ratio"] = out["time_ratio_median"]
         out["time_ratio_mean"] = statistics.fmean(ot) / statistics.fmean(bt)
+        out["time_ratio_initialised"] = statistics.median(it) / statistics.median(bt)
+        out["time_ratio_initialised_mean"] = statistics.fmean(it) / statistics.fmean(bt)
     out["failures"] = [r for r in rows if not r["ours_success"]]
     out["benchmark_wall_s"] = time.perf_counter() - t_start
     if tmp is not None:

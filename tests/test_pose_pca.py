@@ -289,3 +289,24 @@ def test_params_validation():
         pca.PcaParams(min_points=2)
     with pytest.raises(ValueError, match="outlier_mad"):
         pca.PcaParams(outlier_mad=-1)
+
+
+def test_rendered_flat_usb_pack_is_exact_with_a_noise_free_threshold(tmp_path, usb):
+    """The issue's exact-recovery bar (<= 0.05 deg, <= 0.1 mm) on noise-free renders: with the
+    out-of-plane threshold at 0.2 mm (what noise-free depth allows) the side faces' points go, and
+    what is left is the top face, whose area-weighted moments give the pose. 1280 x 960 because at
+    640 x 480 the pixels along the silhouette still tilt the axes by up to 0.2 degrees (measured:
+    0.004 / 0.015 deg and 0.010 / 0.025 mm here)."""
+    from binpick_cli.stages import render_dataset
+
+    for seed in (3, 1):
+        out = tmp_path / f"s{seed}"
+        render_dataset.run(out, render_dataset.Params(
+            objects=("usb_pack",), num_images=1, min_objects=1, max_objects=1, image_width_px=1280,
+            image_height_px=960, camera_tilt_deg=(0, 0), camera_height_m=(0.5, 0.5), workers=1, preview_images=0),
+            seed=seed)
+        f = load_frame(out / "frames" / "000000.npz")
+        est = pca.estimate(View(f.K, np.zeros(5), f.depth_clean_m), _obs(f, usb), usb,
+                           pca.PcaParams(outlier_mad=3.0, outlier_min_m=2e-4))
+        ang, dt = sym_err(usb, est.T_cam_from_obj, f.T_cam_from_obj[0])
+        assert ang <= 0.05 and dt <= 1e-4, (seed, ang, dt)

@@ -16,7 +16,8 @@ HELP = """6D poses (T_cam_from_obj) of every instance, from predictions or the g
 Methods (--method): planar-keypoints (paper 000: four keypoints lifted onto a plane fitted to the
 masked depth, frame from two edges), pnp (paper 001: model keypoints against 2D keypoints with
 OpenCV solvePnP), register (paper 004: FPFH + RANSAC against the CAD model, then point-to-plane
-ICP; --set register_init=pnp starts ICP from another method's pose instead), pca (paper 003: the
+ICP; --set register_init=pnp starts ICP from another method's pose, the global search where that
+fails), pca (paper 003: the
 principal axes of the instance's point cloud).
 
 DATASET is a dataset folder (coco.json + frames/*.npz with depth and K). PREDICTIONS is binpick

@@ -75,6 +75,9 @@ def symmetry_group(symmetries: np.ndarray, tol: float = 1e-6, max_size: int = 25
     return np.stack(group)
 
 
+_GROUPS: dict[bytes, np.ndarray] = {}  # symmetry_group of each symmetry list seen, by its bytes
+
+
 def canonical_pose(T_cam_from_obj: np.ndarray, symmetries_discrete: np.ndarray, tol: float = 1e-9) -> np.ndarray:
     """The one member of the symmetry class {T @ S : S in the group of `symmetries_discrete`} that a
     pose estimate reports, so that equivalent poses of a symmetric part read the same.
@@ -90,7 +93,11 @@ def canonical_pose(T_cam_from_obj: np.ndarray, symmetries_discrete: np.ndarray, 
     syms = np.asarray(symmetries_discrete, dtype=np.float64).reshape(-1, 4, 4)
     if len(syms) == 0:
         return T.copy()
-    members = T[None] @ symmetry_group(syms)
+    key = syms.tobytes()
+    group = _GROUPS.get(key)
+    if group is None:
+        group = _GROUPS.setdefault(key, symmetry_group(syms))
+    members = T[None] @ group
     traces = np.trace(members[:, :3, :3], axis1=1, axis2=2)
     tied = np.flatnonzero(traces >= traces.max() - tol)
     keys = [tuple(np.round(members[k, :3, :3].ravel(), 9)) for k in tied]

@@ -145,8 +145,26 @@ def kabsch(src: np.ndarray, dst: np.ndarray) -> np.ndarray:
     return transforms.make_T(R, cd - R @ cs)
 
 
+def face_mask(obs: Observation, p: PlanarParams) -> np.ndarray:
+    """(H,W) bool: the instance's mask inside the convex hull of its usable keypoints (>= 3), i.e.
+    the face the keypoints outline; a part seen at a steep angle otherwise lets a side face win the
+    plane fit. The whole mask when fewer than three keypoints are usable."""
+    import cv2
+
+    kp = np.asarray(obs.keypoints_px, dtype=np.float64).reshape(-1, 3)
+    xy = kp[kp[:, 2] > p.min_keypoint_weight, :2]
+    mask = np.asarray(obs.mask, dtype=bool)
+    if len(xy) < 3:
+        return mask
+    hull = cv2.convexHull(np.round(xy).astype(np.int32))
+    poly = np.zeros(mask.shape, np.uint8)
+    cv2.fillConvexPoly(poly, hull, 1)
+    return mask & poly.astype(bool)
+
+
 def estimate(view: View, obs: Observation, model, p: PlanarParams, seed: int = 0) -> PoseEstimate:
-    """Pose of a planar part: plane from the masked depth, keypoints lifted onto it, frame by
+    """Pose of a planar part: plane from the masked depth inside the keypoints' outline (the whole
+    mask when that has too few points), keypoints lifted onto it, frame by
     eqs. 6-9 (or a least-squares fit of the usable keypoints, >= 2, and the plane's normal:
     `frame: all`, or when P1, P2 or P4 is missing; extra["keypoint_frame"] says which). quality: plane_rms_m,
     plane_inlier_fraction, num_points, num_keypoints, keypoint_fit_rms_m (lifted keypoints against
@@ -157,7 +175,9 @@ def estimate(view: View, obs: Observation, model, p: PlanarParams, seed: int = 0
         return PoseEstimate.failed("too_few_keypoints", num_keypoints=float(len(kp)))
     if p.frame == "edges" and len(kpts_obj) < 4:
         return PoseEstimate.failed("too_few_keypoints", num_keypoints=float(len(kp)))
-    pts, _ = cam_geom.depth_to_points(view.K, view.depth_m, obs.mask)
+    pts, _ = cam_geom.depth_to_points(view.K, view.depth_m, face_mask(obs, p))
+    if len(pts) < p.min_plane_points:
+        pts, _ = cam_geom.depth_to_points(view.K, view.depth_m, obs.mask)
     if len(pts) < p.min_plane_points:
         return PoseEstimate.failed("too_few_points", num_points=float(len(pts)))
     try:
@@ -189,7 +209,9 @@ def estimate(view: View, obs: Observation, model, p: PlanarParams, seed: int = 0
             # normal as one more correspondence (the fitted plane's normal, towards the camera, for
             # the model's face normal), so that two corners and the plane fix the pose
             if usable.sum() < 2:
-                return PoseEstimate.failed("missing_keypoints", **quality)
+                # keypoints there, but their rays graze the plane: a face seen edge-on
+                grazing = int(((kp[:, 2] > p.min_keypoint_weight) & ~hit).sum()) > 0
+                return PoseEstimate.failed("grazing_plane" if grazing else "missing_keypoints", **quality)
             fit_idx = np.nonzero(usable)[0]
             T_obj_from_kpts = edge_frame(kpts_obj[:4]) if len(kpts_obj) >= 4 else edge_frame(kpts_obj[[0, 1, 2, 2]])
             arm_m = float(np.linalg.norm(np.ptp(kpts_obj, axis=0))) or 1.0

@@ -79,14 +79,15 @@ class RegisterParams:
     retry_below_fitness: float = 0.9           # refined fitness below this: search again with ...
     retry_feature_knn: int = 20                # ... this many candidate model points per scene point
     coverage_weight: float = 1.0               # hypothesis score = fitness + coverage_weight * coverage
-    icp_rank_points: int = 600                 # scene points of the coarse ICP that ranks the hypotheses
+    icp_rank_points: int = 300                 # scene points of the coarse ICP that ranks the hypotheses
     icp_rank_iterations: int = 15              # its iterations (nearest dense model sample, point to plane)
     icp_max_iterations: int = 30               # final ICP on the exact mesh, all fine points
     icp_max_correspondence_factor: float = 2.0   # coarse ICP after RANSAC starts at voxel * this
     icp_init_correspondence_factor: float = 3.0  # ... and from a given T_init at voxel * this
     icp_final_correspondence_factor: float = 1.0  # last ICP stage: voxel * this
     icp_normal_angle_deg: float = 45.0
-    icp_tolerance_m: float = 1e-6              # stop when an update moves no point by more
+    icp_tolerance_m: float = 1e-6              # stop when an update moves no point by more (or stalls)
+    icp_max_points: int = 800                  # final ICP on at most this many fine points (evenly spread)
     fitness_distance_factor: float = 1.0       # fitness / inlier RMSE: point-to-mesh distance <= voxel * this
     min_fitness: float = 0.6
     min_points: int = 30                       # points after the fine voxel grid and outlier removal
@@ -99,7 +100,8 @@ class RegisterParams:
                      "fitness_distance_factor"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name}: expected a positive number")
-        for name in ("icp_rank_points", "icp_rank_iterations", "icp_max_iterations", "model_sample_count", "normal_max_nn", "fpfh_max_nn", "feature_knn", "ransac_max_iterations",
+        for name in ("icp_rank_points", "icp_rank_iterations", "icp_max_iterations", "icp_max_points",
+                     "model_sample_count", "normal_max_nn", "fpfh_max_nn", "feature_knn", "ransac_max_iterations",
                      "ransac_batch_size", "ransac_refine_top", "min_points"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name}: expected a positive integer")
@@ -118,8 +120,15 @@ def voxel_down(points: np.ndarray, voxel_m: float, normals: np.ndarray | None = 
     """Deterministic voxel grid (origin 0, cubes of `voxel_m`), voxels in sorted key order.
     mode "mean": the centroid of each voxel's points (normals averaged and re-normalised);
     "first": the voxel's first point in input order (a real point, kept exactly on the surface)."""
-    keys = np.floor(points / voxel_m).astype(np.int64)
-    _, first, inverse, counts = np.unique(keys, axis=0, return_index=True, return_inverse=True, return_counts=True)
+    cells = np.floor(points / voxel_m).astype(np.int64)
+    keys = np.zeros(0, np.int64)
+    if len(cells):
+        # one int64 per voxel, ordered as the rows (x, y, z) lexicographically: a 1-D unique is
+        # several times faster than np.unique(axis=0) and gives the same voxels in the same order
+        cells -= cells.min(0)
+        span = cells.max(0) + 1
+        keys = (cells[:, 0] * span[1] + cells[:, 1]) * span[2] + cells[:, 2]
+    _, first, inverse, counts = np.unique(keys, return_index=True, return_inverse=True, return_counts=True)
     inverse = inverse.ravel()
     if mode == "first":
         return points[first], None if normals is None else normals[first]
@@ -410,7 +419,8 @@ def _grid_fitness(md: _ModelData, R: np.ndarray, t: np.ndarray, pts_cam: np.ndar
 
 
 def _ransac(sc_pts: np.ndarray, sc_nrm: np.ndarray, sc_feat: np.ndarray, md: _ModelData,
-            p: RegisterParams, rng: np.random.Generator, ctx: _DepthContext | None = None) -> tuple[list[np.ndarray], dict[str, float]]:
+            p: RegisterParams, rng: np.random.Generator, ctx: _DepthContext | None = None
+            ) -> tuple[list[np.ndarray], dict[str, float]]:
     """Seeded RANSAC over FPFH correspondences with two-point oriented hypotheses.
 
     Each iteration draws a pair of scene points (numpy Generator, so a seed reproduces it) at least
@@ -505,7 +515,8 @@ def _ransac(sc_pts: np.ndarray, sc_nrm: np.ndarray, sc_feat: np.ndarray, md: _Mo
 
 
 def _same_pose(A: np.ndarray, B: np.ndarray, tol_m: float) -> bool:
-    return bool(np.linalg.norm(A[:3, 3] - B[:3, 3]) < tol_m and np.trace(A[:3, :3].T @ B[:3, :3]) > 1 + 2 * math.cos(math.radians(10)))
+    return bool(np.linalg.norm(A[:3, 3] - B[:3, 3]) < tol_m
+                and np.trace(A[:3, :3].T @ B[:3, :3]) > 1 + 2 * math.cos(math.radians(10)))
 
 
 # --------------------------------------------------------------------------------------------
@@ -531,6 +542,7 @@ def icp_point_to_plane(md: _ModelData, pts_cam: np.ndarray, nrm_cam: np.ndarray 
     c = pts_cam.mean(0)
     ramp = max(1, iters // 3)
     it = 0
+    stalled, best_move = 0, math.inf
     for it in range(1, iters + 1):
         frac = min(1.0, (it - 1) / ramp)
         dmax = d_hi + (d_lo - d_hi) * frac
@@ -585,8 +597,15 @@ def icp_point_to_plane(md: _ModelData, pts_cam: np.ndarray, nrm_cam: np.ndarray 
         Td[:3, :3], Td[:3, 3] = Rd, c + dt - Rd @ c
         T = Td @ T
         move = theta * float(np.max(np.linalg.norm(x, axis=1))) + float(np.linalg.norm(dt))
-        if move < p.icp_tolerance_m and frac >= 1.0:
-            break
+        if frac >= 1.0:
+            # converged, or stalled: on noisy points the update settles into a jitter well below
+            # the noise instead of shrinking, so stop once it has not shrunk for three iterations
+            if move < p.icp_tolerance_m:
+                break
+            stalled = stalled + 1 if move > 0.5 * best_move else 0
+            best_move = min(best_move, move)
+            if stalled >= 3:
+                break
     return T, it
 
 
@@ -687,6 +706,7 @@ def register_points(points_cam: np.ndarray, model: ObjectModel, p: RegisterParam
     thr_fit = voxel * p.fitness_distance_factor
     fine_tree = cKDTree(fine)
     rank_idx = np.linspace(0, len(fine) - 1, min(len(fine), p.icp_rank_points)).astype(np.int64)
+    icp_idx = np.linspace(0, len(fine) - 1, min(len(fine), p.icp_max_points)).astype(np.int64)
 
     def refine(hyps: list[np.ndarray], start: float) -> tuple:
         """Coarse ICP of every hypothesis, ranked by fitness + coverage (then RMSE, then rank);
@@ -700,7 +720,7 @@ def register_points(points_cam: np.ndarray, model: ObjectModel, p: RegisterParam
             results.append((-(fit + p.coverage_weight * cov), rmse, rank, T))
         results.sort(key=lambda e: (e[0], e[1], e[2]))
         rank, T = results[0][2], results[0][3]
-        T, iters = icp_point_to_plane(md, fine, fine_n, T, p, exact=True,
+        T, iters = icp_point_to_plane(md, fine[icp_idx], fine_n[icp_idx], T, p, exact=True,
                                       start_factor=p.icp_final_correspondence_factor * 1.5)
         fit, rmse = _fitness(md, fine, T, thr_fit)
         return T, iters, fit, rmse, _coverage(md, T, fine_tree, voxel * p.ransac_distance_factor, ctx), rank

@@ -141,15 +141,16 @@ def solve(method: str, view: View, obs: Observation, model: object_model.ObjectM
         return pnp.estimate(view, obs, model, group(p, "pnp_"))
     if method == "pca":
         return pca.estimate(view, obs, model, group(p, "pca_"))
-    T_init, init_quality = None, {}
+    T_init, init = None, None
     if p.register_init != "none":
         init = solve(p.register_init, view, obs, model, p, seed)
-        if not init.ok:
-            est = PoseEstimate.failed(f"init_{init.failure}", **init.quality)
-            return est
-        T_init, init_quality = init.T_cam_from_obj, {f"init_{k}": v for k, v in init.quality.items()}
+        # an initial method that fails (e.g. corners outside the image) leaves the global search
+        T_init = init.T_cam_from_obj if init.ok else None
     est = register.register(view, obs, model, group(p, "register_"), T_init=T_init, seed=seed)
-    est.quality.update(init_quality)
+    if init is not None:
+        est.quality.update({f"init_{k}": v for k, v in init.quality.items()})
+        if not init.ok:
+            est.extra["init_failure"] = init.failure
     return est
 
 
@@ -297,7 +298,8 @@ def _view(image: dict, frame: dataset_fmt.Frame | None, p: Any, coco_path: Path,
 
 
 def _frames(doc: dict, folder: Path, coco_path: Path, p: Any, per_image: dict[int, list[tuple[dict, str, int]]],
-            models, cat_class, robot: tuple[str, np.ndarray, dict] | None) -> Iterator[FrameInput]:
+            models, cat_class, robot: tuple[str, np.ndarray, dict] | None,
+            predictions_path: Path | None = None) -> Iterator[FrameInput]:
     """FrameInputs, one image at a time (frames are read lazily). per_image: image id -> [(record,
     kind "gt"/"pred", index in its list)]."""
     needs_frame = NEEDS_DEPTH[p.method] or p.cgp or p.register_init != "none"
@@ -317,13 +319,13 @@ def _frames(doc: dict, folder: Path, coco_path: Path, p: Any, per_image: dict[in
             k = len(models[name].classes[cls_idx].keypoints_obj)
             seg = rec.get("segmentation")
             mask = mask_of(seg, h, w) if seg is not None else np.zeros((h, w), bool)
-            where = (coco_path, f"annotations[{j}].segmentation") if kind == "gt" else (None, f"[{j}].segmentation")
+            where = (coco_path, f"annotations[{j}].segmentation") if kind == "gt" else (predictions_path, f"[{j}].segmentation")
             failure = None
             if NEEDS_MASK[p.method] or p.cgp:
                 if seg is None or not mask.any():
                     if p.empty_mask == "error":
                         raise InputError("empty mask: the method needs the instance's pixels (set empty_mask: fail "
-                                         "to record such instances as failed)", file=where[0] or "PREDICTIONS",
+                                         "to record such instances as failed)", file=where[0],
                                          field=where[1])
                     failure = "empty_mask"
             if kind == "gt":
@@ -401,7 +403,8 @@ def run(dataset: str | Path, predictions: str | Path | None, out: str | Path, pa
         raise InputError("output exists and is a folder", file=out, field="--out")
     per_image = gather(doc, coco_path, params, preds, Path(predictions) if predictions else None, cat_class)
     total = sum(len(v) for v in per_image.values())
-    frames = _frames(doc, folder, coco_path, params, per_image, models, cat_class, robot)
+    frames = _frames(doc, folder, coco_path, params, per_image, models, cat_class, robot,
+                     Path(predictions) if predictions else None)
     images = compute(frames, models, params, seed, (lambda n: progress(n, total)) if progress else None)
     result = {"schema": poses_fmt.SCHEMA, "schema_version": poses_fmt.SCHEMA_VERSION,
               "source": "gt" if preds is None else "predictions", "method": params.method,
