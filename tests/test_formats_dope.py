@@ -4,7 +4,6 @@ conventions pinned with binpick's `soap` model, variants, rejections."""
 from __future__ import annotations
 
 import json
-import shutil
 from pathlib import Path
 
 import numpy as np

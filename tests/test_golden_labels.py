@@ -9,7 +9,6 @@ vertices, so pycocotools' rasterised area is the plain pixel count of the shape.
 
 from __future__ import annotations
 
-import copy
 from pathlib import Path
 
 import numpy as np

@@ -8,7 +8,6 @@ import subprocess
 import sys
 from pathlib import Path
 
-import pytest
 
 REPO = Path(__file__).resolve().parents[1]
 SHRINK = ["--set", "num_images=1", "--set", "image_width_px=160", "--set", "image_height_px=120",

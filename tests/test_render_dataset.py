@@ -8,7 +8,6 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from binpick_cli import params as params_mod
 from binpick_cli.formats import dataset as dataset_fmt
 from binpick_cli.formats import object_model
 from binpick_cli.geometry import camera, transforms

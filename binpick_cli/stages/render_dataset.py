@@ -503,7 +503,6 @@ def run(out: str | Path, params: Params, seed: int = 0, shard: tuple[int, int] |
                 for s in scenes)
     workers = params.workers or (os.cpu_count() or 1)
     workers = max(1, min(workers, len(scenes)))
-    cats = {c["id"]: c for c in setup.categories}
     coco = dataset_fmt.empty_coco(setup.categories, {"stage": STAGE, "shard": f"{shard[0]}/{shard[1]}" if shard else None})
     with atomic_dir(out) as tmp, tempfile.TemporaryDirectory(prefix="binpick-render-") as work:
         for sub in ("rgb", "frames"):
