@@ -178,18 +178,19 @@ def flat_usb_frames(tmp_path_factory):
     """Top views (camera 0.5 m, no tilt) of one usb_pack. Seed 0 of this render has the pack
     leaning on its long edge against the bin wall (normal perpendicular to the view), so the flat
     seeds 3 (front side up) and 1 (back side up) are used."""
+    root = tmp_path_factory.mktemp("pca")
+    return {seed: _render_flat(root / f"s{seed}", seed, 640, 480) for seed in (3, 1)}
+
+
+def _render_flat(out, seed: int, width_px: int, height_px: int):
+    """The frame of one usb_pack seen straight from above at 0.5 m."""
     from binpick_cli.stages import render_dataset
 
-    root = tmp_path_factory.mktemp("pca")
-    frames = {}
-    for seed in (3, 1):
-        out = root / f"s{seed}"
-        render_dataset.run(out, render_dataset.Params(
-            objects=("usb_pack",), num_images=1, min_objects=1, max_objects=1, image_width_px=640,
-            image_height_px=480, camera_tilt_deg=(0, 0), camera_height_m=(0.5, 0.5), workers=1, preview_images=0),
-            seed=seed)
-        frames[seed] = load_frame(out / "frames" / "000000.npz")
-    return frames
+    render_dataset.run(out, render_dataset.Params(
+        objects=("usb_pack",), num_images=1, min_objects=1, max_objects=1, image_width_px=width_px,
+        image_height_px=height_px, camera_tilt_deg=(0, 0), camera_height_m=(0.5, 0.5), workers=1, preview_images=0),
+        seed=seed)
+    return load_frame(out / "frames" / "000000.npz")
 
 
 def _obs(frame, model):
@@ -297,15 +298,8 @@ def test_rendered_flat_usb_pack_is_exact_with_a_noise_free_threshold(tmp_path, u
     what is left is the top face, whose area-weighted moments give the pose. 1280 x 960 because at
     640 x 480 the pixels along the silhouette still tilt the axes by up to 0.2 degrees (measured:
     0.004 / 0.015 deg and 0.010 / 0.025 mm here)."""
-    from binpick_cli.stages import render_dataset
-
     for seed in (3, 1):
-        out = tmp_path / f"s{seed}"
-        render_dataset.run(out, render_dataset.Params(
-            objects=("usb_pack",), num_images=1, min_objects=1, max_objects=1, image_width_px=1280,
-            image_height_px=960, camera_tilt_deg=(0, 0), camera_height_m=(0.5, 0.5), workers=1, preview_images=0),
-            seed=seed)
-        f = load_frame(out / "frames" / "000000.npz")
+        f = _render_flat(tmp_path / f"s{seed}", seed, 1280, 960)
         est = pca.estimate(View(f.K, np.zeros(5), f.depth_clean_m), _obs(f, usb), usb,
                            pca.PcaParams(outlier_mad=3.0, outlier_min_m=2e-4))
         ang, dt = sym_err(usb, est.T_cam_from_obj, f.T_cam_from_obj[0])

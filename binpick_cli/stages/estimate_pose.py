@@ -174,6 +174,11 @@ def _record(inst: Instance, method: str, est: PoseEstimate, time_s: float) -> di
     return rec
 
 
+def _finite(v: np.ndarray) -> list[float] | None:
+    """A vector as floats, None when any entry is not finite (JSON has no NaN)."""
+    return [float(x) for x in v] if np.all(np.isfinite(v)) else None
+
+
 def compute(frames: Iterable[FrameInput], models: dict[str, object_model.ObjectModel], p: Any, seed: int = 0,
             progress: Callable[[int], None] | None = None) -> list[dict]:
     """poses.json image records for every frame: each instance solved by `p.method`, checked by CGP
@@ -193,12 +198,8 @@ def compute(frames: Iterable[FrameInput], models: dict[str, object_model.ObjectM
             cgp_doc = None
             if p.cgp and est.ok:
                 res = cgp.check(fr.view, inst.obs, model, est.T_cam_from_obj, cgp_params)
-
-                def finite(v: np.ndarray) -> list[float] | None:
-                    return [float(x) for x in v] if np.all(np.isfinite(v)) else None
-
                 cgp_doc = {"verdict": res.verdict, "D0_m": float(res.D0_m) if np.isfinite(res.D0_m) else None,
-                           "t_measured_m": finite(res.t_measured_m), "t_expected_m": finite(res.t_expected_m),
+                           "t_measured_m": _finite(res.t_measured_m), "t_expected_m": _finite(res.t_expected_m),
                            "num_points": int(res.num_points), "failure": res.failure}
                 if res.verdict != "keep":
                     est.extra["T_cam_from_obj_before_cgp"] = est.T_cam_from_obj
