@@ -135,6 +135,41 @@ def test_failures_are_reported_not_invented(rendered):
         reg.RegisterParams(voxel_size_m=0.0)
 
 
+def test_explore_rotations_modulo_symmetries():
+    # the 24 axis rotations of the obj frame, one per symmetry class, then the six small turns
+    assert len(reg._explore_rotations(np.zeros((0, 4, 4)))) == 24
+    assert len(reg._explore_rotations(np.zeros((0, 4, 4)), 5.0)) == 30
+    tissue = object_model.load("tissue")                 # box: 3 half turns (group of 4)
+    assert len(reg._explore_rotations(tissue.symmetries_discrete)) == 6
+    rot = reg._explore_rotations(object_model.load("calcium_tablet").symmetries_discrete, 5.0)
+    assert len(rot) == 3 + 6
+    np.testing.assert_array_equal(rot[0], np.eye(3))
+    np.testing.assert_allclose(np.einsum("bji,bjk->bik", rot, rot), np.broadcast_to(np.eye(3), rot.shape), atol=1e-12)
+
+
+def test_explore_finds_turned_and_shifted_box(clean_case):
+    """From a pose turned by 90 deg about a box axis and slid along it (what FPFH + RANSAC proposes
+    on flat faces), the neighbourhood search proposes the right pose again."""
+    from scipy.spatial import cKDTree
+
+    view, obs, m, T_gt = clean_case
+    p = reg.RegisterParams()
+    md = reg.model_data(m, p)
+    pts = reg._undistorted_points(view, obs.mask)
+    coarse, _ = reg.voxel_down(pts, md.voxel_m)
+    ctx = reg._DepthContext(view.K, view.depth_m, obs.mask)
+    turn = np.eye(4)
+    turn[:3, :3] = matrix_from_axis_angle([0.0, 0.0, 1.0], math.pi / 2)
+    T_bad = T_gt @ turn
+    T_bad[:3, 3] += T_gt[:3, :3] @ np.array([0.008, 0.0, 0.0])
+    assert pose_errors(T_bad, T_gt, m.symmetries_discrete)[0] > 45
+    cands = reg._explore(md, T_bad, coarse, cKDTree(coarse), p, ctx,
+                         reg._explore_rotations(m.symmetries_discrete, p.explore_small_turn_deg))
+    assert 1 <= len(cands) <= p.explore_refine_top
+    best = min(pose_errors(C, T_gt, m.symmetries_discrete) for C in cands)
+    assert best[0] <= 1.0 and best[1] <= 2 * md.voxel_m, best
+
+
 def test_canonical_pose_same_for_every_member():
     m = object_model.load("calcium_tablet")          # 8-member dihedral group
     rng = np.random.default_rng(0)

@@ -24,8 +24,18 @@ Pipeline (all lengths in metres, scene in the `cam` frame, model in the `obj` fr
 5. ICP (ours, numpy Gauss-Newton, Huber weights, normal-compatibility rejection, damped): the best
    hypotheses are refined against dense model samples and ranked, the winner refined against the
    exact mesh: point to plane where the closest mesh point lies inside a triangle, point to edge /
-   vertex otherwise, so a noise-free scene converges to the exact pose. If the refined fitness is
-   below `retry_below_fitness`, the global step runs once more with `retry_feature_knn` candidates.
+   vertex otherwise, so a noise-free scene converges to the exact pose. Refined poses are scored
+   by fitness + coverage + fine coverage (`coverage_fine_factor`: the coverage within a tighter
+   distance, which tells apart poses of a box that tie at the coarse one).
+6. Exploration (global mode): RANSAC on FPFH of flat faces often proposes a box turned by 90 deg or
+   slid along a face (its points fit, the right pose is never drawn). When the refined pose's
+   fitness / coverage is below `explore_below` (or its fine coverage below `explore_below_fine`),
+   `_explore` tries the pose turned about the model's bounding-box centre by the axis rotations of
+   its obj frame (modulo its symmetries) and small turns, each on a grid of shifts, screened by
+   grid fitness and coverage; the best few are refined as above and replace the pose when they
+   score higher, for up to `explore_rounds` rounds. If the fitness (coverage) is then still below
+   `retry_below_fitness` (`retry_below_coverage`), the global step runs once more with `retry_feature_knn` candidates (and
+   its pose is explored the same way).
 
 Every step is deterministic for given inputs and seed (seeded Generator, single-threaded KD-tree
 queries, our own voxel grids and reductions in numpy; Open3D only computes normals, FPFH, the
@@ -35,6 +45,7 @@ outlier filter and closest mesh points, all per point).
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 import time
 from typing import Any
@@ -44,7 +55,7 @@ import numpy as np
 from binpick_cli.formats.object_model import ObjectModel
 from binpick_cli.geometry import mesh as mesh_geom
 from binpick_cli.geometry.camera import depth_to_points
-from binpick_cli.geometry.symmetry import canonical_pose
+from binpick_cli.geometry.symmetry import canonical_pose, symmetry_group
 from binpick_cli.pose.observation import Observation, PoseEstimate, View
 
 
@@ -76,9 +87,25 @@ class RegisterParams:
     ransac_refine_top: int = 5                 # best distinct hypotheses refined by ICP, the best one kept
     ransac_stop_fitness: float = 0.95          # early stop once a hypothesis explains this fraction of the
     ransac_stop_coverage: float = 0.95         # points and has a scene point at this share of its visible surface
-    retry_below_fitness: float = 0.9           # refined fitness below this: search again with ...
+    retry_below_fitness: float = 0.9           # refined (and explored) fitness below this: search again with ...
+    retry_below_coverage: float = 0.9          # ... or refined coverage below this: the same
     retry_feature_knn: int = 20                # ... this many candidate model points per scene point
+    explore_below: float = 0.995               # refined fitness or coverage below this ...
+    explore_below_fine: float = 0.99           # ... or fine coverage below this: explore the pose's
+                                               # neighbourhood (`_explore`) for a better-scoring one
+    explore_rounds: int = 4                    # ... at most this many times, while it improves the score (0: off)
+    explore_small_turn_deg: float = 5.0        # ... turns: the 24 axis rotations of the obj frame and +- this
+                                               # (deg) about each obj axis (0: no small turns)
+    explore_steps: int = 3                     # ... translations: +-explore_steps steps per camera axis,
+    explore_step_factor: float = 1.5           # ... each step voxel * this
+    explore_screen_points: int = 48            # ... all candidates first scored on this many scene points,
+    explore_rescore_top: int = 96              # ... the best this many on all coarse points (among them the
+    explore_per_rotation: int = 2              # ... best this many translations of every turn)
+    explore_score_top: int = 24                # ... the best distinct candidates by fitness scored by coverage
+    explore_refine_top: int = 4                # ... the best of those by fitness + coverage refined by ICP
     coverage_weight: float = 1.0               # hypothesis score = fitness + coverage_weight * coverage
+    coverage_fine_weight: float = 1.0          # refined poses: + this * the coverage within voxel *
+    coverage_fine_factor: float = 0.5          # coverage_fine_factor (tells apart poses whose coarse scores tie)
     icp_rank_points: int = 300                 # scene points of the coarse ICP that ranks the hypotheses
     icp_rank_iterations: int = 15              # its iterations (nearest dense model sample, point to plane)
     icp_max_iterations: int = 30               # final ICP on the exact mesh, all fine points
@@ -97,7 +124,7 @@ class RegisterParams:
             raise ValueError("voxel_size_m: expected a positive number or None")
         for name in ("voxel_diameter_fraction", "icp_voxel_factor", "normal_radius_factor", "fpfh_radius_factor",
                      "ransac_distance_factor", "icp_max_correspondence_factor", "icp_final_correspondence_factor",
-                     "fitness_distance_factor"):
+                     "fitness_distance_factor", "coverage_fine_factor"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name}: expected a positive number")
         for name in ("icp_rank_points", "icp_rank_iterations", "icp_max_iterations", "icp_max_points",
@@ -105,6 +132,18 @@ class RegisterParams:
                      "ransac_batch_size", "ransac_refine_top", "min_points"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name}: expected a positive integer")
+        for name in ("explore_screen_points", "explore_rescore_top", "explore_per_rotation", "explore_score_top",
+                     "explore_refine_top"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name}: expected a positive integer")
+        for name in ("explore_rounds", "explore_steps"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"{name}: expected a non-negative integer")
+        for name in ("explore_small_turn_deg", "coverage_weight", "coverage_fine_weight"):
+            if not getattr(self, name) >= 0:
+                raise ValueError(f"{name}: expected a non-negative number")
+        if not self.explore_step_factor > 0:
+            raise ValueError("explore_step_factor: expected a positive number")
         if not 0 < self.ransac_confidence < 1:
             raise ValueError("ransac_confidence: expected a number in (0, 1)")
         if not 0 < self.ransac_angle_tolerance_deg < 90:
@@ -209,6 +248,8 @@ class _ModelData:
     dense_points: np.ndarray  # (S,3) surface samples, exact face normals below
     dense_normals: np.ndarray
     dense_tree: Any           # scipy cKDTree of dense_points
+    center: np.ndarray | None = None  # (3,) obj frame centre of the mesh's axis-aligned bounding box
+    grid_fine: np.ndarray | None = None  # like grid, within voxel * fitness_distance_factor (`_explore`)
 
 
 _model_cache: dict[tuple, _ModelData] = {}
@@ -239,7 +280,7 @@ def model_data(model: ObjectModel, p: RegisterParams) -> _ModelData:
 
     voxel = resolve_voxel(model, p)
     key = (_model_key(model), voxel, p.model_sample_count, p.normal_radius_factor, p.normal_max_nn,
-           p.fpfh_radius_factor, p.fpfh_max_nn, p.ransac_distance_factor)
+           p.fpfh_radius_factor, p.fpfh_max_nn, p.ransac_distance_factor, p.fitness_distance_factor)
     hit = _model_cache.get(key)
     if hit is not None:
         return hit
@@ -254,18 +295,24 @@ def model_data(model: ObjectModel, p: RegisterParams) -> _ModelData:
     rc.add_triangles(tmesh)
     fn, _ = mesh_geom.face_normals_areas(model.vertices_m, model.faces)
     grid, origin, cell = _distance_grid(pts, voxel * p.ransac_distance_factor, voxel * 0.5)
+    # same cells and origin as `grid` (the margin is the larger threshold's), a tighter threshold
+    grid_fine, _, _ = _distance_grid(pts, voxel * p.ransac_distance_factor, voxel * 0.5,
+                                     keep_m=voxel * min(p.fitness_distance_factor, p.ransac_distance_factor))
     from scipy.spatial import cKDTree
 
-    data = _ModelData(model_diameter(model), voxel, cpts, cn, feats, rc, fn, grid, origin, cell, pts, nrm, cKDTree(pts))
+    data = _ModelData(model_diameter(model), voxel, cpts, cn, feats, rc, fn, grid, origin, cell, pts, nrm, cKDTree(pts),
+                     0.5 * (np.min(model.vertices_m, 0) + np.max(model.vertices_m, 0)), grid_fine)
     if len(_model_cache) >= _MAX_CACHE:
         _model_cache.pop(next(iter(_model_cache)))
     _model_cache[key] = data
     return data
 
 
-def _distance_grid(points: np.ndarray, thr_m: float, cell_m: float) -> tuple[np.ndarray, np.ndarray, float]:
+def _distance_grid(points: np.ndarray, thr_m: float, cell_m: float, keep_m: float | None = None
+                   ) -> tuple[np.ndarray, np.ndarray, float]:
     """Boolean grid over the points' bounding box (plus thr_m): True where the cell centre lies
-    within thr_m of an occupied cell's centre (scipy's exact Euclidean distance transform)."""
+    within keep_m (default thr_m, at most thr_m) of an occupied cell's centre (scipy's exact
+    Euclidean distance transform)."""
     from scipy.ndimage import distance_transform_edt
 
     origin = points.min(0) - thr_m - cell_m
@@ -274,7 +321,13 @@ def _distance_grid(points: np.ndarray, thr_m: float, cell_m: float) -> tuple[np.
     idx = np.floor((points - origin) / cell_m).astype(np.int64)
     occ[idx[:, 0], idx[:, 1], idx[:, 2]] = True
     dist = distance_transform_edt(~occ, sampling=cell_m)
-    return dist <= thr_m, origin, float(cell_m)
+    grid = dist <= (thr_m if keep_m is None else min(keep_m, thr_m))
+    # the boundary layer lies farther than thr_m from every point (the margin above); kept False
+    # explicitly, so that `_grid_fitness` may clip outside points onto it
+    grid[[0, -1], :, :] = False
+    grid[:, [0, -1], :] = False
+    grid[:, :, [0, -1]] = False
+    return grid, origin, float(cell_m)
 
 
 def _closest_on_mesh(md: _ModelData, points_obj: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -406,16 +459,22 @@ def _ppf(p: np.ndarray, q: np.ndarray, n_p: np.ndarray, n_q: np.ndarray) -> tupl
     return dist, ang(n_p, u), ang(n_q, u), ang(n_p, n_q)
 
 
-def _grid_fitness(md: _ModelData, R: np.ndarray, t: np.ndarray, pts_cam: np.ndarray) -> np.ndarray:
+def _grid_fitness(md: _ModelData, R: np.ndarray, t: np.ndarray, pts_cam: np.ndarray,
+                  fine: bool = False) -> np.ndarray:
     """(B,) share of the scene points (N,3) that land within the inlier distance of the model
-    surface for each pose (R (B,3,3), t (B,3)), by lookup in the model's distance grid."""
-    p_obj = np.einsum("bji,bnj->bni", R, pts_cam[None] - t[:, None])   # R^T (x - t)
-    idx = np.floor((p_obj - md.grid_origin) / md.grid_cell_m).astype(np.int64)
-    shape = np.asarray(md.grid.shape)
-    valid = np.all((idx >= 0) & (idx < shape), axis=2)
-    idx = np.where(valid[..., None], idx, 0)
-    hit = md.grid[idx[..., 0], idx[..., 1], idx[..., 2]] & valid
-    return hit.mean(axis=1)
+    surface for each pose (R (B,3,3), t (B,3)), by lookup in the model's distance grid (fine: the
+    tighter `grid_fine`, within the fitness distance). Points
+    outside the grid are clipped onto its boundary layer, which is False (`_distance_grid`)."""
+    Rt = np.transpose(R, (0, 2, 1)) / md.grid_cell_m                                # (B,3,3)
+    off = -(np.einsum("bij,bj->bi", Rt, t) + md.grid_origin / md.grid_cell_m)        # (B,3)
+    q = np.matmul(Rt, np.ascontiguousarray(pts_cam.T)) + off[:, :, None]           # (B,3,N) cells
+    shape = md.grid.shape
+    i0 = np.clip(np.floor(q[:, 0]), 0, shape[0] - 1).astype(np.int64)
+    i1 = np.clip(np.floor(q[:, 1]), 0, shape[1] - 1).astype(np.int64)
+    i2 = np.clip(np.floor(q[:, 2]), 0, shape[2] - 1).astype(np.int64)
+    flat = (i0 * shape[1] + i1) * shape[2] + i2
+    grid = md.grid_fine if fine and md.grid_fine is not None else md.grid
+    return grid.ravel()[flat].mean(axis=1)
 
 
 def _ransac(sc_pts: np.ndarray, sc_nrm: np.ndarray, sc_feat: np.ndarray, md: _ModelData,
@@ -512,6 +571,125 @@ def _ransac(sc_pts: np.ndarray, sc_nrm: np.ndarray, sc_feat: np.ndarray, md: _Mo
     info = {"ransac_iterations": int(drawn), "ransac_hypotheses": int(hyps),
             "ransac_fitness": float(kept[0][1]) if kept else 0.0, "ransac_coverage": float(kept[0][4]) if kept else 0.0}
     return [e[3] for e in kept], info
+
+
+def _rotations24() -> np.ndarray:
+    """(24,3,3) the proper rotations that map the coordinate axes onto the axes (signed permutation
+    matrices with determinant 1), identity first."""
+    import itertools
+
+    out = []
+    for perm in itertools.permutations(range(3)):
+        for signs in itertools.product((1.0, -1.0), repeat=3):
+            S = np.zeros((3, 3))
+            S[np.arange(3), perm] = signs
+            if np.linalg.det(S) > 0:
+                out.append(S)
+    out.sort(key=lambda S: -np.trace(S))
+    return np.stack(out)
+
+
+_ROT24 = _rotations24()
+
+
+def _explore_rotations(symmetries: np.ndarray, small_turn_deg: float = 0.0) -> np.ndarray:
+    """The rotations `_explore` tries for a model with these discrete symmetries (S,4,4) (cached;
+    see `_explore_rotations_cached`)."""
+    syms = np.ascontiguousarray(symmetries, dtype=np.float64).reshape(-1, 4, 4)
+    return _explore_rotations_cached(syms.tobytes(), len(syms), float(small_turn_deg))
+
+
+@functools.lru_cache(maxsize=64)
+def _explore_rotations_cached(syms_bytes: bytes, count: int, small_turn_deg: float) -> np.ndarray:
+    """(K,3,3) one member of `_ROT24` per class modulo the model's discrete symmetries (their
+    rotation parts; a turn that maps the model onto itself gives no new pose), identity first,
+    then (small_turn_deg > 0) the six turns by +-small_turn_deg about the obj axes."""
+    syms = np.frombuffer(syms_bytes, dtype=np.float64).reshape(count, 4, 4)
+    G = symmetry_group(syms)[:, :3, :3] if len(syms) else np.eye(3)[None]
+    out: list[np.ndarray] = []
+    for S in _ROT24:
+        if not any(np.allclose(S, Q @ g, atol=1e-3) for Q in out for g in G):
+            out.append(S)
+    # small turns (+-small_turn_deg about each obj axis): ICP can stall a few degrees off on a box
+    # whose faces are seen at grazing angles
+    if small_turn_deg > 0:
+        a = math.radians(small_turn_deg)
+        for axis in range(3):
+            for sgn in (1.0, -1.0):
+                k = np.zeros(3)
+                k[axis] = sgn * a
+                out.append(_rotvec(k))
+    rot = np.stack(out)
+    rot.setflags(write=False)
+    return rot
+
+
+def _rotvec(omega: np.ndarray) -> np.ndarray:
+    """Rotation matrix of a rotation vector (Rodrigues)."""
+    theta = float(np.linalg.norm(omega))
+    if theta == 0:
+        return np.eye(3)
+    kx = np.array([[0, -omega[2], omega[1]], [omega[2], 0, -omega[0]], [-omega[1], omega[0], 0]]) / theta
+    return np.eye(3) + math.sin(theta) * kx + (1 - math.cos(theta)) * kx @ kx
+
+
+def _explore(md: _ModelData, T: np.ndarray, sc_pts: np.ndarray, scene_tree: Any, p: RegisterParams,
+             ctx: _DepthContext | None = None, rotations: np.ndarray = _ROT24) -> list[np.ndarray]:
+    """Candidate poses near a refined pose T that RANSAC may have missed: the model turned about
+    its bounding-box centre by `rotations` (obj frame; `_explore_rotations`: the 24 axis-aligned
+    rotations distinct modulo the model's symmetries, and small turns: a box seen from a few sides
+    fits its points at poses turned by 90 deg, FPFH of flat faces cannot tell them apart, and ICP
+    can stall a few degrees off), each shifted by a grid of translations (+-explore_steps steps of
+    voxel * explore_step_factor along each camera axis: sliding along a face). All candidates are
+    scored by grid fitness (within the fitness distance) on `explore_screen_points` of sc_pts, the
+    best `explore_per_rotation` of every turn and the best overall up to `explore_rescore_top` on
+    all sc_pts, the best `explore_score_top` distinct ones (at most `explore_per_rotation` per turn)
+    by fitness + coverage too; returns the best `explore_refine_top` of those (best first), for
+    ICP. Deterministic (no sampling)."""
+    voxel = md.voxel_m
+    thr = voxel * p.ransac_distance_factor
+    c_m = md.center if md.center is not None else 0.5 * (md.points.min(0) + md.points.max(0))
+    R, t = T[:3, :3], T[:3, 3]
+    c_cam = R @ c_m + t
+    Rs = np.einsum("ij,bjk->bik", R, rotations)                    # (K,3,3)
+    t0 = c_cam - np.einsum("bij,j->bi", Rs, c_m)                    # rotation about the centre
+    g = np.arange(-p.explore_steps, p.explore_steps + 1) * voxel * p.explore_step_factor
+    offs = np.stack(np.meshgrid(g, g, g, indexing="ij"), -1).reshape(-1, 3)
+    Ra = np.repeat(Rs, len(offs), axis=0)
+    ta = (t0[:, None] + offs[None]).reshape(-1, 3)
+    # two stages: every candidate on a few evenly spread points, the best ones on all
+    few = sc_pts[np.linspace(0, len(sc_pts) - 1, min(len(sc_pts), p.explore_screen_points)).astype(np.int64)]
+    fit0 = _grid_fitness(md, Ra, ta, few, fine=True).reshape(len(Rs), len(offs))
+    # the best translations of every rotation (so that each rotation gets its chance), then the
+    # best of the rest overall
+    per = np.argsort(-fit0, axis=1, kind="stable")[:, :p.explore_per_rotation]
+    first = (per + np.arange(len(Rs))[:, None] * len(offs)).ravel()
+    fit0 = fit0.ravel()
+    rest = np.ones(len(fit0), bool)
+    rest[first] = False
+    others = np.nonzero(rest)[0]
+    others = others[np.argsort(-fit0[others], kind="stable")[:max(0, p.explore_rescore_top - len(first))]]
+    keep = np.concatenate([first, others])
+    Ra, ta = Ra[keep], ta[keep]
+    fit = _grid_fitness(md, Ra, ta, sc_pts, fine=True)
+    order = np.argsort(-fit, kind="stable")
+    chosen: list[tuple[float, int, np.ndarray]] = []
+    rot_of = keep // len(offs)
+    per_rot = np.zeros(len(Rs), np.int64)
+    for j in order:
+        if len(chosen) >= p.explore_score_top or fit[j] < p.ransac_min_fitness:
+            break
+        if per_rot[rot_of[j]] >= p.explore_per_rotation:
+            continue
+        C = np.eye(4)
+        C[:3, :3], C[:3, 3] = Ra[j], ta[j]
+        if any(_same_pose(C, e[2], 0.5 * voxel * p.explore_step_factor) for e in chosen):
+            continue
+        per_rot[rot_of[j]] += 1
+        chosen.append((float(fit[j]), int(j), C))
+    scored = [(-(f + p.coverage_weight * _coverage(md, C, scene_tree, thr, ctx)), j, C) for f, j, C in chosen]
+    scored.sort(key=lambda e: (e[0], e[1]))
+    return [e[2] for e in scored[:p.explore_refine_top]]
 
 
 def _same_pose(A: np.ndarray, B: np.ndarray, tol_m: float) -> bool:
@@ -708,25 +886,70 @@ def register_points(points_cam: np.ndarray, model: ObjectModel, p: RegisterParam
     rank_idx = np.linspace(0, len(fine) - 1, min(len(fine), p.icp_rank_points)).astype(np.int64)
     icp_idx = np.linspace(0, len(fine) - 1, min(len(fine), p.icp_max_points)).astype(np.int64)
 
-    def refine(hyps: list[np.ndarray], start: float) -> tuple:
-        """Coarse ICP of every hypothesis, ranked by fitness + coverage (then RMSE, then rank);
-        exact ICP of the best one. (T, icp iterations, fitness, rmse, coverage, rank)."""
+    thr_cov, thr_cov_fine = voxel * p.ransac_distance_factor, voxel * p.coverage_fine_factor
+
+    def score(fit: float, cov: float, cov_fine: float) -> float:
+        return fit + p.coverage_weight * cov + p.coverage_fine_weight * cov_fine
+
+    def rank_score(T: np.ndarray) -> tuple[float, float]:
+        """(score, rmse) of a pose on the ranking points."""
+        fit, rmse = _fitness(md, fine[rank_idx], T, thr_fit)
+        cov = _coverage(md, T, fine_tree, thr_cov, ctx)
+        cov_f = _coverage(md, T, fine_tree, thr_cov_fine, ctx) if p.coverage_fine_weight else 0.0
+        return score(fit, cov, cov_f), rmse
+
+    def refine(hyps: list[np.ndarray], start: float, beat: float | None = None) -> tuple | None:
+        """Coarse ICP of every hypothesis, ranked by `score` (then RMSE, then rank); exact ICP of
+        the best one. (T, icp iterations, fitness, rmse, coverage, rank, fine coverage, score);
+        None when `beat` is given and no hypothesis' ranking score exceeds it."""
         results = []
         for rank, T0 in enumerate(hyps):
             T, _ = icp_point_to_plane(md, fine[rank_idx], fine_n[rank_idx], T0, p, p.icp_rank_iterations,
                                       exact=False, start_factor=start)
-            fit, rmse = _fitness(md, fine[rank_idx], T, thr_fit)
-            cov = _coverage(md, T, fine_tree, voxel * p.ransac_distance_factor, ctx)
-            results.append((-(fit + p.coverage_weight * cov), rmse, rank, T))
+            sc, rmse = rank_score(T)
+            results.append((-sc, rmse, rank, T))
         results.sort(key=lambda e: (e[0], e[1], e[2]))
+        if beat is not None and not -results[0][0] > beat:
+            return None
         rank, T = results[0][2], results[0][3]
         T, iters = icp_point_to_plane(md, fine[icp_idx], fine_n[icp_idx], T, p, exact=True,
                                       start_factor=p.icp_final_correspondence_factor * 1.5)
         fit, rmse = _fitness(md, fine, T, thr_fit)
-        return T, iters, fit, rmse, _coverage(md, T, fine_tree, voxel * p.ransac_distance_factor, ctx), rank
+        cov = _coverage(md, T, fine_tree, thr_cov, ctx)
+        cov_f = _coverage(md, T, fine_tree, thr_cov_fine, ctx)
+        return T, iters, fit, rmse, cov, rank, cov_f, score(fit, cov, cov_f)
 
-    T, iters, fit, rmse, cov, rank = refine(hyps, start)
-    if mode == "global" and fit < p.retry_below_fitness and p.retry_feature_knn > p.feature_knn:
+    res = refine(hyps, start)
+    explore_rot = (_explore_rotations(model.symmetries_discrete, p.explore_small_turn_deg)
+                   if mode == "global" and p.explore_rounds > 0 else None)
+    if mode == "global":
+        quality["explore_time_s"] = 0.0
+
+    def explore(res: tuple) -> tuple:
+        """A pose that leaves points or visible surface unexplained: look around it (turned by the
+        axis rotations, shifted) for a better one that the sampled hypotheses missed, repeatedly
+        while that improves the score."""
+        t3 = time.perf_counter()
+        for _ in range(p.explore_rounds if explore_rot is not None else 0):
+            if min(res[2], res[4]) >= p.explore_below and res[6] >= p.explore_below_fine:
+                break
+            cands = _explore(md, res[0], coarse, fine_tree, p, ctx, explore_rot)
+            quality["explored"] = quality.get("explored", 0) + 1
+            if not cands:
+                break
+            # the exact ICP only for a candidate that beats the pose on the ranking points
+            second = refine(cands, start, beat=rank_score(res[0])[0])
+            if second is None or not second[7] > res[7]:
+                break
+            res = second
+            quality["explore_improved"] = quality.get("explore_improved", 0) + 1
+        if explore_rot is not None:
+            quality["explore_time_s"] += time.perf_counter() - t3
+        return res
+
+    res = explore(res)
+    if (mode == "global" and (res[2] < p.retry_below_fitness or res[4] < p.retry_below_coverage)
+            and p.retry_feature_knn > p.feature_knn):
         # a poor best pose: the right one may lack good correspondences among the nearest
         # features; search again with more candidates per point (same seeded generator stream)
         t3 = time.perf_counter()
@@ -736,9 +959,11 @@ def register_points(points_cam: np.ndarray, model: ObjectModel, p: RegisterParam
         quality["ransac_iterations"] += info2["ransac_iterations"]
         quality["ransac_retry"] = 1
         if hyps2:
-            second = refine(hyps2, start)
-            if second[2] + p.coverage_weight * second[4] > fit + p.coverage_weight * cov:
-                T, iters, fit, rmse, cov, rank = second
+            second = explore(refine(hyps2, start))
+            if second[7] > res[7]:
+                res = second
+    T, iters, fit, rmse, cov, rank, cov_f, _ = res
+    quality["coverage_fine"] = cov_f
     quality["coverage"] = cov
     quality["icp_iterations"] = int(iters)
     quality["icp_time_s"] = time.perf_counter() - t2
