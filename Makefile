@@ -7,13 +7,13 @@ BIN := $(VENV)/bin
 TORCH_PIN ?= torch==2.13.0
 PYTEST_ARGS ?=
 
-.PHONY: setup test demo bench bench-render bench-network bench-pose clean help
+.PHONY: setup test demo bench bench-render bench-network bench-pose bench-handeye clean help
 
 help:
 	@echo "make setup    create .venv and install binpick with everything it needs"
 	@echo "make test     run the test suite"
 	@echo "make demo     render a small dataset of the default object with preview overlays (demo_out/)"
-	@echo "make bench    run every benchmark (make bench-render / bench-network / bench-pose: one stage)"
+	@echo "make bench    run every benchmark (make bench-render / bench-network / bench-pose / bench-handeye: one stage)"
 
 setup: $(VENV)/.installed
 
@@ -40,7 +40,7 @@ test: setup
 demo: setup
 	$(MAKE) -f pipelines/demo.mk BIN=$(abspath $(BIN))
 
-bench: bench-render bench-network bench-pose
+bench: bench-render bench-network bench-pose bench-handeye
 
 bench-render: setup
 	$(BIN)/python benchmarks/bench_render.py
@@ -52,6 +52,10 @@ bench-network: setup
 
 bench-pose: setup
 	$(BIN)/python benchmarks/bench_pose.py $(BENCH_POSE_ARGS)
+
+# hand-eye: OpenCV's seven solvers vs the refinement on synthetic pairs, and end to end from rendered images
+bench-handeye: setup
+	$(BIN)/python benchmarks/bench_handeye.py $(BENCH_HANDEYE_ARGS)
 
 clean:
 	rm -rf demo_out benchmarks/work .pytest_cache

@@ -35,6 +35,7 @@ def _root(version: bool = typer.Option(False, "--version", callback=_version, is
 
 def _register() -> None:
     from binpick_cli.cli import annotate_convert, estimate_pose, evaluate, infer, render_dataset, train
+    from binpick_cli.cli import calibrate_handeye
 
     render_dataset.register(app)
     annotate_convert.register(app)
@@ -42,6 +43,7 @@ def _register() -> None:
     infer.register(app)
     evaluate.register(app)
     estimate_pose.register(app)
+    calibrate_handeye.register(app)
 
 
 _register()

@@ -28,6 +28,63 @@ SCHEMA_VERSION = 1
 ROBOT_POSES_SCHEMA = "binpick.robot_poses"
 ROBOT_POSES_SCHEMA_VERSION = 1
 SETUP_KEY = {"eye_in_hand": "T_flange_from_cam", "eye_to_hand": "T_base_from_cam"}
+OTHER_KEY = {"eye_in_hand": "T_base_from_target", "eye_to_hand": "T_flange_from_target"}
+METHOD_NAMES = ("tsai", "park", "horaud", "andreff", "daniilidis", "shah", "li", "refined")
+INTRINSICS_SCHEMA = "binpick.intrinsics"
+INTRINSICS_SCHEMA_VERSION = 1
+
+
+def _number(v: Any) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool) and bool(np.isfinite(v))
+
+
+def _check_K_dist(doc: dict, source) -> None:
+    if "K" in doc:
+        K = doc["K"]
+        if not (isinstance(K, list) and np.asarray(K, dtype=object).shape == (3, 3)):
+            raise InputError("expected a 3x3 list", file=source, field="K")
+    if "dist" in doc and not (isinstance(doc["dist"], list) and len(doc["dist"]) in (4, 5, 8, 12, 14)):
+        raise InputError("expected OpenCV distortion coefficients (k1, k2, p1, p2[, k3...])", file=source, field="dist")
+
+
+def _check_report(doc: dict, source, setup: str) -> None:
+    """The optional fields calibrate-handeye writes: methods, residuals, reprojection_rms_px,
+    holdout, warnings, num_poses, intrinsics, the board pose."""
+    key, okey = SETUP_KEY[setup], OTHER_KEY[setup]
+    if okey in doc:
+        check_transform(doc[okey], source, okey)
+    if "methods" in doc:
+        methods = doc["methods"]
+        if not isinstance(methods, dict):
+            raise InputError("expected a mapping of method name to result", file=source, field="methods")
+        for name, rec in methods.items():
+            where = f"methods.{name}"
+            if name not in METHOD_NAMES:
+                raise InputError(f"expected one of {', '.join(METHOD_NAMES)}", file=source, field=where)
+            if not isinstance(rec, dict):
+                raise InputError("expected a mapping", file=source, field=where)
+            if "failed" in rec:
+                if not isinstance(rec["failed"], str):
+                    raise InputError("expected the failure message", file=source, field=f"{where}.failed")
+                continue
+            if key not in rec:
+                raise InputError(f"missing: a {setup} result gives {key} (or failed)", file=source, field=f"{where}.{key}")
+            check_transform(rec[key], source, f"{where}.{key}")
+            if okey in rec:
+                check_transform(rec[okey], source, f"{where}.{okey}")
+            if "residuals" in rec and not isinstance(rec["residuals"], dict):
+                raise InputError("expected a mapping", file=source, field=f"{where}.residuals")
+    for name in ("residuals", "holdout", "intrinsics"):
+        if doc.get(name) is not None and not isinstance(doc[name], dict):
+            raise InputError("expected a mapping", file=source, field=name)
+    if doc.get("reprojection_rms_px") is not None and not (_number(doc["reprojection_rms_px"])
+                                                            and doc["reprojection_rms_px"] >= 0):
+        raise InputError("expected a number >= 0 (pixels) or null", file=source, field="reprojection_rms_px")
+    if "warnings" in doc and not (isinstance(doc["warnings"], list) and all(isinstance(w, str) for w in doc["warnings"])):
+        raise InputError("expected a list of strings", file=source, field="warnings")
+    if "num_poses" in doc and not (isinstance(doc["num_poses"], int) and not isinstance(doc["num_poses"], bool)
+                                   and doc["num_poses"] >= 0):
+        raise InputError("expected an integer >= 0", file=source, field="num_poses")
 
 
 def validate(doc: Any, source: str | Path) -> dict:
@@ -39,12 +96,24 @@ def validate(doc: Any, source: str | Path) -> dict:
     if key not in doc:
         raise InputError(f"missing: a {setup} calibration gives {key}", file=source, field=key)
     check_transform(doc[key], source, key)
-    if "K" in doc:
-        K = doc["K"]
-        if not (isinstance(K, list) and np.asarray(K, dtype=object).shape == (3, 3)):
-            raise InputError("expected a 3x3 list", file=source, field="K")
-    if "dist" in doc and not (isinstance(doc["dist"], list) and len(doc["dist"]) in (4, 5, 8, 12, 14)):
-        raise InputError("expected OpenCV distortion coefficients (k1, k2, p1, p2[, k3...])", file=source, field="dist")
+    _check_K_dist(doc, source)
+    _check_report(doc, source, setup)
+    return doc
+
+
+def validate_intrinsics(doc: Any, source: str | Path) -> dict:
+    """`binpick.intrinsics` v1 (calibrate-handeye --intrinsics-only): K, dist, image_size_wh, rms_px,
+    per_image [{file_name, rms_px, used}], rejected, not_detected, board."""
+    check_header(doc, INTRINSICS_SCHEMA, INTRINSICS_SCHEMA_VERSION, source)
+    for key in ("K", "dist", "image_size_wh"):
+        if key not in doc:
+            raise InputError("missing", file=source, field=key)
+    _check_K_dist(doc, source)
+    wh = doc["image_size_wh"]
+    if not (isinstance(wh, list) and len(wh) == 2 and all(isinstance(v, int) and v > 0 for v in wh)):
+        raise InputError("expected [width, height] in pixels", file=source, field="image_size_wh")
+    if "per_image" in doc and not isinstance(doc["per_image"], list):
+        raise InputError("expected a list", file=source, field="per_image")
     return doc
 
 
