@@ -7,10 +7,18 @@ under a fixed camera). Writes benchmarks/results/handeye.json.
     rotation vector) / 0.5 mm (per axis) on the robot poses and on the board detections (the observed
     corners are the projection of the perturbed board pose), 50 seeded data sets per setup. Per method:
     median (and p90) rotation (deg) and translation (m) error of the recovered hand-eye transform X
-    against the truth. The refinement starts from the OpenCV method with the lowest corner
-    reprojection RMS (the stage's choice: no ground truth used) and uses the stage's defaults (Huber,
-    1 px). Goal: refined median <= 0.8 x the best OpenCV method's median, rotation and translation,
-    both setups (the best method taken separately for each figure, over all seven).
+    against the truth. The refinement (calib.handeye.refine, the ML bundle adjustment over the corners
+    and per-pose robot corrections) starts from the OpenCV method with the lowest corner reprojection
+    RMS (the stage's choice: no ground truth used) and runs exactly as the stage runs it, with the
+    stage's default Params (stages.calibrate_handeye.refine_options: Huber 1 px, corners 0.5 px,
+    robot 0.1 deg / 0.5 mm, no board-pose prior): row "refined". Row "refined_board_pose_prior": the
+    same function with the generator's full noise model (board-pose prior at the board noise, corner
+    sigma max(pixel noise, 0.05 px)) -- not the stage default; row "ref_pose_ml" (bench-only
+    reference): weighted least squares on the per-pose chain closure, the ML estimate for pose noise.
+    Goal: refined median <= 0.8 x the best OpenCV method's median, rotation and translation, both
+    setups (the best method taken separately for each figure, over all seven: a selection that
+    favours OpenCV); for context also the ratio against the best single method (the lowest sum of
+    its two ranks).
 (b) End to end (calib.synthetic.render_samples, 15 rendered 640x480 images): the stage
     (stages.calibrate_handeye.run) with the true K given, and again with K calibrated from the same
     images; error of the written T_flange_from_cam / T_base_from_cam. Goal: within 1 mm and 0.1 deg.
@@ -22,18 +30,22 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import platform
 import sys
 import time
 from pathlib import Path
 
-import numpy as np
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")  # small dense solves: BLAS threads only contend
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+import numpy as np  # noqa: E402
 
 HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE.parent))
 
 from binpick_cli.calib import handeye as he  # noqa: E402
 from binpick_cli.calib import synthetic as S  # noqa: E402
+from binpick_cli.stages import calibrate_handeye as stage  # noqa: E402
 
 WORK = HERE / "work" / "handeye"
 OPENCV = he.METHODS + he.ROBOT_WORLD_METHODS
@@ -48,8 +60,8 @@ def trans_err_m(T, T_gt) -> float:
     return float(np.linalg.norm(np.asarray(T)[:3, 3] - np.asarray(T_gt)[:3, 3]))
 
 
-# -- bench-only reference estimators (not part of the tool): what an estimator that models the
-# robot's pose noise reaches on the same data, to tell a weak refinement from an unreachable goal.
+# -- bench-only reference estimator (not part of the tool): what the ML estimator for pose-level noise
+# (robot and board) reaches on the same data, to tell a weak refinement from an unreachable goal.
 def _exps(xi: np.ndarray) -> np.ndarray:
     from scipy.spatial.transform import Rotation
 
@@ -108,36 +120,6 @@ def ref_pose_ml(setup, X0, Y0, F, C, rot_deg, trans_m, board_rot_deg, board_tran
     return unpack(x)
 
 
-def ref_robot_prior_refine(setup, X0, Y0, F, obj, img, K, rot_deg, trans_m, sigma_px):
-    """The stage's reprojection refinement plus a 6-DOF correction of each robot pose with a Gaussian
-    prior of the robot's noise (pixel residuals / sigma_px, corrections / sigma): corners and robot
-    noise both modelled."""
-    from scipy.optimize import least_squares
-    from scipy.sparse import lil_matrix
-
-    n, M = len(F), len(obj[0])
-    pts, uv = np.asarray(obj), np.asarray(img)
-    sig = np.r_[[np.deg2rad(rot_deg)] * 3, [trans_m] * 3]
-
-    def unpack(p):
-        return _exps(p[:6])[0] @ X0, _exps(p[6:12])[0] @ Y0, F @ _exps(p[12:].reshape(n, 6) * sig)
-
-    def fun(p):
-        X, Y, Fc = unpack(p)
-        Ct = np.linalg.inv(X) @ (np.linalg.inv(Fc) if setup == "eye_in_hand" else Fc) @ Y
-        pc = np.einsum("nij,nmj->nmi", Ct[:, :3, :3], pts) + Ct[:, None, :3, 3]
-        q = pc @ K.T
-        return np.concatenate([((q[..., :2] / q[..., 2:] - uv) / sigma_px).ravel(), p[12:]])
-
-    J = lil_matrix((2 * n * M + 6 * n, 12 + 6 * n), dtype=int)
-    for i in range(n):
-        J[2 * M * i:2 * M * (i + 1), :12] = 1
-        J[2 * M * i:2 * M * (i + 1), 12 + 6 * i:18 + 6 * i] = 1
-    J[2 * n * M:, 12:] = np.eye(6 * n, dtype=int)
-    res = least_squares(fun, np.zeros(12 + 6 * n), jac_sparsity=J, method="trf", x_scale="jac")
-    return unpack(res.x)[:2]
-
-
 def _stats(rows: list[tuple[float, float]], failures: int) -> dict:
     r = np.array([a for a, _ in rows]) if rows else np.array([np.nan])
     t = np.array([b for _, b in rows]) if rows else np.array([np.nan])
@@ -146,7 +128,7 @@ def _stats(rows: list[tuple[float, float]], failures: int) -> dict:
             "n": len(rows), "failures": failures}
 
 
-REFS = ("ref_pose_ml", "ref_robot_prior_refine")
+REFS = ("refined_board_pose_prior", "ref_pose_ml")
 
 
 def synthetic(setup: str, sets: int, poses: int, rot_deg: float, trans_m: float, pixel_px: float, seed: int,
@@ -177,12 +159,13 @@ def synthetic(setup: str, sets: int, poses: int, rot_deg: float, trans_m: float,
         best = min(rms, key=rms.get)
         init_counts[best] = init_counts.get(best, 0) + 1
         t0 = time.perf_counter()
-        r = he.refine(setup, *sols[best], F, obj, img, K, dist, loss="huber", f_scale_px=1.0)
+        r = he.refine(setup, *sols[best], F, obj, img, K, dist, **stage.refine_options(stage.Params(setup=setup)))
         t_refine.append(time.perf_counter() - t0)
         errs["refined"].append((rot_err_deg(r.T_handeye, d["T_handeye"]), trans_err_m(r.T_handeye, d["T_handeye"])))
-        refs = {"ref_pose_ml": lambda: ref_pose_ml(setup, *sols[best], F, C, rot_deg, trans_m, b_rot, b_trans),
-                "ref_robot_prior_refine": lambda: ref_robot_prior_refine(setup, *sols[best], F, obj, img, K, rot_deg, trans_m,
-                                                                         max(pixel_px, 1.0 if b_rot or b_trans else 0.1))}
+        full = stage.refine_options(stage.Params(setup=setup, refine_pixel_sigma_px=max(pixel_px, 0.05),
+                                                 refine_board_rot_sigma_deg=b_rot, refine_board_trans_sigma_m=b_trans))
+        refs = {"refined_board_pose_prior": lambda: he.refine(setup, *sols[best], F, obj, img, K, dist, **full).T_handeye[None],
+                "ref_pose_ml": lambda: ref_pose_ml(setup, *sols[best], F, C, rot_deg, trans_m, b_rot, b_trans)}
         for name, f in refs.items():
             try:
                 X = f()[0]
@@ -199,9 +182,16 @@ def synthetic(setup: str, sets: int, poses: int, rot_deg: float, trans_m: float,
     out["best_opencv_translation"] = best_t
     out["ratio_rotation_refined_over_best"] = ms["refined"]["rot_median_deg"] / ms[best_r]["rot_median_deg"]
     out["ratio_translation_refined_over_best"] = ms["refined"]["trans_median_m"] / ms[best_t]["trans_median_m"]
-    for name in REFS:
+    rank_r = {m: i for i, m in enumerate(sorted(OPENCV, key=lambda m: ms[m]["rot_median_deg"]))}
+    rank_t = {m: i for i, m in enumerate(sorted(OPENCV, key=lambda m: ms[m]["trans_median_m"]))}
+    single = min(OPENCV, key=lambda m: (rank_r[m] + rank_t[m], ms[m]["rot_median_deg"] / ms[best_r]["rot_median_deg"]
+                                        + ms[m]["trans_median_m"] / ms[best_t]["trans_median_m"]))
+    out["best_single_opencv"] = single
+    for name in ("refined",) + REFS:
         out[f"ratio_rotation_{name}_over_best"] = ms[name]["rot_median_deg"] / ms[best_r]["rot_median_deg"]
         out[f"ratio_translation_{name}_over_best"] = ms[name]["trans_median_m"] / ms[best_t]["trans_median_m"]
+        out[f"ratio_rotation_{name}_over_best_single"] = ms[name]["rot_median_deg"] / ms[single]["rot_median_deg"]
+        out[f"ratio_translation_{name}_over_best_single"] = ms[name]["trans_median_m"] / ms[single]["trans_median_m"]
     return out
 
 
@@ -214,9 +204,11 @@ def print_synthetic(title: str, s: dict) -> None:
     print(f"  refined / best OpenCV: rotation {s['ratio_rotation_refined_over_best']:.3f} (vs {s['best_opencv_rotation']}), "
           f"translation {s['ratio_translation_refined_over_best']:.3f} (vs {s['best_opencv_translation']}); "
           f"refine init {s['refine_init_method_counts']}")
-    for name in REFS:
-        print(f"  {name} / best OpenCV: rotation {s[f'ratio_rotation_{name}_over_best']:.3f}, "
-              f"translation {s[f'ratio_translation_{name}_over_best']:.3f}", flush=True)
+    for name in ("refined",) + REFS:
+        print(f"  {name:24s} / best OpenCV per metric: rotation {s[f'ratio_rotation_{name}_over_best']:.3f}, "
+              f"translation {s[f'ratio_translation_{name}_over_best']:.3f};  / best single ({s['best_single_opencv']}): "
+              f"rotation {s[f'ratio_rotation_{name}_over_best_single']:.3f}, "
+              f"translation {s[f'ratio_translation_{name}_over_best_single']:.3f}", flush=True)
 
 
 def _write_intrinsics_yaml(path: Path, K: np.ndarray, dist: np.ndarray) -> None:
@@ -238,10 +230,6 @@ def end_to_end(setup: str, images: int, seed: int) -> dict:
     res: dict = {"images": images, "render_s": t_render, "samples": str(samples.relative_to(HERE.parent)), "key": key}
     yaml = WORK / "true_intrinsics.yml"
     _write_intrinsics_yaml(yaml, gt["K"], gt["dist"])
-    try:
-        from binpick_cli.stages import calibrate_handeye as stage
-    except ImportError:
-        stage = None
     runs = {"true_K": yaml, "calibrated_K": None}
     for name, intr in runs.items():
         t0 = time.perf_counter()
@@ -296,7 +284,7 @@ def _library_route(setup: str, samples: Path, gt: dict):
         per[m] = X
         rms[m] = (he.reprojection(setup, X, Y, F, obj, img, K, dist)[0], Y)
     best = min(rms, key=lambda m: rms[m][0])
-    r = he.refine(setup, per[best], rms[best][1], F, obj, img, K, dist)
+    r = he.refine(setup, per[best], rms[best][1], F, obj, img, K, dist, **stage.refine_options(stage.Params(setup=setup)))
     per["refined"] = r.T_handeye
     return r.T_handeye, per, {"solution_method": "refined", "reprojection_rms_px": r.rms_px}
 
@@ -315,7 +303,9 @@ def main() -> None:
     args = ap.parse_args()
     WORK.mkdir(parents=True, exist_ok=True)
     t_start = time.perf_counter()
-    result: dict = {"machine": {"cpu": platform.processor() or platform.machine(), "python": platform.python_version()},
+    result: dict = {"machine": {"cpu": platform.processor() or platform.machine(), "python": platform.python_version(),
+                                "blas_threads": os.environ.get("OPENBLAS_NUM_THREADS")},
+                    "refine_options_stage_default": stage.refine_options(stage.Params()),
                     "synthetic_config": {"sets": args.sets, "poses": args.poses, "rot_noise_deg": args.rot_noise_deg,
                                          "trans_noise_m": args.trans_noise_m, "pixel_noise_px": args.pixel_noise_px,
                                          "noise_model": "per-axis Gaussian, local (right) perturbation; corners = "

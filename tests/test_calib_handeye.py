@@ -71,6 +71,49 @@ def test_refinement_recovers_the_transform_from_a_perturbed_start(setup):
     r = he.refine(setup, d @ X, d @ Y, Tbf, obj, img, K, DIST)
     assert np.abs(r.T_handeye - X).max() < 1e-6 and np.abs(r.T_other - Y).max() < 1e-6
     assert r.rms_px < 1e-6 and r.initial_rms_px > 1.0 and r.per_image_rms_px.shape == (len(Tbf),)
+    assert r.robot_correction_rot_deg.max() < 1e-5 and r.robot_correction_trans_m.max() < 1e-7
+    assert np.abs(r.T_base_from_flange - Tbf).max() < 1e-6
+    for kw in ({"robot_rot_sigma_deg": 0.0, "robot_trans_sigma_m": 0.0},  # robot exact: the former refinement
+               {"board_rot_sigma_deg": 0.1, "board_trans_sigma_m": 0.0005, "loss": "linear"}):
+        r = he.refine(setup, d @ X, d @ Y, Tbf, obj, img, K, DIST, **kw)
+        assert np.abs(r.T_handeye - X).max() < 1e-6 and np.abs(r.T_other - Y).max() < 1e-6
+
+
+def test_robot_exact_keeps_the_measured_poses():
+    X, Y, Tbf, Tct = synthetic("eye_in_hand")
+    obj, img = corners(Tct)
+    rng = np.random.default_rng(4)
+    img = [q + rng.normal(scale=0.3, size=q.shape) for q in img]
+    r = he.refine("eye_in_hand", X, Y, Tbf, obj, img, K, DIST, robot_rot_sigma_deg=0, robot_trans_sigma_m=0)
+    assert np.array_equal(r.T_base_from_flange, Tbf) and abs(r.corrected_rms_px - r.rms_px) < 1e-12
+    assert abs(he.reprojection("eye_in_hand", r.T_handeye, r.T_other, Tbf, obj, img, K, DIST)[0] - r.rms_px) < 1e-12
+    with pytest.raises(ValueError, match="sigma"):
+        he.refine("eye_in_hand", X, Y, Tbf, obj, img, K, DIST, robot_rot_sigma_deg=-1)
+
+
+@pytest.mark.parametrize("setup", he.SETUPS)
+def test_robot_prior_beats_exact_robot_under_robot_noise(setup):
+    """Robot pose noise 0.1 deg / 0.5 mm and corner noise 0.3 px (the generator): the bundle
+    adjustment with the robot's noise as a prior is more accurate than the refinement that takes
+    the robot as exact, and than OpenCV's Park start, summed over three data sets."""
+    from binpick_cli.calib import synthetic as S
+
+    e_ml, e_exact, e_park = [], [], []
+    for seed in range(3):
+        d = S.synthetic_pairs(setup, 20, np.random.default_rng(100 + seed), 0.1, 0.0005, 0.3,
+                              board_rot_noise_deg=0.0, board_trans_noise_m=0.0)
+        F, C, Xt = d["T_base_from_flange_noisy"], d["T_cam_from_target_noisy"], d["T_handeye"]
+        X0, Y0 = he.solve(setup, F, C, "park")
+        args = (setup, X0, Y0, F, d["object_points_list"], d["image_points_list"], d["K"], d["dist"])
+        r = he.refine(*args, pixel_sigma_px=0.3)
+        r0 = he.refine(*args, robot_rot_sigma_deg=0, robot_trans_sigma_m=0)
+        err = lambda T: np.linalg.norm(T[:3, 3] - Xt[:3, 3]) + 0.01 * rotations.angle_between_rad(T[:3, :3], Xt[:3, :3])  # noqa: E731
+        e_ml.append(err(r.T_handeye))
+        e_exact.append(err(r0.T_handeye))
+        e_park.append(err(X0))
+        assert r.robot_correction_trans_m.shape == (20,) and np.median(r.robot_correction_trans_m) < 0.003
+        assert r.corrected_rms_px < r.rms_px
+    assert sum(e_ml) < sum(e_exact) and sum(e_ml) < sum(e_park)
 
 
 @pytest.mark.parametrize("setup", he.SETUPS)

@@ -1,5 +1,6 @@
-"""Hand-eye calibration: OpenCV's AX=XB and AX=ZB solvers, a joint reprojection refinement and the
-accuracy report (pair residuals, chain consistency, k-fold hold-out, motion-set diagnostics).
+"""Hand-eye calibration: OpenCV's AX=XB and AX=ZB solvers, a joint maximum-likelihood refinement (a
+bundle adjustment over the board corners and the robot poses) and the accuracy report (pair
+residuals, chain consistency, k-fold hold-out, motion-set diagnostics).
 
 Frames (T_dst_from_src, p_dst = T @ p_src, metres; `target` = calibration board):
 - eye_in_hand (camera on the flange): T_handeye = T_flange_from_cam, T_other = T_base_from_target;
@@ -112,18 +113,37 @@ def solve(setup: str, T_base_from_flange: np.ndarray, T_cam_from_target: np.ndar
 # -- refinement -------------------------------------------------------------------------------------
 @dataclass(eq=False)
 class RefineResult:
+    """`rms_px` / `per_image_rms_px`: the corners' reprojection error through the chain with the
+    robot poses as measured (comparable with `reprojection` of any other solution);
+    `corrected_rms_px`: with the refined robot poses `T_base_from_flange` (the measured ones times
+    their estimated corrections, whose sizes are `robot_correction_rot_deg` / `_trans_m`)."""
     T_handeye: np.ndarray
     T_other: np.ndarray
     rms_px: float
     per_image_rms_px: np.ndarray
     nfev: int
     initial_rms_px: float = float("nan")
+    corrected_rms_px: float = float("nan")
+    T_base_from_flange: np.ndarray | None = None
+    robot_correction_rot_deg: np.ndarray | None = None
+    robot_correction_trans_m: np.ndarray | None = None
 
 
 def _exp_se3(xi: np.ndarray) -> np.ndarray:
     from scipy.spatial.transform import Rotation
 
     return _T(Rotation.from_rotvec(xi[:3]).as_matrix(), xi[3:])
+
+
+def _exps(xi: np.ndarray) -> np.ndarray:
+    """(N,6) [rotation vector, translation] -> (N,4,4) [exp(w), t] (the generator's perturbation)."""
+    from scipy.spatial.transform import Rotation
+
+    xi = np.asarray(xi, np.float64).reshape(-1, 6)
+    T = np.tile(np.eye(4), (len(xi), 1, 1))
+    T[:, :3, :3] = Rotation.from_rotvec(xi[:, :3]).as_matrix()
+    T[:, :3, 3] = xi[:, 3:]
+    return T
 
 
 def project(T_cam_from_target: np.ndarray, points: np.ndarray, K: np.ndarray, dist: np.ndarray) -> np.ndarray:
@@ -173,37 +193,149 @@ def reprojection(setup, T_handeye, T_other, T_base_from_flange, object_points, i
     return float(np.sqrt(np.mean(np.sum(err ** 2, axis=1)))), _per_image_rms(err, idx, len(pred))
 
 
+_LOSSES = ("linear", "huber", "soft_l1", "cauchy", "arctan")
+
+
+def _rho(loss: str, z: np.ndarray) -> np.ndarray:
+    """scipy's robust losses rho(z), z = r^2 at unit scale: (3, len(z)) value, first, second derivative."""
+    out = np.empty((3, len(z)))
+    if loss == "linear":
+        out[0], out[1], out[2] = z, 1.0, 0.0
+    elif loss == "huber":
+        big = z > 1
+        s = np.sqrt(np.where(big, z, 1.0))
+        out[0] = np.where(big, 2 * s - 1, z)
+        out[1] = np.where(big, 1 / s, 1.0)
+        out[2] = np.where(big, -0.5 / s ** 3, 0.0)
+    elif loss == "soft_l1":
+        t = 1 + z
+        out[0], out[1], out[2] = 2 * (np.sqrt(t) - 1), t ** -0.5, -0.5 * t ** -1.5
+    elif loss == "cauchy":
+        out[0], out[1], out[2] = np.log1p(z), 1 / (1 + z), -1 / (1 + z) ** 2
+    elif loss == "arctan":
+        out[0], out[1], out[2] = np.arctan(z), 1 / (1 + z ** 2), -2 * z / (1 + z ** 2) ** 2
+    else:
+        raise ValueError(f"loss: expected one of {', '.join(_LOSSES)}, got {loss!r}")
+    return out
+
+
 def refine(setup: str, T_handeye0: np.ndarray, T_other0: np.ndarray, T_base_from_flange: np.ndarray,
            object_points: list[np.ndarray], image_points: list[np.ndarray], K: np.ndarray, dist: np.ndarray,
-           loss: str = "huber", f_scale_px: float = 1.0) -> RefineResult:
-    """Joint least squares over the board-corner reprojection errors of all images: the hand-eye
-    transform and the board pose (T_other) together, intrinsics fixed, robust `loss` (scipy's
-    linear / huber / soft_l1 / cauchy / arctan) with scale `f_scale_px`. Both transforms are
-    perturbed on the left (T = exp(xi) @ T0)."""
+           loss: str = "huber", f_scale_px: float = 1.0, pixel_sigma_px: float = 0.5,
+           robot_rot_sigma_deg: float = 0.1, robot_trans_sigma_m: float = 0.0005,
+           board_rot_sigma_deg: float = 0.0, board_trans_sigma_m: float = 0.0, max_nfev: int = 200) -> RefineResult:
+    """Maximum-likelihood bundle adjustment of the hand-eye chain (intrinsics fixed).
+
+    Unknowns: the hand-eye transform and T_other (both perturbed on the left, T = exp(xi) @ T0), and
+    per pose a correction of the measured robot pose, T_base_from_flange_i @ [exp(w_i), dt_i] (w, dt in
+    the flange frame). Residuals: every corner's reprojection error / `pixel_sigma_px` (px, the
+    corner noise; robust `loss` -- scipy's linear / huber / soft_l1 / cauchy / arctan -- with scale
+    `f_scale_px` in px, on these residuals only) and the Gaussian prior of the robot's pose noise,
+    w_i / `robot_rot_sigma_deg` (deg per axis of the rotation vector) and dt_i /
+    `robot_trans_sigma_m` (m per axis). A sigma of 0 holds that part of the robot poses exact; both 0
+    is the reprojection-only refinement with exact robot poses. Defaults: 0.5 px, 0.1 deg, 0.5 mm.
+
+    Optionally (`board_rot_sigma_deg` / `board_trans_sigma_m` > 0, default 0: off) a per-image
+    correction of the board pose, T_cam_from_target_i @ [exp(v_i), dp_i] in the target frame, with its
+    Gaussian prior: detection errors that move the whole board rigidly (correlated corner errors)
+    rather than independent corner noise.
+
+    Without noise the exact solution has zero residuals and zero corrections: it is recovered
+    exactly. The Jacobian's sparsity (each image's corners see the two transforms and that pose's
+    own corrections) makes its finite differences cost 12 + 6 residual evaluations whatever the
+    number of poses; scipy's least_squares (trf) solves with that Jacobian, the robust loss on the
+    pixel rows only (a callable loss: the prior rows stay plain squares).
+    """
     from scipy.optimize import least_squares
 
     _check_setup(setup)
+    if loss not in _LOSSES:
+        raise ValueError(f"loss: expected one of {', '.join(_LOSSES)}, got {loss!r}")
+    if not pixel_sigma_px > 0 or not f_scale_px > 0:
+        raise ValueError("pixel_sigma_px and f_scale_px: expected > 0")
+    sig = [robot_rot_sigma_deg, robot_trans_sigma_m, board_rot_sigma_deg, board_trans_sigma_m]
+    if min(sig) < 0 or not np.all(np.isfinite(sig)):
+        raise ValueError("robot/board sigmas: expected >= 0")
     Tbf = _as_stack(T_base_from_flange)
+    n = len(Tbf)
     pts, img, idx = _stack_points(object_points, image_points)
     X0, Y0 = np.asarray(T_handeye0, np.float64), np.asarray(T_other0, np.float64)
-    G = invert(Tbf) if setup == "eye_in_hand" else Tbf
+
+    def active(rot_deg, trans_m):  # which of the 6 correction components are free, and their sigmas
+        s = np.r_[[np.deg2rad(rot_deg)] * 3, [trans_m] * 3]
+        return np.flatnonzero(s > 0), s
+
+    r_on, r_sig = active(robot_rot_sigma_deg, robot_trans_sigma_m)
+    b_on, b_sig = active(board_rot_sigma_deg, board_trans_sigma_m)
+    kr, kb = len(r_on), len(b_on)
+    n_par = 12 + n * (kr + kb)
+    n_pix = 2 * len(pts)
 
     def unpack(p):
-        return _exp_se3(p[:6]) @ X0, _exp_se3(p[6:]) @ Y0
+        X, Y = _exp_se3(p[:6]) @ X0, _exp_se3(p[6:12]) @ Y0
+        dr = np.zeros((n, 6))
+        dr[:, r_on] = p[12:12 + n * kr].reshape(n, kr) * r_sig[r_on]
+        db = np.zeros((n, 6))
+        db[:, b_on] = p[12 + n * kr:].reshape(n, kb) * b_sig[b_on]
+        return X, Y, Tbf @ _exps(dr) if kr else Tbf, _exps(db) if kb else None
+
+    def chain(X, Y, F, dB):
+        G = invert(F) if setup == "eye_in_hand" else F
+        C = invert(X) @ G @ Y
+        return C @ dB if dB is not None else C
 
     def fun(p):
-        X, Y = unpack(p)
-        pred = invert(X) @ G @ Y
-        return (_project_many(pred, pts, idx, K, dist) - img).ravel()
+        X, Y, F, dB = unpack(p)
+        pix = (_project_many(chain(X, Y, F, dB), pts, idx, K, dist) - img).ravel() / pixel_sigma_px
+        return np.concatenate([pix, p[12:]])
 
-    r0 = fun(np.zeros(12))
-    res = least_squares(fun, np.zeros(12), loss=loss, f_scale=f_scale_px, x_scale="jac", method="trf",
-                        xtol=1e-12, ftol=1e-12, gtol=1e-12, max_nfev=200)
-    X, Y = unpack(res.x)
-    err = res.fun.reshape(-1, 2)
-    return RefineResult(T_handeye=X, T_other=Y, rms_px=float(np.sqrt(np.mean(np.sum(err ** 2, axis=1)))),
-                        per_image_rms_px=_per_image_rms(err, idx, len(Tbf)), nfev=int(res.nfev),
-                        initial_rms_px=float(np.sqrt(np.mean(r0 ** 2) * 2)))
+    c2 = (f_scale_px / pixel_sigma_px) ** 2
+
+    def rho(z):  # robust on the pixel residuals, plain squares on the prior
+        out = np.empty((3, len(z)))
+        out[0, n_pix:], out[1, n_pix:], out[2, n_pix:] = z[n_pix:], 1.0, 0.0
+        r = _rho(loss, z[:n_pix] / c2)
+        out[0, :n_pix], out[1, :n_pix], out[2, :n_pix] = c2 * r[0], r[1], r[2] / c2
+        return out
+
+    # Jacobian by forward differences in 12 + kr + kb evaluations: each image's corners see the two
+    # transforms and only that pose's corrections, so one correction component of every pose is
+    # stepped at once; the prior rows are the identity.
+    pose_of_row = idx[np.arange(n_pix) // 2]
+    groups = [(c, None) for c in range(12)] + [(12 + j, kr) for j in range(kr)] + \
+        [(12 + n * kr + j, kb) for j in range(kb)]
+    h = 1e-7
+
+    def jac(p):
+        f0 = fun(p)[:n_pix]
+        Jd = np.zeros((len(f0) + n * (kr + kb), n_par))
+        for c0, k in groups:
+            q = p.copy()
+            if k is None:
+                q[c0] += h
+                Jd[:n_pix, c0] = (fun(q)[:n_pix] - f0) / h
+            else:
+                cols = c0 + np.arange(n) * k
+                q[cols] += h
+                Jd[np.arange(n_pix), cols[pose_of_row]] = (fun(q)[:n_pix] - f0) / h
+        d = np.arange(n * (kr + kb))
+        Jd[n_pix + d, 12 + d] = 1.0
+        return Jd
+
+    err0 = (_project_many(chain(X0, Y0, Tbf, None), pts, idx, K, dist) - img)
+    sol = least_squares(fun, np.zeros(n_par), jac=jac, loss=rho, method="trf", x_scale="jac", max_nfev=max_nfev,
+                        xtol=1e-12, ftol=1e-12, gtol=1e-12)
+    x, nfev = sol.x, int(sol.nfev)
+    res_fun = fun(x)
+    X, Y, F, dB = unpack(x)
+    err = _project_many(chain(X, Y, Tbf, None), pts, idx, K, dist) - img  # through the measured robot poses
+    err_c = res_fun[:n_pix].reshape(-1, 2) * pixel_sigma_px
+    D = invert(Tbf) @ F
+    rms = lambda e: float(np.sqrt(np.mean(np.sum(e ** 2, axis=1)))) if len(e) else float("nan")  # noqa: E731
+    return RefineResult(T_handeye=X, T_other=Y, rms_px=rms(err), per_image_rms_px=_per_image_rms(err, idx, n),
+                        nfev=nfev, initial_rms_px=rms(err0), corrected_rms_px=rms(err_c),
+                        T_base_from_flange=F, robot_correction_rot_deg=_angles_deg(D[:, :3, :3]),
+                        robot_correction_trans_m=np.linalg.norm(D[:, :3, 3], axis=1))
 
 
 # -- report -----------------------------------------------------------------------------------------
@@ -256,12 +388,14 @@ def residuals(setup, T_handeye, T_other, T_base_from_flange, T_cam_from_target) 
 
 
 def kfold(setup, T_base_from_flange, T_cam_from_target, method, k=5, object_points=None, image_points=None,
-          K=None, dist=None, init_method: str = "park", loss: str = "huber", f_scale_px: float = 1.0) -> dict:
+          K=None, dist=None, init_method: str = "park", loss: str = "huber", f_scale_px: float = 1.0,
+          **refine_options) -> dict:
     """k-fold hold-out: pose i goes to fold i % k; each fold is predicted by the solution of the
     other k-1 folds (T_handeye and T_other solved on them) and compared with its measured
     T_cam_from_target (rotation deg, translation m) and, with the corners given, the held-out
     corners' reprojection RMS (px). `method` "refined" solves the training folds with `init_method`
-    and refines on their corners."""
+    and refines on their corners (`loss`, `f_scale_px` and `refine_options` go to `refine`); the
+    held-out poses are predicted from their measured robot poses."""
     Tbf, Tct = _as_stack(T_base_from_flange), _as_stack(T_cam_from_target)
     n = len(Tbf)
     k = int(min(k, n))
@@ -279,7 +413,7 @@ def kfold(setup, T_base_from_flange, T_cam_from_target, method, k=5, object_poin
             X, Y = solve(setup, Tbf[train], Tct[train], init_method if method == "refined" else method)
             if method == "refined":
                 r = refine(setup, X, Y, Tbf[train], [object_points[i] for i in train], [image_points[i] for i in train],
-                           K, dist, loss=loss, f_scale_px=f_scale_px)
+                           K, dist, loss=loss, f_scale_px=f_scale_px, **refine_options)
                 X, Y = r.T_handeye, r.T_other
         except Exception:  # an OpenCV solver that fails on a fold is reported, not fatal
             failed += 1

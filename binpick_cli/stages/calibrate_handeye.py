@@ -44,9 +44,14 @@ class Params:
     fix_aspect_ratio: bool = False
     fix_k3: bool = False
     methods: tuple[str, ...] = ALL_METHODS
-    refine: bool = True  # joint reprojection refinement (needs images)
-    refine_loss: str = "huber"
+    refine: bool = True  # joint ML refinement: corners + per-pose robot corrections (needs images)
+    refine_loss: str = "huber"  # robust loss on the corner residuals
     refine_f_scale_px: float = 1.0
+    refine_pixel_sigma_px: float = 0.5  # corner noise (px)
+    refine_robot_rot_sigma_deg: float = 0.1  # robot pose noise per rotation axis (deg); 0 and 0: robot exact
+    refine_robot_trans_sigma_m: float = 0.0005  # robot pose noise per axis (m)
+    refine_board_rot_sigma_deg: float = 0.0  # per-image rigid board-pose error (deg); 0: off
+    refine_board_trans_sigma_m: float = 0.0  # per-image rigid board-pose error (m); 0: off
     kfold: int = 5  # hold-out folds (0: no hold-out)
     min_poses: int = 3  # fewer is an input error
     warn_poses: int = 10  # fewer gives a warning
@@ -68,6 +73,12 @@ class Params:
             raise ValueError(f"methods: expected some of {', '.join(ALL_METHODS)}, got {bad or '[]'}")
         if self.refine_loss not in ("linear", "huber", "soft_l1", "cauchy", "arctan"):
             raise ValueError(f"refine_loss: expected linear, huber, soft_l1, cauchy or arctan, got {self.refine_loss!r}")
+        if not (self.refine_pixel_sigma_px > 0 and self.refine_f_scale_px > 0):
+            raise ValueError("refine_pixel_sigma_px and refine_f_scale_px: expected > 0")
+        for f in ("refine_robot_rot_sigma_deg", "refine_robot_trans_sigma_m", "refine_board_rot_sigma_deg",
+                  "refine_board_trans_sigma_m"):
+            if not getattr(self, f) >= 0:
+                raise ValueError(f"{f}: expected >= 0")
         if self.image_step < 1:
             raise ValueError("image_step: expected >= 1")
         if not 0.0 < self.min_detected_fraction <= 1.0:
@@ -90,6 +101,15 @@ def _finite_rigid(T: np.ndarray) -> bool:
     from binpick_cli.geometry.transforms import is_rigid
 
     return bool(np.all(np.isfinite(T)) and is_rigid(T, 1e-6))
+
+
+def refine_options(p: Any) -> dict:
+    """The keyword arguments of calib.handeye.refine that the Params give (Params' defaults for any
+    field that `p` lacks)."""
+    names = {"loss": "refine_loss", "f_scale_px": "refine_f_scale_px", "pixel_sigma_px": "refine_pixel_sigma_px",
+             "robot_rot_sigma_deg": "refine_robot_rot_sigma_deg", "robot_trans_sigma_m": "refine_robot_trans_sigma_m",
+             "board_rot_sigma_deg": "refine_board_rot_sigma_deg", "board_trans_sigma_m": "refine_board_trans_sigma_m"}
+    return {k: getattr(p, f, getattr(Params, f)) for k, f in names.items()}
 
 
 def compute(setup: str, T_base_from_flange: np.ndarray, T_cam_from_target: np.ndarray, p: Any,
@@ -142,15 +162,19 @@ def compute(setup: str, T_base_from_flange: np.ndarray, T_cam_from_target: np.nd
     if do_refine:
         t0 = time.perf_counter()
         X0, Y0 = solutions[best]
-        r = he.refine(setup, X0, Y0, Tbf, object_points, image_points, K, dist, loss=p.refine_loss,
-                      f_scale_px=p.refine_f_scale_px)
+        opts = refine_options(p)
+        r = he.refine(setup, X0, Y0, Tbf, object_points, image_points, K, dist, **opts)
         rec = {key: r.T_handeye.tolist(), okey: r.T_other.tolist(), "init_method": best,
                "residuals": he.residuals(setup, r.T_handeye, r.T_other, Tbf, Tct),
                "reprojection_rms_px": r.rms_px, "initial_reprojection_rms_px": r.initial_rms_px,
-               "per_image_rms_px": [float(v) for v in r.per_image_rms_px], "nfev": r.nfev}
+               "per_image_rms_px": [float(v) for v in r.per_image_rms_px], "nfev": r.nfev,
+               "robot_corrected_reprojection_rms_px": r.corrected_rms_px,
+               "robot_correction": {"rotation_deg": he._stats(r.robot_correction_rot_deg),
+                                    "translation_m": he._stats(r.robot_correction_trans_m)},
+               "options": opts}
         if p.kfold:
             rec["holdout"] = he.kfold(setup, Tbf, Tct, "refined", p.kfold, object_points, image_points, K, dist,
-                                      init_method=best, loss=p.refine_loss, f_scale_px=p.refine_f_scale_px)
+                                      init_method=best, **opts)
         rec["time_s"] = time.perf_counter() - t0
         methods["refined"] = rec
         solutions["refined"] = (r.T_handeye, r.T_other)
