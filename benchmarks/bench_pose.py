@@ -51,7 +51,8 @@ def render(name: str, objects: tuple[str, ...], images: int, seed: int, max_obje
 
 
 def solve(ds: Path, method: str, **sets) -> tuple[dict, float]:
-    p = params_mod.resolve(estimate_pose.Params, None, [f"method={method}"] + [f"{k}={v}" for k, v in sets.items()])
+    p = params_mod.resolve(estimate_pose.Params, None, [f"method={method}", "record_timings=true"]
+                           + [f"{k}={v}" for k, v in sets.items()])
     t0 = time.perf_counter()
     doc = estimate_pose.run(ds, None, WORK / f"{ds.name}_{method}_{sets.get('register_init', '')}.json", p)
     return doc, time.perf_counter() - t0

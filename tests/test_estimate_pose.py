@@ -71,7 +71,12 @@ def test_planar_keypoints_on_ground_truth_is_exact(pose_usb_dataset, tmp_path):
     assert all(i["ok"] for i in insts if i["ann_id"] in visible)
     errs = _sym_errors(doc, pose_usb_dataset)
     assert len(errs) >= len(visible) and max(e[0] for e in errs) < 0.05 and max(e[1] for e in errs) < 1e-4
-    assert all("T_cam_from_pickup" in i and i["time_s"] >= 0 for i in insts if i["ok"])
+    assert all("T_cam_from_pickup" in i and "time_s" not in i for i in insts if i["ok"])
+    # deterministic: a second run writes the same bytes; wall times only when asked for
+    stage.run(pose_usb_dataset, None, tmp_path / "again.json", _p(depth="clean"))
+    assert (tmp_path / "again.json").read_bytes() == (tmp_path / "poses.json").read_bytes()
+    timed = stage.run(pose_usb_dataset, None, tmp_path / "timed.json", _p(depth="clean", record_timings=True))
+    assert all(i["time_s"] >= 0 for im in timed["images"] for i in im["instances"])
     meta = json.loads((tmp_path / "poses.json.meta.json").read_text())
     assert meta["stage"] == "estimate-pose" and meta["params"]["method"] == "planar-keypoints"
 
@@ -256,3 +261,29 @@ def test_cli_run_and_usage_errors(pose_usb_dataset, tmp_path):
                   "--method", "guess")
     assert res.returncode == 2 and "method" in res.stderr
     assert not (tmp_path / "x.json").exists()
+
+
+def test_predictions_that_do_not_fit_the_dataset_exit_2(pose_usb_dataset, tmp_path):
+    """A mask of another image size, another keypoint count, bad distortion: exit 2 naming the field."""
+    from pycocotools import mask as mask_utils
+
+    preds = _predictions_from_gt(pose_usb_dataset)
+    cases = []
+    small = mask_utils.encode(np.ones((10, 12), np.uint8, order="F"))
+    cases.append(([dict(preds[0], segmentation={"size": [10, 12], "counts": small["counts"].decode()})],
+                  "[0].segmentation", "size"))
+    cases.append(([dict(preds[0], keypoints=preds[0]["keypoints"][:9])], "[0].keypoints", "4 keypoints"))
+    for i, (bad, field, words) in enumerate(cases):
+        path = tmp_path / f"p{i}.json"
+        path.write_text(json.dumps(bad))
+        with pytest.raises(InputError) as e:
+            stage.run(pose_usb_dataset, path, tmp_path / "poses.json", _p())
+        assert e.value.field == field and words in str(e.value) and e.value.file == str(path), str(e.value)
+    ds = _copy(pose_usb_dataset, tmp_path)
+    coco = json.loads((ds / "coco.json").read_text())
+    coco["images"][0]["dist"] = [0.1, "x"]
+    (ds / "coco.json").write_text(json.dumps(coco))
+    with pytest.raises(InputError) as e:
+        stage.run(ds, None, tmp_path / "poses.json", _p())
+    assert e.value.field == "images[0].dist"
+    assert not (tmp_path / "poses.json").exists()

@@ -124,3 +124,25 @@ def test_empty_mask_and_no_depth_are_failures_not_poses(pose_usb_dataset):
     assert not est.ok and est.failure == "too_few_points"
     flat = View(view.K, view.dist, np.zeros_like(view.depth_m))
     assert planar.estimate(flat, obs, model, planar.PlanarParams()).failure == "too_few_points"
+
+
+def test_three_keypoint_class_and_view_normal_orientation(pose_usb_dataset):
+    """A class with three keypoints solves by the least-squares path (no index past the third), and
+    the face normal comes from the class's view normal, so a model whose corners wind the other way
+    still gives the right pose, not one turned by half a turn."""
+    import dataclasses
+
+    model, insts = _instances(pose_usb_dataset)
+    view, obs, T_gt, _ = next(i for i in insts if i[3]["visib_fract"] > 0.9 and i[3]["num_keypoints"] == 4)
+    cls = model.classes[obs.class_index]
+    for order in ([0, 1, 2], [2, 1, 0]):  # as given, and wound the other way
+        three = dataclasses.replace(cls, keypoint_names=tuple(cls.keypoint_names[i] for i in order),
+                                    keypoints_obj=cls.keypoints_obj[order])
+        classes = list(model.classes)
+        classes[obs.class_index] = three
+        m3 = dataclasses.replace(model, classes=tuple(classes))
+        o3 = Observation(obs.object_name, obs.class_index, obs.mask, obs.keypoints_px[order])
+        for frame in ("edges", "all"):
+            est = planar.estimate(view, o3, m3, planar.PlanarParams(frame=frame))
+            deg, m = _errors(est.T_cam_from_obj, T_gt)
+            assert est.ok and deg < 0.05 and m < 1e-4, (order, frame, deg, m)

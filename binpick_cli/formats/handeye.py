@@ -41,8 +41,10 @@ def _number(v: Any) -> bool:
 def _check_K_dist(doc: dict, source) -> None:
     if "K" in doc:
         K = doc["K"]
-        if not (isinstance(K, list) and np.asarray(K, dtype=object).shape == (3, 3)):
-            raise InputError("expected a 3x3 list", file=source, field="K")
+        if not (isinstance(K, list) and np.asarray(K, dtype=object).shape == (3, 3)
+                and all(isinstance(v, (int, float)) and not isinstance(v, bool) and np.isfinite(v)
+                        for row in K for v in row)):
+            raise InputError("expected a 3x3 list of finite numbers", file=source, field="K")
     if "dist" in doc and not (isinstance(doc["dist"], list) and len(doc["dist"]) in (4, 5, 8, 12, 14)):
         raise InputError("expected OpenCV distortion coefficients (k1, k2, p1, p2[, k3...])", file=source, field="dist")
 
@@ -145,6 +147,8 @@ def load_robot_poses(path: str | Path) -> dict[int | None, np.ndarray]:
         if not isinstance(rec, dict) or not isinstance(rec.get("image_id"), int) or isinstance(rec.get("image_id"), bool):
             raise InputError("expected {image_id: int, T_base_from_flange: 4x4}", file=path, field=f"poses[{i}]")
         check_transform(rec.get("T_base_from_flange"), path, f"poses[{i}].T_base_from_flange")
+        if rec["image_id"] in out:
+            raise InputError(f"image_id {rec['image_id']} appears twice", file=path, field=f"poses[{i}].image_id")
         out[rec["image_id"]] = np.asarray(rec["T_base_from_flange"], dtype=np.float64)
     if not out:
         raise InputError("expected T_base_from_flange or a non-empty poses list", file=path, field="poses")

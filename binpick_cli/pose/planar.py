@@ -23,9 +23,9 @@ import dataclasses
 
 import numpy as np
 
-from binpick_cli.geometry import camera as cam_geom
 from binpick_cli.geometry import transforms
 from binpick_cli.pose.observation import Observation, PoseEstimate, View
+from binpick_cli.pose.pca import instance_points
 
 
 @dataclasses.dataclass(frozen=True)
@@ -173,11 +173,10 @@ def estimate(view: View, obs: Observation, model, p: PlanarParams, seed: int = 0
     kp = np.asarray(obs.keypoints_px, dtype=np.float64).reshape(-1, 3)
     if len(kpts_obj) < 3 or len(kp) != len(kpts_obj):
         return PoseEstimate.failed("too_few_keypoints", num_keypoints=float(len(kp)))
-    if p.frame == "edges" and len(kpts_obj) < 4:
-        return PoseEstimate.failed("too_few_keypoints", num_keypoints=float(len(kp)))
-    pts, _ = cam_geom.depth_to_points(view.K, view.depth_m, face_mask(obs, p))
+    # back-projected through the same (undistorted) camera model as the keypoints' rays
+    pts = instance_points(view, face_mask(obs, p))[0]
     if len(pts) < p.min_plane_points:
-        pts, _ = cam_geom.depth_to_points(view.K, view.depth_m, obs.mask)
+        pts = instance_points(view, np.asarray(obs.mask, dtype=bool))[0]
     if len(pts) < p.min_plane_points:
         return PoseEstimate.failed("too_few_points", num_points=float(len(pts)))
     try:
@@ -192,7 +191,8 @@ def estimate(view: View, obs: Observation, model, p: PlanarParams, seed: int = 0
     usable = hit & (kp[:, 2] > p.min_keypoint_weight)
     quality["num_keypoints"] = float(usable.sum())
     try:
-        frame = p.frame if usable[[0, 1, 3]].all() else "all"  # eqs. 6-9 need P1, P2 and P4
+        # eqs. 6-9 need P1, P2 and P4
+        frame = "edges" if p.frame == "edges" and len(kp) >= 4 and usable[[0, 1, 3]].all() else "all"
         if frame == "edges":
 
             def four(P: np.ndarray) -> np.ndarray:
@@ -215,7 +215,11 @@ def estimate(view: View, obs: Observation, model, p: PlanarParams, seed: int = 0
             fit_idx = np.nonzero(usable)[0]
             T_obj_from_kpts = edge_frame(kpts_obj[:4]) if len(kpts_obj) >= 4 else edge_frame(kpts_obj[[0, 1, 2, 2]])
             arm_m = float(np.linalg.norm(np.ptp(kpts_obj, axis=0))) or 1.0
-            src = np.vstack([kpts_obj[fit_idx], kpts_obj[fit_idx].mean(0) + arm_m * T_obj_from_kpts[:3, 2]])
+            # the visible face's outward normal in the object frame: the class's view normal, else
+            # the keypoints' winding (counter-clockwise seen from outside, as FORMATS.md asks)
+            view_normal = model.classes[obs.class_index].view_normal_obj
+            n_obj = T_obj_from_kpts[:3, 2] if view_normal is None else np.asarray(view_normal, dtype=np.float64)
+            src = np.vstack([kpts_obj[fit_idx], kpts_obj[fit_idx].mean(0) + arm_m * n_obj])
             dst = np.vstack([lifted[fit_idx], lifted[fit_idx].mean(0) + arm_m * n])
             T_cam_from_obj = kabsch(src, dst)
     except ValueError:

@@ -201,8 +201,11 @@ def estimate(view: View, obs: Observation, model: ObjectModel, p: PnpParams = Pn
             if sol2 is not None:
                 rvec, tvec = sol2
                 if p.refine:
-                    rvec, tvec = cv2.solvePnPRefineLM(obj[again], img[again], K, dist, rvec.copy(), tvec.copy(),
-                                                      criteria=criteria)
+                    try:
+                        rvec, tvec = cv2.solvePnPRefineLM(obj[again], img[again], K, dist, rvec.copy(), tvec.copy(),
+                                                          criteria=criteria)
+                    except cv2.error:
+                        pass  # keep the unrefined solution; the reprojection check below decides
                 T2 = _T(rvec, tvec)
                 if np.sqrt(np.mean(reprojection_errors_px(K, dist, T2, obj[again], img[again]) ** 2)) <= \
                         p.ransac_reprojection_px:

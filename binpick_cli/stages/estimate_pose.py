@@ -60,6 +60,8 @@ class _StageParams:
     empty_mask: str = "error"  # error: exit 2 naming the record; fail: record the instance as failed
     register_init: str = "none"  # register: none (global FPFH + RANSAC) or a method whose pose starts ICP
     cgp: bool = False  # protective check of every pose (paper 001 Algorithm 1)
+    # wall times (time_s, *_time_s) in poses.json; off, the same inputs and seed give the same file
+    record_timings: bool = False
 
 
 def _stage_checks(self) -> None:
@@ -154,7 +156,8 @@ def solve(method: str, view: View, obs: Observation, model: object_model.ObjectM
     return est
 
 
-def _record(inst: Instance, method: str, est: PoseEstimate, time_s: float) -> dict:
+def _record(inst: Instance, method: str, est: PoseEstimate, time_s: float | None) -> dict:
+    """The poses.json record of one instance; time_s None leaves out every wall time."""
     rec: dict[str, Any] = {"category_id": inst.category_id, "object_name": inst.obs.object_name,
                            "class_index": inst.obs.class_index, "score": float(inst.obs.score), "method": method,
                            "ok": bool(est.ok), "failure": est.failure,
@@ -162,7 +165,8 @@ def _record(inst: Instance, method: str, est: PoseEstimate, time_s: float) -> di
                            "ann_id": inst.ann_id, "det_index": inst.det_index}
     if inst.bbox is not None:
         rec["bbox"] = [float(v) for v in inst.bbox]
-    rec["quality"] = {k: (None if v is None or not np.isfinite(v) else float(v)) for k, v in est.quality.items()}
+    rec["quality"] = {k: (None if v is None or not np.isfinite(v) else float(v)) for k, v in est.quality.items()
+                      if time_s is not None or not k.endswith("time_s")}
     for key, value in est.extra.items():
         if isinstance(value, np.ndarray) and value.shape == (4, 4):
             rec[key] = value.tolist()
@@ -170,7 +174,8 @@ def _record(inst: Instance, method: str, est: PoseEstimate, time_s: float) -> di
             rec[key] = [float(v) for v in value.reshape(-1)]
         else:
             rec[key] = value
-    rec["time_s"] = float(time_s)
+    if time_s is not None:
+        rec["time_s"] = float(time_s)
     return rec
 
 
@@ -210,9 +215,11 @@ def compute(frames: Iterable[FrameInput], models: dict[str, object_model.ObjectM
                             est.extra["T_cam_from_pickup"] = est.extra["T_cam_from_pickup"].copy()
                             est.extra["T_cam_from_pickup"][:3, 3] += shift
                     else:
+                        # a rejected pose keeps only the method's pose for the record, no frame to act on
+                        extra = {"T_cam_from_obj_before_cgp": est.T_cam_from_obj}
                         est = PoseEstimate(None, False, f"cgp_{res.failure}" if res.failure else "cgp_reject",
-                                           est.quality, est.extra)
-            rec = _record(inst, p.method, est, time.perf_counter() - t0)
+                                           est.quality, extra)
+            rec = _record(inst, p.method, est, time.perf_counter() - t0 if p.record_timings else None)
             if cgp_doc is not None:
                 rec["cgp"] = cgp_doc
                 rec["redetect"] = cgp_doc["verdict"] == "reject"
@@ -274,7 +281,12 @@ def _keypoints(values: list | None, k: int, offset: float, weight: Callable[[flo
 
 def _view(image: dict, frame: dataset_fmt.Frame | None, p: Any, coco_path: Path, index: int,
           frame_path: Path | None) -> View:
-    dist = np.asarray(image.get("dist", [0.0] * 5), dtype=np.float64).reshape(-1)
+    dist = image.get("dist", [0.0] * 5)
+    if not (isinstance(dist, list) and len(dist) in (4, 5, 8, 12, 14)
+            and all(isinstance(v, (int, float)) and not isinstance(v, bool) and np.isfinite(v) for v in dist)):
+        raise InputError("expected OpenCV distortion coefficients: 4, 5, 8, 12 or 14 finite numbers",
+                         file=coco_path, field=f"images[{index}].dist")
+    dist = np.asarray(dist, dtype=np.float64)
     K = frame.K if frame is not None else image.get("K")
     if K is None:
         raise InputError("missing: estimate-pose needs the camera intrinsics K", file=coco_path,
@@ -319,8 +331,16 @@ def _frames(doc: dict, folder: Path, coco_path: Path, p: Any, per_image: dict[in
             name, cls_idx = cat_class[rec["category_id"]]
             k = len(models[name].classes[cls_idx].keypoints_obj)
             seg = rec.get("segmentation")
+            src = (coco_path, f"annotations[{j}]") if kind == "gt" else (predictions_path, f"[{j}]")
+            where = (src[0], f"{src[1]}.segmentation")
             mask = mask_of(seg, h, w) if seg is not None else np.zeros((h, w), bool)
-            where = (coco_path, f"annotations[{j}].segmentation") if kind == "gt" else (predictions_path, f"[{j}].segmentation")
+            if mask.shape != (h, w):
+                raise InputError(f"expected a mask of size [{h}, {w}] (the image's), got {list(mask.shape)}",
+                                 file=where[0], field=where[1])
+            values = rec.get("keypoints")
+            if values is not None and len(values) != 3 * k:
+                raise InputError(f"expected {k} keypoints (x, y, v) of class {models[name].classes[cls_idx].name!r}, "
+                                 f"got {len(values) / 3:g}", file=src[0], field=f"{src[1]}.keypoints")
             failure = None
             if NEEDS_MASK[p.method] or p.cgp:
                 if seg is None or not mask.any():
@@ -357,7 +377,8 @@ def gather(doc: dict, coco_path: Path, p: Any, predictions: list[dict] | None, p
         for j, a in enumerate(doc["annotations"]):
             if p.skip_crowd and a.get("iscrowd", 0):
                 continue
-            if float(a.get("visib_fract", 1.0)) < p.min_visib_fract:
+            visib = a.get("visib_fract")
+            if visib is not None and float(visib) < p.min_visib_fract:
                 continue
             out.setdefault(a["image_id"], []).append((a, "gt", j))
         return out
