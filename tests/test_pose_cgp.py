@@ -57,7 +57,7 @@ def instances(frames, sensor=False):
 
 
 def test_model_depth_matches_the_render(frames, soap):
-    from binpick_cli.pose.pca import instance_points
+    from binpick_cli.pose.observation import instance_points
 
     for view, obs, G in instances(frames):
         pts, _, rays = instance_points(view, obs.mask)

@@ -11,7 +11,7 @@ import pytest
 from binpick_cli.formats import object_model
 from binpick_cli.formats.dataset import load_frame
 from binpick_cli.pose import pca
-from binpick_cli.pose.observation import Observation, View
+from binpick_cli.pose.observation import Observation, View, instance_points
 
 K640 = np.array([[611.0, 0.0, 321.5], [0.0, 611.3, 240.9], [0.0, 0.0, 1.0]])
 
@@ -144,7 +144,7 @@ def _tilted_rect_view(tilt_deg, centre, a=0.1, b=0.06):
 @pytest.mark.parametrize("tilt_deg", [30.0, 50.0, 60.0])
 def test_area_weighting_removes_the_perspective_bias(tilt_deg):
     view, mask, R, c = _tilted_rect_view(tilt_deg, (0.0, 0.0, 0.5))
-    pts, _, rays = pca.instance_points(view, mask)
+    pts, _, rays = instance_points(view, mask)
     T0, _ = pca.frame(pts)
     T1, _ = pca.frame(pts, pca.pixel_area_m2(K640, pts, rays, R[:, 2]))
     e0, e1 = np.linalg.norm(T0[:3, 3] - c), np.linalg.norm(T1[:3, 3] - c)

@@ -14,7 +14,7 @@ from binpick_cli.formats import object_model
 from binpick_cli.geometry.rotations import matrix_from_axis_angle, random_rotation
 from binpick_cli.geometry.symmetry import canonical_pose, symmetry_group
 from binpick_cli.pose import register as reg
-from binpick_cli.pose.observation import Observation, View
+from binpick_cli.pose.observation import Observation, View, instance_points
 
 
 def pose_errors(T_est, T_gt, symmetries) -> tuple[float, float]:
@@ -155,7 +155,7 @@ def test_explore_finds_turned_and_shifted_box(clean_case):
     view, obs, m, T_gt = clean_case
     p = reg.RegisterParams()
     md = reg.model_data(m, p)
-    pts = reg._undistorted_points(view, obs.mask)
+    pts = instance_points(view, obs.mask)[0]
     coarse, _ = reg.voxel_down(pts, md.voxel_m)
     ctx = reg._DepthContext(view.K, view.depth_m, obs.mask)
     turn = np.eye(4)

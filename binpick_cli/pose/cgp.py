@@ -32,8 +32,7 @@ import weakref
 import numpy as np
 
 from binpick_cli.formats.object_model import ObjectModel
-from binpick_cli.pose.observation import Observation, View
-from binpick_cli.pose.pca import instance_points, normalized_rays
+from binpick_cli.pose.observation import Observation, View, instance_points, pixel_rays
 
 VERDICTS = ("keep", "replace", "reject")
 
@@ -234,7 +233,7 @@ def expected_centroid(view: View, obs: Observation, model: ObjectModel, T_cam_fr
     r0, r1, c0, c1 = bbox
     rows, cols = np.mgrid[r0:r1, c0:c1]
     rows, cols = rows.ravel(), cols.ravel()
-    rays = normalized_rays(view, rows, cols)
+    rays = pixel_rays(view, np.stack([cols, rows], axis=1))
     z = model_depth_m(model, T_cam_from_obj, rays)
     depth = np.asarray(view.depth_m, dtype=np.float64)[rows, cols]
     in_mask = np.asarray(obs.mask, dtype=bool)[rows, cols]

@@ -23,6 +23,35 @@ class View:
         return self.depth_m.shape
 
 
+def pixel_rays(view: View, uv_px: np.ndarray) -> np.ndarray:
+    """Rays (N,3) = (x', y', 1) of OpenCV pixel coordinates uv (N,2) (sub-pixel allowed) in the
+    camera frame, so that a point at depth z is z * ray. Undistorted with view.dist (OpenCV model)
+    when it is not all zeros."""
+    K = np.asarray(view.K, dtype=np.float64)
+    uv = np.asarray(uv_px, dtype=np.float64).reshape(-1, 2)
+    dist = np.asarray(view.dist, dtype=np.float64).reshape(-1)
+    if dist.size and np.any(dist != 0):
+        import cv2
+
+        xy = cv2.undistortPoints(uv.reshape(-1, 1, 2), K, dist).reshape(-1, 2)
+    else:
+        xy = np.stack([(uv[:, 0] - K[0, 2]) / K[0, 0], (uv[:, 1] - K[1, 2]) / K[1, 1]], axis=1)
+    return np.concatenate([xy, np.ones((len(xy), 1))], axis=1)
+
+
+def instance_points(view: View, mask: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Camera-frame points (N,3) of the mask's (H,W) pixels with a depth measurement, their pixel
+    indices (N,2) as (row, col), and their rays (N,3) (see `pixel_rays`)."""
+    depth = np.asarray(view.depth_m)
+    mask = np.asarray(mask, dtype=bool)
+    if mask.shape != depth.shape:
+        raise ValueError(f"mask shape {mask.shape} does not match depth shape {depth.shape}")
+    rows, cols = np.nonzero(mask & np.isfinite(depth) & (depth > 0))
+    rays = pixel_rays(view, np.stack([cols, rows], axis=1))
+    pts = rays * depth[rows, cols].astype(np.float64)[:, None]
+    return pts, np.stack([rows, cols], axis=1), rays
+
+
 @dataclasses.dataclass(frozen=True, eq=False)
 class Observation:
     """One instance in a View.

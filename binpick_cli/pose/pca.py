@@ -21,7 +21,7 @@ import dataclasses
 import numpy as np
 
 from binpick_cli.formats.object_model import ObjectModel
-from binpick_cli.pose.observation import Observation, PoseEstimate, View
+from binpick_cli.pose.observation import Observation, PoseEstimate, View, instance_points
 
 
 OUTLIER_PASSES = 5
@@ -53,37 +53,6 @@ class PcaParams:
             raise ValueError("outlier_mad: expected >= 0 (0 = off)")
         if not self.outlier_min_m >= 0:
             raise ValueError("outlier_min_m: expected >= 0")
-
-
-def normalized_rays(view: View, rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
-    """Rays (N,3) = (x', y', 1) of pixels (row, col) in the camera frame: a point at depth z is
-    z * ray. Undistorts with the View's dist (OpenCV model) when it is not all zeros."""
-    K = np.asarray(view.K, dtype=np.float64)
-    cols = np.asarray(cols, dtype=np.float64)
-    rows = np.asarray(rows, dtype=np.float64)
-    dist = np.asarray(view.dist, dtype=np.float64).reshape(-1)
-    if dist.size and np.any(dist != 0):
-        import cv2
-
-        uv = np.stack([cols, rows], axis=1).reshape(-1, 1, 2)
-        xy = cv2.undistortPoints(uv, K, dist).reshape(-1, 2)
-    else:
-        xy = np.stack([(cols - K[0, 2]) / K[0, 0], (rows - K[1, 2]) / K[1, 1]], axis=1)
-    return np.concatenate([xy, np.ones((len(xy), 1))], axis=1)
-
-
-def instance_points(view: View, mask: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Camera-frame points (N,3) of the mask's pixels with a depth measurement, their pixel
-    indices (N,2) as (row, col), and their rays (N,3) (see `normalized_rays`)."""
-    depth = np.asarray(view.depth_m)
-    mask = np.asarray(mask, dtype=bool)
-    if mask.shape != depth.shape:
-        raise ValueError(f"mask shape {mask.shape} does not match depth shape {depth.shape}")
-    valid = mask & np.isfinite(depth) & (depth > 0)
-    rows, cols = np.nonzero(valid)
-    rays = normalized_rays(view, rows, cols)
-    pts = rays * depth[rows, cols].astype(np.float64)[:, None]
-    return pts, np.stack([rows, cols], axis=1), rays
 
 
 def pixel_area_m2(K: np.ndarray, points_cam: np.ndarray, rays: np.ndarray, normal_cam: np.ndarray,

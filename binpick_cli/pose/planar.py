@@ -24,8 +24,7 @@ import dataclasses
 import numpy as np
 
 from binpick_cli.geometry import transforms
-from binpick_cli.pose.observation import Observation, PoseEstimate, View
-from binpick_cli.pose.pca import instance_points
+from binpick_cli.pose.observation import Observation, PoseEstimate, View, instance_points, pixel_rays
 
 
 @dataclasses.dataclass(frozen=True)
@@ -93,25 +92,11 @@ def fit_plane(points: np.ndarray, p: PlanarParams, seed: int = 0) -> tuple[np.nd
     return n, d, inliers, rms
 
 
-def rays(view: View, uv_px: np.ndarray) -> np.ndarray:
-    """Viewing-ray directions (N,3) (z = 1) of OpenCV pixels (N,2), undistorted with view.dist."""
-    uv = np.asarray(uv_px, dtype=np.float64).reshape(-1, 2)
-    if np.any(np.asarray(view.dist) != 0):
-        import cv2
-
-        xy = cv2.undistortPoints(uv.reshape(-1, 1, 2), np.asarray(view.K, np.float64),
-                                 np.asarray(view.dist, np.float64)).reshape(-1, 2)
-    else:
-        K = np.asarray(view.K, dtype=np.float64)
-        xy = np.stack([(uv[:, 0] - K[0, 2]) / K[0, 0], (uv[:, 1] - K[1, 2]) / K[1, 1]], axis=1)
-    return np.concatenate([xy, np.ones((len(xy), 1))], axis=1)
-
-
 def lift_to_plane(view: View, uv_px: np.ndarray, n: np.ndarray, d: float, max_ray_angle_deg: float = 85.0
                   ) -> tuple[np.ndarray, np.ndarray]:
     """Camera-frame points (N,3) where the pixels' rays meet the plane n . x + d = 0, and a (N,)
     bool of rays that meet it in front of the camera at less than max_ray_angle_deg from its normal."""
-    r = rays(view, uv_px)
+    r = pixel_rays(view, uv_px)
     denom = r @ n
     cos = np.abs(denom) / np.linalg.norm(r, axis=1)
     ok = cos > np.cos(np.radians(max_ray_angle_deg))

@@ -14,7 +14,7 @@ import dataclasses
 import numpy as np
 
 from binpick_cli.formats.object_model import ObjectModel
-from binpick_cli.pose.observation import Observation, PoseEstimate, View
+from binpick_cli.pose.observation import Observation, PoseEstimate, View, instance_points
 
 SOLVERS = ("sqpnp", "epnp", "iterative", "ippe")
 
@@ -122,7 +122,6 @@ def depth_refine(view: View, obs: Observation, model: ObjectModel, T_cam_from_ob
     pose, the number of pixels compared and the total shift along the ray (metres, + = away from
     the camera); the input pose and 0 pixels when fewer than min_points pixels overlap."""
     from binpick_cli.pose.cgp import model_depth_m
-    from binpick_cli.pose.pca import instance_points
 
     pts, _, rays = instance_points(view, obs.mask)
     T = np.asarray(T_cam_from_obj, dtype=np.float64).copy()

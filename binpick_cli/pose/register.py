@@ -54,9 +54,8 @@ import numpy as np
 
 from binpick_cli.formats.object_model import ObjectModel
 from binpick_cli.geometry import mesh as mesh_geom
-from binpick_cli.geometry.camera import depth_to_points
 from binpick_cli.geometry.symmetry import canonical_pose, symmetry_group
-from binpick_cli.pose.observation import Observation, PoseEstimate, View
+from binpick_cli.pose.observation import Observation, PoseEstimate, View, instance_points
 
 
 @dataclasses.dataclass(frozen=True)
@@ -791,19 +790,6 @@ def icp_point_to_plane(md: _ModelData, pts_cam: np.ndarray, nrm_cam: np.ndarray 
 # entry points
 
 
-def _undistorted_points(view: View, mask: np.ndarray) -> np.ndarray:
-    pts, rc = depth_to_points(view.K, view.depth_m, mask)
-    dist = np.asarray(view.dist, dtype=np.float64).ravel()
-    if len(pts) and dist.size and np.any(dist != 0):
-        import cv2
-
-        uv = rc[:, ::-1].astype(np.float64).reshape(-1, 1, 2)
-        xy = cv2.undistortPoints(uv, np.asarray(view.K, dtype=np.float64), dist).reshape(-1, 2)
-        z = pts[:, 2]
-        pts = np.stack([xy[:, 0] * z, xy[:, 1] * z, z], axis=1)
-    return pts
-
-
 def register(view: View, obs: Observation, model: ObjectModel, p: RegisterParams,
              T_init: np.ndarray | None = None, seed: int = 0) -> PoseEstimate:
     """Pose of one instance from its masked depth points (see the module docstring)."""
@@ -811,7 +797,7 @@ def register(view: View, obs: Observation, model: ObjectModel, p: RegisterParams
     if mask.shape != view.shape:
         raise ValueError(f"mask shape {mask.shape} != depth shape {view.shape}")
     t0 = time.perf_counter()
-    pts = _undistorted_points(view, mask)
+    pts = instance_points(view, mask)[0]
     est = register_points(pts, model, p, T_init=T_init, seed=seed, K=view.K, depth_m=view.depth_m,
                           mask=mask)
     est.quality["time_s"] = time.perf_counter() - t0
