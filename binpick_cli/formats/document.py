@@ -4,6 +4,7 @@ that name the file and field."""
 from __future__ import annotations
 
 import json
+import math
 from pathlib import Path
 from typing import Any
 
@@ -28,6 +29,16 @@ def read_document(path: str | Path) -> Any:
         raise InputError(f"not valid JSON ({exc})", file=path) from None
     except yaml.YAMLError as exc:
         raise InputError(f"not valid YAML ({str(exc).splitlines()[0]})", file=path) from None
+
+
+def is_number(v: Any) -> bool:
+    """A finite int or float (not a bool): what every numeric field of our documents must be."""
+    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+
+
+def is_integer(v: Any) -> bool:
+    """An int that is not a bool (JSON true would pass isinstance(v, int))."""
+    return isinstance(v, int) and not isinstance(v, bool)
 
 
 def check_header(doc: Any, schema: str, version: int, source: str | Path) -> dict:

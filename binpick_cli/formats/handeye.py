@@ -20,7 +20,7 @@ import numpy as np
 
 from binpick_cli.errors import InputError
 from binpick_cli.formats.atomic import write_json
-from binpick_cli.formats.document import check_header, read_document
+from binpick_cli.formats.document import check_header, is_number, read_document
 from binpick_cli.formats.poses import check_transform
 
 SCHEMA = "binpick.handeye"
@@ -34,16 +34,11 @@ INTRINSICS_SCHEMA = "binpick.intrinsics"
 INTRINSICS_SCHEMA_VERSION = 1
 
 
-def _number(v: Any) -> bool:
-    return isinstance(v, (int, float)) and not isinstance(v, bool) and bool(np.isfinite(v))
-
-
 def _check_K_dist(doc: dict, source) -> None:
     if "K" in doc:
         K = doc["K"]
         if not (isinstance(K, list) and np.asarray(K, dtype=object).shape == (3, 3)
-                and all(isinstance(v, (int, float)) and not isinstance(v, bool) and np.isfinite(v)
-                        for row in K for v in row)):
+                and all(is_number(v) for row in K for v in row)):
             raise InputError("expected a 3x3 list of finite numbers", file=source, field="K")
     if "dist" in doc and not (isinstance(doc["dist"], list) and len(doc["dist"]) in (4, 5, 8, 12, 14)):
         raise InputError("expected OpenCV distortion coefficients (k1, k2, p1, p2[, k3...])", file=source, field="dist")
@@ -79,7 +74,7 @@ def _check_report(doc: dict, source, setup: str) -> None:
     for name in ("residuals", "holdout", "intrinsics"):
         if doc.get(name) is not None and not isinstance(doc[name], dict):
             raise InputError("expected a mapping", file=source, field=name)
-    if doc.get("reprojection_rms_px") is not None and not (_number(doc["reprojection_rms_px"])
+    if doc.get("reprojection_rms_px") is not None and not (is_number(doc["reprojection_rms_px"])
                                                             and doc["reprojection_rms_px"] >= 0):
         raise InputError("expected a number >= 0 (pixels) or null", file=source, field="reprojection_rms_px")
     if "warnings" in doc and not (isinstance(doc["warnings"], list) and all(isinstance(w, str) for w in doc["warnings"])):

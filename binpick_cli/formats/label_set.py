@@ -17,6 +17,7 @@ from typing import Any
 import numpy as np
 
 from binpick_cli.errors import InputError
+from binpick_cli.formats.document import is_number
 
 
 @dataclasses.dataclass
@@ -135,22 +136,18 @@ def mask_of(segmentation: Any, height: int, width: int) -> np.ndarray:
     return mask_utils.decode(rle).astype(bool)
 
 
-def _is_num(v) -> bool:
-    return isinstance(v, (int, float)) and not isinstance(v, bool) and np.isfinite(v)
-
-
 def _annotation_types(a: dict) -> tuple[str, str] | None:
     """(field, message) of the first wrongly typed field of an annotation, or None."""
     for key in ("id", "image_id", "category_id"):
         if not isinstance(a.get(key), int) or isinstance(a.get(key), bool):
             return key, f"expected an integer, got {a.get(key)!r}"
     bbox = a.get("bbox")
-    if bbox is not None and not (isinstance(bbox, list) and all(_is_num(v) for v in bbox)):
+    if bbox is not None and not (isinstance(bbox, list) and all(is_number(v) for v in bbox)):
         return "bbox", f"expected [x, y, w, h] numbers, got {bbox!r}"
     seg = a.get("segmentation")
     if isinstance(seg, list):
         for k, poly in enumerate(seg):
-            if not (isinstance(poly, list) and all(_is_num(v) for v in poly)):
+            if not (isinstance(poly, list) and all(is_number(v) for v in poly)):
                 return f"segmentation[{k}]", "expected a flat list of polygon coordinates"
     elif isinstance(seg, dict):
         size, counts = seg.get("size"), seg.get("counts")
@@ -160,7 +157,7 @@ def _annotation_types(a: dict) -> tuple[str, str] | None:
     elif seg is not None:
         return "segmentation", f"expected polygons or RLE, got {type(seg).__name__}"
     kps = a.get("keypoints")
-    if kps is not None and not (isinstance(kps, list) and all(_is_num(v) for v in kps)):
+    if kps is not None and not (isinstance(kps, list) and all(is_number(v) for v in kps)):
         return "keypoints", "expected a flat list of numbers [x, y, v, ...]"
     if kps and any(v not in (0, 1, 2) for v in kps[2::3]):
         return "keypoints", "expected visibility flags 0, 1 or 2"

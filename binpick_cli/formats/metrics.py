@@ -15,13 +15,12 @@ Metric values are numbers in [0, 1] or null where undefined (a class without gro
 
 from __future__ import annotations
 
-import math
 from pathlib import Path
 from typing import Any
 
 from binpick_cli.errors import InputError
 from binpick_cli.formats.atomic import write_json
-from binpick_cli.formats.document import check_header, read_document
+from binpick_cli.formats.document import check_header, is_integer, is_number, read_document
 
 SCHEMA = "binpick.metrics"
 SCHEMA_VERSION = 1
@@ -37,14 +36,6 @@ def stat_names(task: str) -> tuple[str, ...]:
     return STATS_KPT if task == "keypoints" else STATS_DET
 
 
-def _is_int(v: Any) -> bool:
-    return isinstance(v, int) and not isinstance(v, bool)
-
-
-def _is_num(v: Any) -> bool:
-    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
-
-
 def _mapping(doc: Any, key: str, source: str | Path, where: str) -> dict:
     if key not in doc:
         raise InputError("missing", file=source, field=f"{where}{key}")
@@ -58,14 +49,14 @@ def _metric(doc: dict, key: str, source: str | Path, where: str) -> None:
     if key not in doc:
         raise InputError("missing", file=source, field=f"{where}{key}")
     v = doc[key]
-    if v is not None and not (_is_num(v) and 0.0 <= v <= 1.0):
+    if v is not None and not (is_number(v) and 0.0 <= v <= 1.0):
         raise InputError(f"expected a number in [0, 1] or null, got {v!r}", file=source, field=f"{where}{key}")
 
 
 def _count(doc: dict, key: str, source: str | Path, where: str) -> None:
     if key not in doc:
         raise InputError("missing", file=source, field=f"{where}{key}")
-    if not _is_int(doc[key]) or doc[key] < 0:
+    if not is_integer(doc[key]) or doc[key] < 0:
         raise InputError(f"expected a non-negative integer, got {doc[key]!r}", file=source, field=f"{where}{key}")
 
 
@@ -98,7 +89,7 @@ def validate(doc: Any, source: str | Path) -> dict:
             cpre = f"{pre}classes[{i}]."
             if not isinstance(c, dict):
                 raise InputError("expected a mapping", file=source, field=cpre[:-1])
-            if "category_id" not in c or not _is_int(c["category_id"]):
+            if "category_id" not in c or not is_integer(c["category_id"]):
                 raise InputError("expected an integer" if "category_id" in c else "missing", file=source,
                                  field=cpre + "category_id")
             if not isinstance(c.get("name"), str):

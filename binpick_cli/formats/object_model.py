@@ -17,7 +17,7 @@ import yaml
 
 from binpick_cli.errors import InputError
 from binpick_cli.formats.atomic import atomic_file
-from binpick_cli.formats.document import check_header, read_document
+from binpick_cli.formats.document import check_header, is_number, read_document
 
 SCHEMA = "binpick.object"
 SCHEMA_VERSION = 1
@@ -155,7 +155,7 @@ def validate(doc: Any, source: Path) -> dict:
         del pts
         sig = kp.get("oks_sigmas")
         if sig is not None and (not isinstance(sig, list) or len(sig) != len(names) or not all(
-                isinstance(v, (int, float)) and not isinstance(v, bool) and np.isfinite(v) and v > 0 for v in sig)):
+                is_number(v) and v > 0 for v in sig)):
             raise InputError(f"expected {len(names)} positive numbers (one per keypoint)", file=source,
                              field=pre + "keypoints.oks_sigmas")
         for j, pair in enumerate(c.get("skeleton", [])):

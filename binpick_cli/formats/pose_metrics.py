@@ -20,13 +20,12 @@ Metres and degrees, pixels for MSPD.
 
 from __future__ import annotations
 
-import math
 from pathlib import Path
 from typing import Any
 
 from binpick_cli.errors import InputError
 from binpick_cli.formats.atomic import write_json
-from binpick_cli.formats.document import check_header, read_document
+from binpick_cli.formats.document import check_header, is_integer, is_number, read_document
 
 SCHEMA = "binpick.pose_metrics"
 SCHEMA_VERSION = 1
@@ -37,16 +36,8 @@ ERRORS = ("te_median_m", "te_mean_m", "re_median_deg", "re_mean_deg", "normal_me
 RATES = ("auc_add", "auc_adds", "auc", "within_diameter_fraction", "AR_MSSD", "AR_MSPD", "AR")
 
 
-def _is_int(v: Any) -> bool:
-    return isinstance(v, int) and not isinstance(v, bool)
-
-
-def _is_num(v: Any) -> bool:
-    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
-
-
 def _count(v: Any) -> bool:
-    return _is_int(v) and v >= 0
+    return is_integer(v) and v >= 0
 
 
 def _group(g: Any, source: str | Path, where: str) -> None:
@@ -67,13 +58,13 @@ def _group(g: Any, source: str | Path, where: str) -> None:
     for key in ERRORS:
         if key not in g:
             raise InputError("missing", file=source, field=f"{where}.{key}")
-        if g[key] is not None and not (_is_num(g[key]) and g[key] >= 0):
+        if g[key] is not None and not (is_number(g[key]) and g[key] >= 0):
             raise InputError(f"expected a non-negative number or null, got {g[key]!r}", file=source,
                              field=f"{where}.{key}")
     for key in RATES:
         if key not in g:
             raise InputError("missing", file=source, field=f"{where}.{key}")
-        if g[key] is not None and not (_is_num(g[key]) and 0.0 <= g[key] <= 1.0):
+        if g[key] is not None and not (is_number(g[key]) and 0.0 <= g[key] <= 1.0):
             raise InputError(f"expected a number in [0, 1] or null, got {g[key]!r}", file=source,
                              field=f"{where}.{key}")
 
@@ -99,10 +90,10 @@ def validate(doc: Any, source: str | Path) -> dict:
             _group(g, source, where)
             if not isinstance(g.get("name"), str):
                 raise InputError("expected a string", file=source, field=f"{where}.name")
-            if key == "classes" and not _is_int(g.get("category_id")):
+            if key == "classes" and not is_integer(g.get("category_id")):
                 raise InputError("expected an integer", file=source, field=f"{where}.category_id")
             if key == "objects":
-                if not (_is_num(g.get("diameter_m")) and g["diameter_m"] > 0):
+                if not (is_number(g.get("diameter_m")) and g["diameter_m"] > 0):
                     raise InputError("expected a positive number (metres)", file=source, field=f"{where}.diameter_m")
                 if not isinstance(g.get("symmetric"), bool):
                     raise InputError("expected true or false", file=source, field=f"{where}.symmetric")

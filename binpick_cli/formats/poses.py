@@ -10,7 +10,6 @@ list, whose `bbox` it copies).
 
 from __future__ import annotations
 
-import math
 from pathlib import Path
 from typing import Any
 
@@ -18,7 +17,7 @@ import numpy as np
 
 from binpick_cli.errors import InputError
 from binpick_cli.formats.atomic import write_json
-from binpick_cli.formats.document import check_header, read_document
+from binpick_cli.formats.document import check_header, is_integer, is_number, read_document
 
 SCHEMA = "binpick.poses"
 SCHEMA_VERSION = 1
@@ -28,17 +27,9 @@ CGP_VERDICTS = ("keep", "replace", "reject")
 _MATRIX_FIELDS = ("T_cam_from_obj", "T_cam_from_pickup", "T_base_from_obj", "T_cam_from_obj_before_cgp")
 
 
-def _num(x: Any) -> bool:
-    return isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x)
-
-
-def _int(x: Any) -> bool:
-    return isinstance(x, int) and not isinstance(x, bool)
-
-
 def check_transform(value: Any, source, field: str) -> None:
     ok = (isinstance(value, list) and len(value) == 4
-          and all(isinstance(r, list) and len(r) == 4 and all(_num(v) for v in r) for r in value))
+          and all(isinstance(r, list) and len(r) == 4 and all(is_number(v) for v in r) for r in value))
     if not ok:
         raise InputError("expected a 4x4 list of numbers (row-major)", file=source, field=field)
     T = np.asarray(value, dtype=np.float64)
@@ -61,7 +52,7 @@ def validate(doc: Any, source: str | Path) -> dict:
         pre = f"images[{i}]"
         if not isinstance(im, dict):
             raise InputError("expected a mapping", file=source, field=pre)
-        if not _int(im.get("image_id")):
+        if not is_integer(im.get("image_id")):
             raise InputError("expected an integer", file=source, field=f"{pre}.image_id")
         if im["image_id"] in seen:
             raise InputError(f"image_id {im['image_id']} appears twice", file=source, field=f"{pre}.image_id")
@@ -75,23 +66,23 @@ def validate(doc: Any, source: str | Path) -> dict:
             ipre = f"{pre}.instances[{j}]"
             if not isinstance(inst, dict):
                 raise InputError("expected a mapping", file=source, field=ipre)
-            if not _int(inst.get("category_id")):
+            if not is_integer(inst.get("category_id")):
                 raise InputError("expected an integer", file=source, field=f"{ipre}.category_id")
             if not isinstance(inst.get("object_name"), str):
                 raise InputError("expected a string", file=source, field=f"{ipre}.object_name")
             if inst.get("method") not in METHODS:
                 raise InputError(f"expected one of {', '.join(METHODS)}, got {inst.get('method')!r}", file=source,
                                  field=f"{ipre}.method")
-            if not _num(inst.get("score")) or not 0.0 <= inst["score"] <= 1.0:
+            if not is_number(inst.get("score")) or not 0.0 <= inst["score"] <= 1.0:
                 raise InputError("expected a number in [0, 1]", file=source, field=f"{ipre}.score")
             if not isinstance(inst.get("ok"), bool):
                 raise InputError("expected true or false", file=source, field=f"{ipre}.ok")
-            if inst.get("ann_id") is not None and not _int(inst["ann_id"]):
+            if inst.get("ann_id") is not None and not is_integer(inst["ann_id"]):
                 raise InputError("expected an integer or null", file=source, field=f"{ipre}.ann_id")
-            if inst.get("det_index") is not None and not _int(inst["det_index"]):
+            if inst.get("det_index") is not None and not is_integer(inst["det_index"]):
                 raise InputError("expected an integer or null", file=source, field=f"{ipre}.det_index")
             b = inst.get("bbox")
-            if b is not None and not (isinstance(b, list) and len(b) == 4 and all(_num(v) for v in b)):
+            if b is not None and not (isinstance(b, list) and len(b) == 4 and all(is_number(v) for v in b)):
                 raise InputError("expected [x, y, w, h]", file=source, field=f"{ipre}.bbox")
             T = inst.get("T_cam_from_obj")
             if inst["ok"] and T is None:
@@ -102,7 +93,7 @@ def validate(doc: Any, source: str | Path) -> dict:
                 if inst.get(key) is not None:
                     check_transform(inst[key], source, f"{ipre}.{key}")
             q = inst.get("quality", {})
-            if not isinstance(q, dict) or not all(isinstance(k, str) and (_num(v) or v is None) for k, v in q.items()):
+            if not isinstance(q, dict) or not all(isinstance(k, str) and (is_number(v) or v is None) for k, v in q.items()):
                 raise InputError("expected a mapping of names to numbers", file=source, field=f"{ipre}.quality")
             cgp = inst.get("cgp")
             if cgp is not None:
@@ -111,7 +102,7 @@ def validate(doc: Any, source: str | Path) -> dict:
                                      field=f"{ipre}.cgp.verdict")
                 if cgp.get("failure") is not None and not isinstance(cgp["failure"], str):
                     raise InputError("expected a reason (string) or null", file=source, field=f"{ipre}.cgp.failure")
-                if not _num(cgp.get("D0_m")) and not (cgp.get("D0_m") is None and cgp.get("failure")):
+                if not is_number(cgp.get("D0_m")) and not (cgp.get("D0_m") is None and cgp.get("failure")):
                     raise InputError("expected a number (metres; null only with a failure)", file=source,
                                      field=f"{ipre}.cgp.D0_m")
     return doc

@@ -13,20 +13,15 @@ the ids refer to. Results from other tools (no sidecar) load too.
 from __future__ import annotations
 
 import json
-import math
 from pathlib import Path
 from typing import Any
 
 from binpick_cli.errors import InputError
 from binpick_cli.formats.atomic import write_json
-from binpick_cli.formats.document import read_document
+from binpick_cli.formats.document import is_number, read_document
 
 SCHEMA = "binpick.predictions"
 SCHEMA_VERSION = 1
-
-
-def _num(x: Any) -> bool:
-    return isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x)
 
 
 def validate(doc: Any, source: str | Path, num_keypoints: int | None = None) -> list[dict]:
@@ -40,10 +35,10 @@ def validate(doc: Any, source: str | Path, num_keypoints: int | None = None) -> 
         for key in ("image_id", "category_id"):
             if not isinstance(r.get(key), int) or isinstance(r.get(key), bool):
                 raise InputError("expected an integer", file=source, field=f"{pre}.{key}")
-        if not _num(r.get("score")) or not 0.0 <= r["score"] <= 1.0:
+        if not is_number(r.get("score")) or not 0.0 <= r["score"] <= 1.0:
             raise InputError("expected a number in [0, 1]", file=source, field=f"{pre}.score")
         b = r.get("bbox")
-        if not (isinstance(b, list) and len(b) == 4 and all(_num(v) for v in b) and b[2] >= 0 and b[3] >= 0):
+        if not (isinstance(b, list) and len(b) == 4 and all(is_number(v) for v in b) and b[2] >= 0 and b[3] >= 0):
             raise InputError("expected [x, y, w, h] with w, h >= 0", file=source, field=f"{pre}.bbox")
         seg = r.get("segmentation")
         if seg is not None:
@@ -56,7 +51,7 @@ def validate(doc: Any, source: str | Path, num_keypoints: int | None = None) -> 
                 raise InputError("expected RLE or polygons", file=source, field=f"{pre}.segmentation")
         kp = r.get("keypoints")
         if kp is not None:
-            if not (isinstance(kp, list) and len(kp) % 3 == 0 and all(_num(v) for v in kp)):
+            if not (isinstance(kp, list) and len(kp) % 3 == 0 and all(is_number(v) for v in kp)):
                 raise InputError("expected [x, y, score] * K numbers", file=source, field=f"{pre}.keypoints")
             if num_keypoints is not None and len(kp) != 3 * num_keypoints:
                 raise InputError(f"expected {num_keypoints} keypoints, got {len(kp) // 3}", file=source,

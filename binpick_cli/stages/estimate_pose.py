@@ -34,7 +34,7 @@ from binpick_cli.formats import handeye as handeye_fmt
 from binpick_cli.formats import object_model
 from binpick_cli.formats import poses as poses_fmt
 from binpick_cli.formats import predictions as predictions_fmt
-from binpick_cli.formats.document import read_document
+from binpick_cli.formats.document import is_number, read_document
 from binpick_cli.formats.label_set import mask_of
 from binpick_cli.geometry import chain
 from binpick_cli.pose import cgp, pca, planar, pnp, register
@@ -283,7 +283,7 @@ def _view(image: dict, frame: dataset_fmt.Frame | None, p: Any, coco_path: Path,
           frame_path: Path | None) -> View:
     dist = image.get("dist", [0.0] * 5)
     if not (isinstance(dist, list) and len(dist) in (4, 5, 8, 12, 14)
-            and all(isinstance(v, (int, float)) and not isinstance(v, bool) and np.isfinite(v) for v in dist)):
+            and all(is_number(v) for v in dist)):
         raise InputError("expected OpenCV distortion coefficients: 4, 5, 8, 12 or 14 finite numbers",
                          file=coco_path, field=f"images[{index}].dist")
     dist = np.asarray(dist, dtype=np.float64)
