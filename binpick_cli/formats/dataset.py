@@ -229,6 +229,17 @@ def merge(shard_dirs: Iterable[str | Path], out: str | Path, meta: dict | None =
     return Path(out)
 
 
+def object_folder(dataset_dir: str | Path, name: str) -> Path | None:
+    """Folder of object model `name` for a dataset: its own copy objects/NAME/, else the built-in
+    of that name, else None."""
+    from binpick_cli.formats import object_model
+
+    local = Path(dataset_dir) / "objects" / name
+    if (local / "object.yaml").is_file():
+        return local
+    return object_model.resolve_folder(name) if name in object_model.builtin_names() else None
+
+
 def keypoint_symmetries(dataset_dir: str | Path | None, coco_doc: dict) -> dict[int, np.ndarray]:
     """Keypoint permutations per category id: (P, K) int64, identity first (see geometry/symmetry.py
     for the convention: `gt[p]` is an equally valid label of ground truth `gt`).

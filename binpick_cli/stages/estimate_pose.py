@@ -258,8 +258,8 @@ def _models(doc: dict, folder: Path, coco_path: Path) -> tuple[dict[str, object_
         if not isinstance(name, str) or not name or Path(name).name != name:
             raise InputError("expected the object model's name", file=coco_path, field=f"categories[{i}].supercategory")
         if name not in models:
-            local = folder / "objects" / name
-            models[name] = object_model.load(local if (local / "object.yaml").is_file() else name)
+            # unknown names fall through to object_model.load's message listing the built-ins
+            models[name] = object_model.load(dataset_fmt.object_folder(folder, name) or name)
         idx = next((k for k, oc in enumerate(models[name].classes) if oc.name == c["name"]), None)
         if idx is None:
             raise InputError(f"class {c['name']!r} is not a class of object {name!r} "

@@ -409,15 +409,10 @@ def load_binpick(dataset: str | Path, poses_path: str | Path, params: PoseParams
     models: dict[str, Model] = {}
     normals: dict[str, np.ndarray | None] = {}
     for name in names:
-        obj_folder = folder / "objects" / name
-        if not (obj_folder / "object.yaml").is_file():
-            # as estimate-pose does: the dataset's own copy first, else the built-in of that name
-            from binpick_cli.formats import object_model
-
-            if name not in object_model.builtin_names():
-                raise InputError(f"no object model for {name!r} (expected objects/{name}/object.yaml or a built-in)",
-                                 file=coco_path, field="annotations.object_name")
-            obj_folder = object_model.resolve_folder(name)
+        obj_folder = dataset_fmt.object_folder(folder, name)
+        if obj_folder is None:
+            raise InputError(f"no object model for {name!r} (expected objects/{name}/object.yaml or a built-in)",
+                             file=coco_path, field="annotations.object_name")
         models[name], om = load_model(obj_folder, params)
         for cls in om.classes:
             normals[cls.name] = cls.view_normal_obj
