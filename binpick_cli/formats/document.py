@@ -41,6 +41,13 @@ def is_integer(v: Any) -> bool:
     return isinstance(v, int) and not isinstance(v, bool)
 
 
+def check_warnings(doc: dict, source: str | Path) -> None:
+    """`doc["warnings"]`, when present, must be a list of strings (the messages a stage reports)."""
+    warnings = doc.get("warnings", [])
+    if not isinstance(warnings, list) or not all(isinstance(w, str) for w in warnings):
+        raise InputError("expected a list of strings", file=source, field="warnings")
+
+
 def check_header(doc: Any, schema: str, version: int, source: str | Path) -> dict:
     """`doc` must be a mapping with `schema` == schema and `schema_version` == version."""
     if not isinstance(doc, dict):

@@ -20,7 +20,7 @@ import numpy as np
 
 from binpick_cli.errors import InputError
 from binpick_cli.formats.atomic import write_json
-from binpick_cli.formats.document import check_header, is_number, read_document
+from binpick_cli.formats.document import check_header, check_warnings, is_number, read_document
 from binpick_cli.formats.poses import check_transform
 
 SCHEMA = "binpick.handeye"
@@ -77,8 +77,7 @@ def _check_report(doc: dict, source, setup: str) -> None:
     if doc.get("reprojection_rms_px") is not None and not (is_number(doc["reprojection_rms_px"])
                                                             and doc["reprojection_rms_px"] >= 0):
         raise InputError("expected a number >= 0 (pixels) or null", file=source, field="reprojection_rms_px")
-    if "warnings" in doc and not (isinstance(doc["warnings"], list) and all(isinstance(w, str) for w in doc["warnings"])):
-        raise InputError("expected a list of strings", file=source, field="warnings")
+    check_warnings(doc, source)
     if "num_poses" in doc and not (isinstance(doc["num_poses"], int) and not isinstance(doc["num_poses"], bool)
                                    and doc["num_poses"] >= 0):
         raise InputError("expected an integer >= 0", file=source, field="num_poses")

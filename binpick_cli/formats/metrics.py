@@ -20,7 +20,7 @@ from typing import Any
 
 from binpick_cli.errors import InputError
 from binpick_cli.formats.atomic import write_json
-from binpick_cli.formats.document import check_header, is_integer, is_number, read_document
+from binpick_cli.formats.document import check_header, check_warnings, is_integer, is_number, read_document
 
 SCHEMA = "binpick.metrics"
 SCHEMA_VERSION = 1
@@ -98,9 +98,7 @@ def validate(doc: Any, source: str | Path) -> dict:
                 _metric(c, key, source, cpre)
             for key in ("gts", "dets"):
                 _count(c, key, source, cpre)
-    warnings = doc.get("warnings", [])
-    if not isinstance(warnings, list) or not all(isinstance(w, str) for w in warnings):
-        raise InputError("expected a list of strings", file=source, field="warnings")
+    check_warnings(doc, source)
     return doc
 
 

@@ -25,7 +25,7 @@ from typing import Any
 
 from binpick_cli.errors import InputError
 from binpick_cli.formats.atomic import write_json
-from binpick_cli.formats.document import check_header, is_integer, is_number, read_document
+from binpick_cli.formats.document import check_header, check_warnings, is_integer, is_number, read_document
 
 SCHEMA = "binpick.pose_metrics"
 SCHEMA_VERSION = 1
@@ -97,9 +97,7 @@ def validate(doc: Any, source: str | Path) -> dict:
                     raise InputError("expected a positive number (metres)", file=source, field=f"{where}.diameter_m")
                 if not isinstance(g.get("symmetric"), bool):
                     raise InputError("expected true or false", file=source, field=f"{where}.symmetric")
-    warnings = doc.get("warnings", [])
-    if not isinstance(warnings, list) or not all(isinstance(w, str) for w in warnings):
-        raise InputError("expected a list of strings", file=source, field="warnings")
+    check_warnings(doc, source)
     return doc
 
 
