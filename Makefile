@@ -7,13 +7,13 @@ BIN := $(VENV)/bin
 TORCH_PIN ?= torch==2.13.0
 PYTEST_ARGS ?=
 
-.PHONY: setup test demo bench bench-render bench-network bench-pose bench-handeye bench-grasps clean help
+.PHONY: setup test demo bench bench-render bench-network bench-pose bench-handeye bench-grasps bench-sim clean help
 
 help:
 	@echo "make setup    create .venv and install binpick with everything it needs"
 	@echo "make test     run the test suite"
 	@echo "make demo     render a small dataset of the default object with preview overlays (demo_out/)"
-	@echo "make bench    run every benchmark (make bench-render / bench-network / bench-pose / bench-handeye / bench-grasps: one stage)"
+	@echo "make bench    run every benchmark (make bench-render / bench-network / bench-pose / bench-handeye / bench-grasps / bench-sim: one stage)"
 
 setup: $(VENV)/.installed
 
@@ -40,7 +40,7 @@ test: setup
 demo: setup
 	$(MAKE) -f pipelines/demo.mk BIN=$(abspath $(BIN))
 
-bench: bench-render bench-network bench-pose bench-handeye bench-grasps
+bench: bench-render bench-network bench-pose bench-handeye bench-grasps bench-sim
 
 bench-render: setup
 	$(BIN)/python benchmarks/bench_render.py
@@ -60,6 +60,10 @@ bench-handeye: setup
 # rank-grasps: top grasps judged by pybullet on rendered bins, family times against one network forward at 320
 bench-grasps: setup
 	$(BIN)/python benchmarks/bench_grasps.py $(BENCH_GRASPS_ARGS)
+
+# simulate-pick: seeded bins emptied by the Panda (oracle and network perception), simulation speed
+bench-sim: setup
+	$(BIN)/python benchmarks/bench_sim.py $(BENCH_SIM_ARGS)
 
 clean:
 	rm -rf demo_out benchmarks/work .pytest_cache

@@ -404,7 +404,7 @@ def speed(ds: Path, poses_path: Path, n_frames: int, repeats: int, fwd_repeats: 
     k = len(coco["categories"][0].get("keypoints", []))
     p0 = params_mod.resolve(rank_grasps.Params, None, [])
     poses = poses_fmt.load(poses_path)
-    frames = list(rank_grasps._frames(coco, ds, coco_path, poses, poses_path, None, None, p0,
+    frames = list(rank_grasps.frame_inputs(coco, ds, coco_path, poses, poses_path, None, None, p0,
                                       bin_fmt.from_coco(coco, coco_path), f"{coco_path}: bin", None))[:n_frames]
     load_before = os.getloadavg()
     fwd_before = forward_samples(nc, k, fwd_repeats)

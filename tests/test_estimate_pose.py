@@ -143,10 +143,10 @@ def test_cgp_replaces_and_rejects_shifted_poses(pose_usb_dataset):
     im = coco["images"][0]
     frame = dataset_fmt.load_frame(pose_usb_dataset / im["frame_file"])
     a = next(a for a in coco["annotations"] if a["image_id"] == im["id"] and a["num_keypoints"] == 4)
-    models, cat_class = stage._models(coco, pose_usb_dataset, pose_usb_dataset / "coco.json")
+    models, cat_class = stage.models_of(coco, pose_usb_dataset, pose_usb_dataset / "coco.json")
     p = _p(depth="clean", cgp=True)
     per_image = {im["id"]: [(a, "gt", coco["annotations"].index(a))]}
-    fr = next(stage._frames({**coco, "images": [im]}, pose_usb_dataset, pose_usb_dataset / "coco.json", p,
+    fr = next(stage.frame_inputs({**coco, "images": [im]}, pose_usb_dataset, pose_usb_dataset / "coco.json", p,
                             per_image, models, cat_class, None))
     T_gt = np.asarray(a["T_cam_from_obj"])
     for shift, verdict in ((0.02, "replace"), (0.05, "reject")):

@@ -221,10 +221,11 @@ def _load_dataset(path: Path) -> tuple[dict, Path, Path]:
     return doc, coco_path.parent, coco_path
 
 
-def _models(doc: dict, folder: Path, coco_path: Path) -> tuple[dict[str, object_model.ObjectModel], dict[int, tuple[str, int]]]:
-    """Object models by name (the dataset's objects/NAME, else a built-in) and, per category id,
-    (object name, class index)."""
-    models: dict[str, object_model.ObjectModel] = {}
+def models_of(doc: dict, folder: Path, coco_path: Path, models: dict[str, object_model.ObjectModel] | None = None
+              ) -> tuple[dict[str, object_model.ObjectModel], dict[int, tuple[str, int]]]:
+    """Object models by name (from `models` when given, else the dataset's objects/NAME, else a
+    built-in) and, per category id, (object name, class index)."""
+    models = {} if models is None else dict(models)
     cat_class: dict[int, tuple[str, int]] = {}
     for i, c in enumerate(doc["categories"]):
         name = c.get("supercategory")
@@ -278,15 +279,19 @@ def _view(image: dict, frame: dataset_fmt.Frame | None, p: Any, coco_path: Path,
     return View(K=K, dist=dist, depth_m=depth)
 
 
-def _frames(doc: dict, folder: Path, coco_path: Path, p: Any, per_image: dict[int, list[tuple[dict, str, int]]],
+def frame_inputs(doc: dict, folder: Path, coco_path: Path, p: Any, per_image: dict[int, list[tuple[dict, str, int]]],
             models, cat_class, robot: handeye_fmt.RobotSetup | None,
-            predictions_path: Path | None = None) -> Iterator[FrameInput]:
-    """FrameInputs, one image at a time (frames are read lazily). per_image: image id -> [(record,
+            predictions_path: Path | None = None,
+            frames: dict[int, dataset_fmt.Frame] | None = None) -> Iterator[FrameInput]:
+    """FrameInputs, one image at a time (frames are read lazily, or taken from `frames` by image id
+    when given: simulate-pick's captures never touch the disk). per_image: image id -> [(record,
     kind "gt"/"pred", index in its list)]."""
     needs_frame = NEEDS_DEPTH[p.method] or p.cgp or p.register_init != "none"
     for index, image in enumerate(doc["images"]):
         frame, frame_path = None, None
-        if isinstance(image.get("frame_file"), str) and (folder / image["frame_file"]).is_file():
+        if frames is not None and image["id"] in frames:
+            frame = frames[image["id"]]
+        elif isinstance(image.get("frame_file"), str) and (folder / image["frame_file"]).is_file():
             frame_path = folder / image["frame_file"]
             frame = dataset_fmt.load_frame(frame_path)
         elif needs_frame:
@@ -368,7 +373,7 @@ def run(dataset: str | Path, predictions: str | Path | None, out: str | Path, pa
 
     dataset = Path(dataset)
     doc, folder, coco_path = _load_dataset(dataset)
-    models, cat_class = _models(doc, folder, coco_path)
+    models, cat_class = models_of(doc, folder, coco_path)
     preds = None
     if predictions is not None:
         if not Path(predictions).is_file():
@@ -380,7 +385,7 @@ def run(dataset: str | Path, predictions: str | Path | None, out: str | Path, pa
         raise InputError("output exists and is a folder", file=out, field="--out")
     per_image = gather(doc, coco_path, params, preds, Path(predictions) if predictions else None, cat_class)
     total = sum(len(v) for v in per_image.values())
-    frames = _frames(doc, folder, coco_path, params, per_image, models, cat_class, robot,
+    frames = frame_inputs(doc, folder, coco_path, params, per_image, models, cat_class, robot,
                      Path(predictions) if predictions else None)
     images = compute(frames, models, params, seed, (lambda n: progress(n, total)) if progress else None)
     result = {"schema": poses_fmt.SCHEMA, "schema_version": poses_fmt.SCHEMA_VERSION,

@@ -598,12 +598,16 @@ def _keypoints(values: list | None, k: int, kind: str, min_conf: float) -> tuple
     return kp, conf, vis
 
 
-def _frames(coco: dict, folder: Path, coco_path: Path, poses: dict, poses_path: Path, preds: list | None,
-            preds_path: Path | None, p: Any, bin_: bin_fmt.Bin | None, bin_where: str,
-            robot: handeye_fmt.RobotSetup | None) -> Iterator[FrameInput]:
+def frame_inputs(coco: dict, folder: Path, coco_path: Path, poses: dict, poses_path: Path, preds: list | None,
+                 preds_path: Path | None, p: Any, bin_: bin_fmt.Bin | None, bin_where: str,
+                 robot: handeye_fmt.RobotSetup | None, frames: dict[int, dataset_fmt.Frame] | None = None,
+                 models: dict[str, object_model.ObjectModel] | None = None) -> Iterator[FrameInput]:
+    """FrameInputs of every image in `poses`, frames read from the dataset folder (or taken from
+    `frames` by image id, object models from `models` by name, when given: simulate-pick's captures
+    never touch the disk)."""
     images = {im["id"]: (index, im) for index, im in enumerate(coco["images"])}
     anns = {a["id"]: a for a in coco["annotations"]}
-    models: dict[str, object_model.ObjectModel] = {}
+    models = {} if models is None else dict(models)
     ip = group(p, "instance_")
     bin_points = _reachable_bin_points(bin_, p.bin_point_spacing_m) if bin_ is not None else None
     for i, pim in enumerate(poses["images"]):
@@ -612,11 +616,14 @@ def _frames(coco: dict, folder: Path, coco_path: Path, poses: dict, poses_path: 
                              field=f"images[{i}].image_id")
         index, image = images[pim["image_id"]]
         frame_file = image.get("frame_file")
-        if not isinstance(frame_file, str) or not (folder / frame_file).is_file():
+        if frames is not None and image["id"] in frames:
+            frame, frame_path = frames[image["id"]], coco_path
+        elif not isinstance(frame_file, str) or not (folder / frame_file).is_file():
             raise InputError("missing: rank-grasps needs the frame's depth (frames/NNNNNN.npz)", file=coco_path,
                              field=f"images[{index}].frame_file")
-        frame_path = folder / frame_file
-        frame = dataset_fmt.load_frame(frame_path)
+        else:
+            frame_path = folder / frame_file
+            frame = dataset_fmt.load_frame(frame_path)
         depth = frame.depth_clean_m if p.depth == "clean" else frame.depth_m
         key = "depth_clean_m" if p.depth == "clean" else "depth_m"
         h, w = int(image["height"]), int(image["width"])
@@ -715,7 +722,7 @@ def run(dataset: str | Path, poses: str | Path, out: str | Path, params: Any, se
     out = Path(out)
     if out.is_dir():
         raise InputError("output exists and is a folder", file=out, field="--out")
-    frames = list(_frames(coco, folder, coco_path, poses_doc, poses_path, preds, preds_path, params, bin_, bin_where, robot))
+    frames = list(frame_inputs(coco, folder, coco_path, poses_doc, poses_path, preds, preds_path, params, bin_, bin_where, robot))
     total = len(frames)
     ranked_all = []
     images = []

@@ -209,7 +209,7 @@ def sample_camera(params: Params, floor_z: float, rng: np.random.Generator) -> n
     return transforms.make_T(R, eye)
 
 
-def _depth_noise(params: Params, cam: camera_fmt.Camera):
+def depth_noise(params: Params, cam: camera_fmt.Camera):
     from binpick_cli.render.sensor import DepthNoise
 
     return DepthNoise(params.depth_noise_base_std_m, params.depth_noise_quad_std_per_m, params.depth_quantization_m,
@@ -355,7 +355,7 @@ def finish_frame(params: Params, setup: Setup, clean: CleanFrame, seed: int) -> 
     from binpick_cli.render import sensor
 
     rng = np.random.default_rng([seed, clean.image_id, 1])
-    depth_noisy = sensor.noisy_depth(clean.depth_clean_m, setup.K, _depth_noise(params, setup.camera), rng)
+    depth_noisy = sensor.noisy_depth(clean.depth_clean_m, setup.K, depth_noise(params, setup.camera), rng)
     blur = rng.uniform(*params.blur_sigma_px) if rng.random() < params.blur_prob else 0.0
     rgb = sensor.apply_rgb_effects(clean.rgb, rng.uniform(*params.exposure_gain), rng.uniform(*params.rgb_noise_std),
                                    blur, rng)

@@ -1,0 +1,1 @@
+"""pybullet world, robot, grippers and pick execution for simulate-pick."""

@@ -1,0 +1,729 @@
+"""simulate-pick: closed-loop picking in pybullet with binpick's own perception, poses and grasps.
+
+One episode = one bin: the parts of render-dataset's scene generator (same object models, same
+drop and settle, render/scene.py) in front of a robot arm (the Franka Panda of pybullet_data by
+default) carrying a tool built from a rank-grasps gripper YAML (sim/robot.py). Each attempt:
+
+  capture (sim/perception.py: RGB + noisy depth from the true camera pose; the planner is given
+  the believed pose, from --handeye or the true one perturbed by handeye_error_deg / _m)
+  -> perception (oracle: the renderer's masks and keypoints; model: the network, stages.infer)
+  -> estimate-pose -> rank-grasps (grasps in the base frame through the believed hand-eye)
+  -> planning: the ranked grasps in order (at most max_candidates): IK of the pre-grasp and the
+     grasp (a parallel jaw also turned 180 deg about its approach, a suction cup at four turns),
+     the joint-space path to the pre-grasp checked against the bin and the parts with the safety
+     margin (rank-grasps' check_safety_margin_m)
+  -> execution: joint move to the pre-grasp, straight-line approach, grip, straight lift by
+     lift_height_m, hold_s of holding still, transport to the place point, release.
+
+Success (paper 002 §4.4): the part rose by >= success_lift_m and was still held after hold_s,
+and reached the place point. Failures (paper 002 §4.3) in sim/stats.py FAILURES: no_candidate
+(no feasible grasp), pose_rejected (every pose failed or was rejected by the protective check),
+unreachable (IK failed for every candidate tried), collision_before_contact (the planned path
+collides, or a robot link touched the bin or another part before the grip), missed_grasp (the
+gripper closed or sucked on nothing), gripper_saturation (the jaws closed to their stroke limit),
+slip_during_lift, drop_during_transport, timeout (a motion did not finish in attempt_timeout_s).
+
+After a failure the next attempt takes a new capture (paper 003's second attempt) or, with
+retry: next_candidate, the next feasible candidate of the same capture while the scene did not
+change. An episode ends when the bin is empty, after max_consecutive_failures failures in a row,
+or after max_attempts attempts. Timing per attempt: perception and planning are wall seconds of
+binpick's code, execution is simulated seconds of motion (approach to release, the hold test not
+counted). With monitor_enabled a workspace camera stops the arm while something unknown is in the
+workspace (paper 003 §VI, sim/monitor.py); intruder: true moves a block into the workspace.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import tempfile
+import time
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+
+from binpick_cli import params as params_mod
+from binpick_cli.errors import InputError
+from binpick_cli.formats import bin as bin_fmt
+from binpick_cli.formats import gripper as gripper_fmt
+from binpick_cli.formats import handeye as handeye_fmt
+from binpick_cli.geometry import rotations, transforms
+from binpick_cli.grasp.gripper import ParallelJaw
+from binpick_cli.sim.monitor import MonitorParams
+from binpick_cli.sim.robot import RobotParams
+from binpick_cli.stages import estimate_pose, infer, rank_grasps
+
+STAGE = "simulate-pick"
+PERCEPTION = ("oracle", "model")
+CAMERA_MODES = ("eye_to_hand", "eye_in_hand")
+RETRY = ("recapture", "next_candidate")
+HELD_DRIFT_M = 0.02  # a part that moved this far in the tool since the grip is no longer held
+GROUPS: dict[str, type] = {"robot_": RobotParams, "monitor_": MonitorParams, "pose_": estimate_pose.Params,
+                           "grasp_": rank_grasps.Params, "infer_": infer.Params}
+
+
+@dataclasses.dataclass(frozen=True)
+class _StageParams:
+    episodes: int = 5
+    objects: tuple[str, ...] = ("usb_pack",)  # built-in names or object folders, as render-dataset's
+    object_weights: tuple[float, ...] = ()
+    parts_per_bin: tuple[int, int] = (10, 10)  # [min, max] parts dropped into each bin
+    bin_size_m: tuple[float, float, float] = (0.40, 0.30, 0.15)
+    bin_wall_thickness_m: float = 0.01
+    part_friction: float = 0.0  # 0: each object model's own
+    part_mass_scale: float = 1.0
+    physics_hz: float = 240.0
+    settle_max_s: float = 3.0
+    perception: str = "oracle"  # oracle: the renderer's ground truth; model: the network (--model)
+    camera: str = "realsense_d435_640x480"
+    image_width_px: int = 0  # 0: the camera preset's
+    image_height_px: int = 0
+    camera_mode: str = "eye_to_hand"  # eye_to_hand: fixed above the bin; eye_in_hand: on the flange
+    camera_height_m: float = 0.70  # the camera above the bin floor at capture (both modes)
+    wrist_camera_offset_m: tuple[float, float, float] = (0.0, 0.07, 0.02)  # eye_in_hand: camera in the flange frame
+    handeye_error_deg: float = 0.0  # the believed hand-eye transform is off by this rotation ...
+    handeye_error_m: float = 0.0  # ... and this translation (random directions, seeded per episode)
+    robot_base_xyz_m: tuple[float, float, float] = (0.0, -0.52, 0.0)  # world frame: the bin is centred at the origin
+    robot_base_yaw_deg: float = 90.0
+    place_xyz_m: tuple[float, float, float] = (0.30, -0.35, 0.30)  # world: the TCP releases the part here
+    transport_clearance_m: float = 0.15  # the TCP leaves the bin this far above its rim
+    max_candidates: int = 5  # ranked grasps planned per capture before giving up on it
+    retry: str = "recapture"
+    max_attempts: int = 0  # per episode; 0: 3 x the parts dropped
+    max_consecutive_failures: int = 3
+    lift_height_m: float = 0.10
+    success_lift_m: float = 0.05  # paper 002 §4.4
+    hold_s: float = 2.0  # paper 002 §4.4
+    attempt_timeout_s: float = 30.0  # simulated seconds of one motion
+    post_pick_settle_s: float = 0.5
+    active_perception: bool = False  # eye_in_hand: move the camera closer to the chosen part and re-detect
+    active_distance_m: float = 0.30
+    intruder: bool = False  # scenario: a block moves into the workspace (needs monitor_enabled)
+    intruder_enter_s: float = 2.0  # simulated seconds after the episode starts
+    intruder_leave_s: float = 4.0
+    budget_perception_to_plan_s: float = 0.1  # paper 002 §4.4
+    budget_pick_s: float = 1.0
+
+    def _checks(self) -> None:
+        if self.episodes < 1:
+            raise ValueError("episodes: expected >= 1")
+        if not self.objects:
+            raise ValueError("objects: expected at least one object name or folder")
+        lo, hi = self.parts_per_bin
+        if not 1 <= lo <= hi:
+            raise ValueError(f"parts_per_bin: expected [min, max] with 1 <= min <= max, got [{lo}, {hi}]")
+        if self.perception not in PERCEPTION:
+            raise ValueError(f"perception: expected one of {', '.join(PERCEPTION)}, got {self.perception!r}")
+        if self.camera_mode not in CAMERA_MODES:
+            raise ValueError(f"camera_mode: expected one of {', '.join(CAMERA_MODES)}, got {self.camera_mode!r}")
+        if self.retry not in RETRY:
+            raise ValueError(f"retry: expected one of {', '.join(RETRY)}, got {self.retry!r}")
+        for name in ("camera_height_m", "lift_height_m", "transport_clearance_m", "hold_s", "attempt_timeout_s", "active_distance_m",
+                     "budget_perception_to_plan_s", "budget_pick_s", "part_mass_scale", "settle_max_s"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"{name}: expected a positive number")
+        if not 0 < self.success_lift_m <= self.lift_height_m:
+            raise ValueError("success_lift_m: expected 0 < success_lift_m <= lift_height_m")
+        for name in ("handeye_error_deg", "handeye_error_m", "part_friction", "post_pick_settle_s", "max_attempts"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"{name}: expected a non-negative number")
+        if self.max_candidates < 1 or self.max_consecutive_failures < 1:
+            raise ValueError("max_candidates: expected max_candidates and max_consecutive_failures >= 1")
+        if self.physics_hz < 60:
+            raise ValueError("physics_hz: expected >= 60")
+        if self.active_perception and self.camera_mode != "eye_in_hand":
+            raise ValueError("active_perception: moving the camera closer needs camera_mode eye_in_hand")
+        if self.intruder and not self.intruder_leave_s > self.intruder_enter_s >= 0:
+            raise ValueError("intruder_enter_s: expected 0 <= intruder_enter_s < intruder_leave_s")
+
+
+def group(p: Any, prefix: str) -> Any:
+    """The component Params of group `prefix` (e.g. "robot_") out of the flat stage Params."""
+    return params_mod.group(p, prefix, GROUPS)
+
+
+Params = params_mod.flatten("Params", __name__, _StageParams, GROUPS,
+                            "simulate-pick parameters: the stage's, then robot_, monitor_, and estimate-pose's (pose_), "
+                            "rank-grasps' (grasp_) and infer's (infer_) own under their prefixes.")
+
+
+# -- set-up ---------------------------------------------------------------------------------------------
+@dataclasses.dataclass
+class Setup:
+    """Everything loaded and checked once per run."""
+
+    scene: Any  # render_dataset.Setup: models, camera, K, size, categories
+    rd_params: Any  # render_dataset.Params of the bin, the drop and the sensor
+    gripper: Any
+    bin: bin_fmt.Bin
+    T_world_from_base: np.ndarray
+    handeye: dict | None
+    net: Any | None
+    params: Any
+
+
+def _render_params(p: Any):
+    from binpick_cli.stages import render_dataset
+
+    try:
+        return render_dataset.Params(objects=tuple(p.objects), object_weights=tuple(p.object_weights), num_images=1,
+                                     min_objects=p.parts_per_bin[0], max_objects=p.parts_per_bin[1],
+                                     bin_size_m=tuple(p.bin_size_m), bin_wall_thickness_m=p.bin_wall_thickness_m,
+                                     camera=p.camera, image_width_px=p.image_width_px, image_height_px=p.image_height_px,
+                                     physics_hz=p.physics_hz, settle_max_s=p.settle_max_s, preview_images=0)
+    except ValueError as exc:
+        field, _, rest = str(exc).partition(": ")
+        raise InputError(rest or str(exc), field={"min_objects": "parts_per_bin", "max_objects": "parts_per_bin"}.get(field, field)) from None
+
+
+def T_world_from_base(p: Any) -> np.ndarray:
+    R = rotations.matrix_from_axis_angle([0.0, 0.0, 1.0], np.deg2rad(p.robot_base_yaw_deg))
+    return transforms.make_T(R, p.robot_base_xyz_m)
+
+
+def load(p: Any, model_path: str | Path | None = None, handeye: str | Path | None = None) -> Setup:
+    """Load and check the objects, camera, gripper (and that it fits the robot), the network and
+    the hand-eye calibration; bad input raises InputError before any simulation."""
+    from binpick_cli.sim import robot as robot_mod
+    from binpick_cli.stages import render_dataset
+
+    rd = _render_params(p)
+    scene = render_dataset.load_setup(rd)
+    gp = group(p, "grasp_")
+    gripper = gripper_fmt.load(gp.gripper)
+    robot_mod.check_fit(gripper, group(p, "robot_"), gp.gripper)
+    with tempfile.TemporaryDirectory(prefix="binpick-sim-urdf-") as tmp:
+        robot_mod.build_urdf(group(p, "robot_"), gripper, Path(tmp))  # an unknown URDF or flange link fails here
+    net = None
+    if p.perception == "model":
+        if model_path is None:
+            raise InputError("perception model needs the network: pass --model", field="--model")
+        net = infer.load_model(model_path, "cpu", group(p, "infer_").input_size)
+        from binpick_cli.sim import perception
+
+        bad = perception.categories_match(net.categories, scene.categories)
+        if bad:
+            raise InputError(f"the model's categories are not this object set's ({', '.join(scene.categories[i]['name'] for i in range(len(scene.categories)))}): "
+                             f"{', '.join(bad)}", file=model_path, field="categories")
+    elif model_path is not None:
+        raise InputError("--model is used only with perception model (--set perception=model)", field="--model")
+    he = None
+    if handeye is not None:
+        he = handeye_fmt.load(handeye)
+        want = p.camera_mode
+        if he["setup"] != want:
+            raise InputError(f"expected a {want} calibration (camera_mode {want}), got {he['setup']}", file=handeye,
+                             field="setup")
+    bin_ = bin_fmt.Bin(tuple(p.bin_size_m), p.bin_wall_thickness_m, "world", np.eye(4))
+    return Setup(scene, rd, gripper, bin_, T_world_from_base(p), he, net, p)
+
+
+def _perturbed(T: np.ndarray, deg: float, metres: float, rng: np.random.Generator) -> np.ndarray:
+    """T with a rotation of `deg` about a random axis and a shift of `metres` in a random direction
+    applied on its target side (the believed calibration of a real cell)."""
+    axis = rng.normal(size=3)
+    shift = rng.normal(size=3)
+    E = transforms.make_T(rotations.matrix_from_axis_angle(axis / np.linalg.norm(axis), np.deg2rad(deg)),
+                          metres * shift / np.linalg.norm(shift))
+    return E @ T
+
+
+def _look_down(eye: np.ndarray, target: np.ndarray) -> np.ndarray:
+    """T_world_from_cam of a camera at `eye` looking at `target`, image x along world x (the bin's long side
+    across the wide side of the image), image top towards world +y (away from the robot)."""
+    return transforms.make_T(rotations.look_at_matrix(eye, target, np.array([0.0, 1.0, 0.0])), eye)
+
+
+# -- one episode ----------------------------------------------------------------------------------------
+class _Clock:
+    """Simulated seconds since the episode started, advanced once per physics step."""
+
+    def __init__(self, dt: float):
+        self.dt = dt
+        self.t = 0.0
+
+
+class Episode:
+    """One bin: world, robot, cameras, optional monitor and intruder, and its attempts."""
+
+    def __init__(self, setup: Setup, index: int, seed: int, work_dir: Path):
+        from binpick_cli.render.scene import BinWorld
+        from binpick_cli.sim.monitor import Intruder, WorkspaceMonitor
+        from binpick_cli.sim.robot import Robot
+
+        p = self.p = setup.params
+        self.setup, self.index, self.seed = setup, index, seed
+        self.rng = np.random.default_rng([seed, index])
+        sc = setup.scene
+        self.world = BinWorld(p.bin_size_m, p.bin_wall_thickness_m, p.physics_hz, work_dir / "meshes")
+        n = int(self.rng.integers(p.parts_per_bin[0], p.parts_per_bin[1] + 1))
+        indices = [int(i) for i in self.rng.choice(len(sc.models), size=n, p=sc.weights)]
+        self.world.drop(sc.models, indices, self.rng)
+        self._dress_parts()
+        self.world.settle(p.settle_max_s)
+        self.world.remove_escaped()
+        self.parts_initial = len(self.world.bodies)
+        self.names = {b.body_id: sc.models[b.model_index].name for b in self.world.bodies}
+        self.clock = _Clock(self.world.dt)
+        self.robot = Robot(self.world, setup.gripper, group(p, "robot_"), setup.T_world_from_base, work_dir)
+        self.T_base_from_world = transforms.invert(setup.T_world_from_base)
+        self.believed_error = (p.handeye_error_deg, p.handeye_error_m)
+        floor = np.array([0.0, 0.0, self.world.bin_floor_z])
+        self.T_world_from_cam_fixed = _look_down(floor + [0.0, 0.0, p.camera_height_m], floor)
+        self._he_rng = np.random.default_rng([seed, index, 7])
+        self.T_flange_from_cam = transforms.make_T(None, p.wrist_camera_offset_m)
+        self.T_flange_from_cam_believed, self.T_base_from_cam_believed = self._believed()
+        self.monitor = self.intruder = None
+        mp = group(p, "monitor_")
+        if mp.enabled:
+            cuboids = [(T, half) for _, T, half in bin_fmt.boxes(setup.bin)]
+            (lx, ly, lz), t = setup.bin.inner_size_m, setup.bin.wall_thickness_m
+            cuboids.append((transforms.translation([0.0, 0.0, t + lz / 2 + 0.05]), np.array([lx / 2, ly / 2, lz / 2 + 0.05])))
+            self.monitor = WorkspaceMonitor(self.world, mp, cuboids, robot_body=self.robot.body_id)
+            if p.intruder:
+                base = setup.T_world_from_base[:3, 3]
+                # a forearm reaching in horizontally between the robot and the place point: a block
+                # standing on the floor shows too few points to the workspace camera (sim/monitor.py)
+                target = 0.5 * (base + np.array(p.place_xyz_m))
+                target[2] = 0.4
+                start = target + np.array([1.6, 0.0, 0.0])
+                self.intruder = Intruder(self.world, start, target, p.intruder_enter_s, p.intruder_leave_s,
+                                         half_extents_m=(0.3, 0.06, 0.06))
+        self.min_intruder_distance_m = np.inf
+        self.attempts: list[dict] = []
+        self.image_id = 0
+
+    def close(self) -> None:
+        self.world.close()
+
+    def _dress_parts(self) -> None:
+        p = self.p
+        for b in self.world.bodies:
+            model = self.setup.scene.models[b.model_index]
+            kw = {"lateralFriction": p.part_friction or model.friction}
+            if p.part_mass_scale != 1.0:
+                kw["mass"] = model.mass_kg * p.part_mass_scale
+            self.world.p.changeDynamics(b.body_id, -1, physicsClientId=self.world.client, **kw)
+
+    # hand-eye: the truth and what the planner is given
+    def _believed(self) -> tuple[np.ndarray | None, np.ndarray | None]:
+        p, he = self.p, self.setup.handeye
+        if p.camera_mode == "eye_in_hand":
+            T = handeye_fmt.transform(he) if he is not None else _perturbed(self.T_flange_from_cam, *self.believed_error, self._he_rng)
+            return T, None
+        T_true = self.T_base_from_world @ self.T_world_from_cam_fixed
+        T = handeye_fmt.transform(he) if he is not None else _perturbed(T_true, *self.believed_error, self._he_rng)
+        return None, T
+
+    def on_step(self, _t: float | None = None) -> str | None:
+        """Called after every physics step of a robot motion: the clock, the intruder, the monitor."""
+        self.clock.t += self.world.dt
+        if self.intruder is not None:
+            self.intruder.update(self.clock.t)
+        if self.monitor is None:
+            return None
+        verdict = self.monitor.update(self.clock.t)
+        if self.intruder is not None and verdict == "hold":
+            self.min_intruder_distance_m = min(self.min_intruder_distance_m, self.intruder.min_distance(self.robot.body_id))
+        return verdict
+
+    def step(self, seconds: float, during: Callable[[], None] | None = None) -> None:
+        for _ in range(max(1, int(round(seconds / self.world.dt)))):
+            self.world.p.stepSimulation(physicsClientId=self.world.client)
+            if during is not None:
+                during()
+            self.on_step()
+
+    # capture ------------------------------------------------------------------------------------------
+    def _camera_now(self) -> tuple[np.ndarray, np.ndarray]:
+        """(T_world_from_cam true, T_base_from_cam believed) at this moment."""
+        if self.p.camera_mode == "eye_to_hand":
+            return self.T_world_from_cam_fixed, self.T_base_from_cam_believed
+        T_world_from_flange = self.robot.T_world_from_tcp() @ transforms.invert(self.robot.T_flange_from_tcp)
+        T_base_from_flange = self.T_base_from_world @ T_world_from_flange
+        return T_world_from_flange @ self.T_flange_from_cam, T_base_from_flange @ self.T_flange_from_cam_believed
+
+    def _move_camera_to(self, T_world_from_cam: np.ndarray) -> bool:
+        """eye_in_hand: bring the wrist camera to a capture pose; False when unreachable."""
+        T_world_from_tcp = T_world_from_cam @ transforms.invert(self.T_flange_from_cam) @ self.robot.T_flange_from_tcp
+        q = self.robot.ik(T_world_from_tcp)
+        if q is None:
+            return False
+        res = self.robot.move_joints(q, on_step=self.on_step, timeout_s=self.p.attempt_timeout_s)
+        return bool(res["reached"])
+
+    def capture(self):
+        from binpick_cli.sim import perception
+
+        sc, p = self.setup.scene, self.p
+        if p.camera_mode == "eye_in_hand":
+            floor = np.array([0.0, 0.0, self.world.bin_floor_z])
+            self._move_camera_to(_look_down(floor + [0.0, 0.0, p.camera_height_m], floor))
+        T_true, T_base_from_cam = self._camera_now()
+        T_believed_world = self.setup.T_world_from_base @ T_base_from_cam
+        cap = perception.capture(self.world, sc.models, sc.cat_ids, sc.K, sc.width_px, sc.height_px, T_true,
+                                 T_believed_world, self.image_id, self.setup.rd_params, sc.camera, self.rng)
+        self.image_id += 1
+        return cap, T_base_from_cam
+
+    def perceive_and_plan(self):
+        from binpick_cli.sim import perception
+
+        t0 = time.perf_counter()
+        cap, T_base_from_cam = self.capture()
+        capture_s = time.perf_counter() - t0
+        models = {m.name: m for m in self.setup.scene.models}
+        plan = perception.plan(cap, self.setup.scene.categories, models, group(self.p, "pose_"),
+                               group(self.p, "grasp_"), self.setup.gripper, self.setup.bin, T_base_from_cam,
+                               self.seed, self.setup.net, group(self.p, "infer_"))
+        return cap, plan, capture_s
+
+    # planning -----------------------------------------------------------------------------------------
+    def _turns(self) -> list[float]:
+        return [0.0, np.pi] if isinstance(self.setup.gripper, ParallelJaw) else [0.0, np.pi / 2, np.pi, 3 * np.pi / 2]
+
+    def _obstacles(self) -> list[int]:
+        return [b for k, b in self.world.static_ids.items() if k != "floor"] + [b.body_id for b in self.world.bodies]
+
+    def plan_candidate(self, g: dict, target: int | None = None) -> tuple[dict | None, str | None]:
+        """IK and path check of one ranked grasp: ({q_pre, q_grasp, T_grasp, T_pre, turn}, None) or
+        (None, failure). The arm's joint path to the pre-grasp and on to the grasp is checked
+        against the bin and the parts (the target excluded on the approach, which ends on it) with
+        the safety margin: rank-grasps checked the gripper, this checks the arm behind it."""
+        T_wb = self.setup.T_world_from_base
+        T_grasp = T_wb @ np.asarray(g["T_base_from_grasp"], np.float64)
+        T_pre = T_wb @ np.asarray(g["T_base_from_pregrasp"], np.float64)
+        margin = group(self.p, "grasp_").check_safety_margin_m
+        failure = "unreachable"
+        for turn in self._turns():
+            Rz = transforms.make_T(rotations.matrix_from_axis_angle([0.0, 0.0, 1.0], turn))
+            q_pre = self.robot.ik(T_pre @ Rz)
+            if q_pre is None:
+                continue
+            q_grasp = self.robot.ik(T_grasp @ Rz, seeds=[q_pre])
+            if q_grasp is None:
+                continue
+            hit = self.robot.path_collision(np.stack([self.robot.q(), q_pre]), self._obstacles(), margin)
+            if hit is None:
+                hit = self.robot.path_collision(np.stack([q_pre, q_grasp]),
+                                                [b for b in self._obstacles() if b != target], margin)
+            if hit is not None:
+                failure = "collision_before_contact"
+                continue
+            return {"q_pre": q_pre, "q_grasp": q_grasp, "T_grasp": T_grasp @ Rz, "T_pre": T_pre @ Rz, "turn": turn}, None
+        return None, failure
+
+    # execution ----------------------------------------------------------------------------------------
+    def _body_of_grasp(self, g: dict, cap) -> int | None:
+        inst = g.get("instance") or {}
+        ann_id = inst.get("ann_id")
+        if ann_id is None:
+            return None
+        rows = np.flatnonzero(cap.frame.ann_ids == ann_id)
+        return cap.rows_body[int(rows[0])] if len(rows) else None
+
+    def execute(self, g: dict, planned: dict, target: int | None) -> dict:
+        """Run one planned grasp: {"failure", "lift_m", "hold_s", "execution_s", "held_body", "stops"}."""
+        p, robot, world = self.p, self.robot, self.world
+        out: dict[str, Any] = {"failure": None, "lift_m": None, "hold_s": None, "held_body": None, "stops": [],
+                               "detail": None}
+        t_start = self.clock.t
+        hold_time = 0.0
+        timeout = p.attempt_timeout_s
+        part_ids = {b.body_id for b in world.bodies}
+        bin_ids = {b for k, b in world.static_ids.items() if k != "floor"}
+
+        def motion(res: dict) -> bool:
+            out["stops"] += res.get("stops", [])
+            return bool(res["reached"])
+
+        def finish(failure: str | None) -> dict:
+            out["failure"] = failure
+            out["execution_s"] = self.clock.t - t_start - hold_time
+            if robot.holding() is not None or robot.attached is not None:
+                self._release()
+            robot.move_joints(np.asarray(group(p, "robot_").home_q), on_step=self.on_step, timeout_s=timeout)
+            return out
+
+        parallel = isinstance(self.setup.gripper, ParallelJaw)
+        if parallel:
+            robot.open_gripper(g["extra"].get("opening_m"))
+        if not motion(robot.move_joints(planned["q_pre"], on_step=self.on_step, timeout_s=timeout)):
+            return finish("timeout")
+        res = robot.move_line(planned["T_grasp"], on_step=self.on_step, timeout_s=timeout)
+        out["stops"] += res.get("stops", [])
+        touched = [(link, b) for link, b in robot.contacts(exclude={target} if target is not None else set())
+                   if b in bin_ids or (b in part_ids and not link.startswith("tool_finger") and link != "tool_cup")]
+        if touched:
+            names = {v: k for k, v in world.static_ids.items()}
+            out["detail"] = sorted({f"{link} with {names.get(b) or self.names.get(b, 'body')}" for link, b in touched})
+            return finish("collision_before_contact")
+        if not res["reached"]:
+            return finish("unreachable" if res.get("ik_failed") else "timeout")
+        if parallel:
+            grip = robot.close_gripper()
+            if grip["saturated"]:
+                return finish("gripper_saturation")
+            held = grip["held"]
+        else:
+            held = robot.suction_on(sorted(part_ids))
+        if held is None:
+            return finish("missed_grasp")
+        out["held_body"] = held
+        z0 = world.p.getBasePositionAndOrientation(held, physicsClientId=world.client)[0][2]
+        p_tcp0 = self._in_tcp(held)
+
+        def still_held() -> bool:
+            # held: still fixed by the cup's seal or the jaws' grip (sim/robot.py), and where it was
+            # gripped relative to the tool
+            if robot.attached != held:
+                return False
+            return float(np.linalg.norm(self._in_tcp(held) - p_tcp0)) < HELD_DRIFT_M
+
+        T_up = planned["T_grasp"].copy()
+        T_up[2, 3] += p.lift_height_m
+        res = robot.move_line(T_up, on_step=self.on_step, timeout_s=timeout)
+        out["stops"] += res.get("stops", [])
+        z1 = world.p.getBasePositionAndOrientation(held, physicsClientId=world.client)[0][2]
+        out["lift_m"] = float(z1 - z0)
+        if not still_held() or z1 - z0 < p.success_lift_m:
+            return finish("slip_during_lift" if res["reached"] else "timeout")
+        t_hold = self.clock.t
+        held_s = 0.0
+        dt = world.dt
+        while held_s < p.hold_s - 1e-9:
+            self.step(dt, robot.update_hold)
+            held_s += dt
+            if not still_held():
+                break
+        hold_time = self.clock.t - t_hold
+        out["hold_s"] = float(held_s)
+        z2 = world.p.getBasePositionAndOrientation(held, physicsClientId=world.client)[0][2]
+        if not still_held() or z2 - z0 < p.success_lift_m:
+            return finish("slip_during_lift")
+        # out of the bin: straight up until the TCP is transport_clearance_m above the rim, so the part
+        # hanging from the tool clears the walls on the way to the place point
+        rim_z = self.world.bin_floor_z + self.setup.bin.inner_size_m[2]
+        T_out = robot.T_world_from_tcp()
+        if T_out[2, 3] < rim_z + p.transport_clearance_m:
+            T_out[2, 3] = rim_z + p.transport_clearance_m
+            res = robot.move_line(T_out, on_step=self.on_step, timeout_s=timeout)
+            out["stops"] += res.get("stops", [])
+            if not still_held():
+                return finish("drop_during_transport")
+        # the part keeps the orientation it was lifted in where the arm allows (turning it in the jaws
+        # changes the load on the grip), else the tool points straight down
+        q_place = None
+        for R in (planned["T_grasp"][:3, :3], np.diag([1.0, -1.0, -1.0])):
+            q_place = robot.ik(transforms.make_T(R, p.place_xyz_m))
+            if q_place is not None:
+                break
+        if q_place is None:
+            return finish("unreachable")
+        if self.monitor is not None:
+            self.monitor.robot_bodies.append(held)  # the part in the tool is known, not an intruder
+        res = robot.move_joints(q_place, on_step=self.on_step, timeout_s=timeout)
+        if self.monitor is not None:
+            self.monitor.robot_bodies.remove(held)
+        out["stops"] += res.get("stops", [])
+        if not still_held():
+            return finish("drop_during_transport")
+        if not res["reached"]:
+            return finish("timeout")
+        self._release()
+        if held in {b.body_id for b in world.bodies}:
+            world.remove(next(b for b in world.bodies if b.body_id == held))
+        return finish(None)
+
+    def _in_tcp(self, body: int) -> np.ndarray:
+        """(3,) the body's position in the TCP frame now."""
+        pos = self.world.p.getBasePositionAndOrientation(body, physicsClientId=self.world.client)[0]
+        return transforms.apply(transforms.invert(self.robot.T_world_from_tcp()), np.asarray(pos))
+
+    def _release(self) -> None:
+        if isinstance(self.setup.gripper, ParallelJaw):
+            self.robot.open_gripper()
+        else:
+            self.robot.suction_off()
+
+    # the loop -----------------------------------------------------------------------------------------
+    def run(self, progress: Callable[[dict], None] | None = None) -> dict:
+        p = self.p
+        t_wall = time.perf_counter()
+        max_attempts = p.max_attempts or 3 * self.parts_initial
+        failures_in_row = 0
+        first = True
+        end = "max_attempts"
+        capture_index = 0
+        pending: list[tuple] = []  # (plan, cap, grasps left) for retry next_candidate
+        while len(self.attempts) < max_attempts:
+            if not self.world.bodies:
+                end = "empty"
+                break
+            if failures_in_row >= p.max_consecutive_failures:
+                end = "failure_limit"
+                break
+            parts_in_bin = len(self.world.bodies)
+            if pending:
+                cap, plan, grasps = pending.pop()
+                perception_s, capture_s = 0.0, 0.0
+            else:
+                cap, plan, capture_s = self.perceive_and_plan()
+                perception_s = plan.perception_s
+                grasps = list(plan.grasps_image["grasps"])
+                capture_index += 1
+            rec: dict[str, Any] = {"episode": self.index, "attempt": len(self.attempts), "capture": capture_index - 1,
+                                   "first_attempt": first, "object_name": None, "parts_in_bin": parts_in_bin,
+                                   "family": None, "gripper": self.setup.gripper.name, "candidate_rank": None,
+                                   "score": None, "success": False, "failure": None, "lift_m": None, "hold_s": None,
+                                   "stops": [], "capture_s": capture_s}
+            t0 = time.perf_counter()
+            planned = chosen = None
+            reasons: list[str] = []
+            tried = 0
+            while grasps and tried < p.max_candidates:
+                g = grasps.pop(0)
+                tried += 1
+                planned, why = self.plan_candidate(g, self._body_of_grasp(g, cap))
+                if planned is not None:
+                    chosen = g
+                    break
+                reasons.append(why)
+            planning_s = plan.planning_s + (time.perf_counter() - t0)
+            if chosen is not None and p.active_perception:
+                cap, chosen, planned, dt_perc, dt_plan = self._look_closer(cap, chosen, planned)
+                perception_s += dt_perc
+                planning_s += dt_plan
+            exec_s = 0.0
+            if chosen is None:
+                if reasons:
+                    rec["failure"] = max(set(reasons), key=lambda r: (reasons.count(r), r == "unreachable"))
+                elif plan.num_instances and plan.num_poses_ok == 0:
+                    rec["failure"] = "pose_rejected"
+                else:
+                    rec["failure"] = "no_candidate"
+            else:
+                target = self._body_of_grasp(chosen, cap)
+                rec.update(family=chosen["family"], candidate_rank=chosen["rank"], score=chosen["score"])
+                if target is not None:
+                    rec["object_name"] = self._name_of(target)
+                res = self.execute(chosen, planned, target)
+                exec_s = res["execution_s"]
+                rec.update(lift_m=res["lift_m"], hold_s=res["hold_s"], stops=res["stops"], failure=res["failure"])
+                if res["detail"]:
+                    rec["detail"] = res["detail"]
+                if res["held_body"] is not None:
+                    rec["object_name"] = self._name_of(res["held_body"]) or rec["object_name"]
+                    rec["picked_target"] = res["held_body"] == target
+                rec["success"] = res["failure"] is None
+                self.step(p.post_pick_settle_s)
+                self.world.remove_escaped()
+                if (not rec["success"] and p.retry == "next_candidate" and grasps
+                        and res["failure"] in ("unreachable", "timeout")):
+                    pending.append((cap, plan, grasps))
+            rec["timing_s"] = {"perception": perception_s, "planning": planning_s, "execution": exec_s}
+            self.attempts.append(rec)
+            if progress is not None:
+                progress(rec)
+            first = rec["success"]
+            failures_in_row = 0 if rec["success"] else failures_in_row + 1
+        else:
+            end = "empty" if not self.world.bodies else "max_attempts"
+        picked = sum(a["success"] for a in self.attempts)
+        return {"episode": self.index, "seed": self.seed, "parts_initial": self.parts_initial, "parts_picked": picked,
+                "attempts": len(self.attempts), "cleared": not self.world.bodies, "end": end,
+                "sim_time_s": self.clock.t, "wall_time_s": time.perf_counter() - t_wall,
+                "min_intruder_distance_m": None if not np.isfinite(self.min_intruder_distance_m) else float(self.min_intruder_distance_m),
+                "intrusions": [] if self.monitor is None else list(self.monitor.log)}
+
+    def _look_closer(self, cap, g: dict, planned: dict):
+        """Active perception (paper 003 §III-B): the wrist camera moves to active_distance_m above
+        the chosen grasp and the part is detected again; the new grasp nearest the old one (within
+        the part's reach, 3 cm) replaces it. Returns (capture, grasp, plan, perception s, planning s)."""
+        from binpick_cli.sim import perception
+
+        p = self.p
+        centre = planned["T_grasp"][:3, 3]
+        eye = centre + np.array([0.0, 0.0, p.active_distance_m])
+        if not self._move_camera_to(_look_down(eye, centre)):
+            return cap, g, planned, 0.0, 0.0
+        T_true, T_base_from_cam = self._camera_now()
+        sc = self.setup.scene
+        near = perception.capture(self.world, sc.models, sc.cat_ids, sc.K, sc.width_px, sc.height_px, T_true,
+                                  self.setup.T_world_from_base @ T_base_from_cam, self.image_id, self.setup.rd_params,
+                                  sc.camera, self.rng)
+        self.image_id += 1
+        plan = perception.plan(near, sc.categories, {m.name: m for m in sc.models}, group(p, "pose_"),
+                               group(p, "grasp_"), self.setup.gripper, self.setup.bin, T_base_from_cam, self.seed,
+                               self.setup.net, group(p, "infer_"))
+        t0 = time.perf_counter()
+        T_wb = self.setup.T_world_from_base
+        best = None
+        for cand in plan.grasps_image["grasps"]:
+            d = np.linalg.norm((T_wb @ np.asarray(cand["T_base_from_grasp"], np.float64))[:3, 3] - centre)
+            if d < 0.03 and (best is None or d < best[0]):
+                best = (d, cand)
+        for cand, c in ((best[1], near) if best else (None, None), (g, cap)):
+            if cand is None:
+                continue
+            again, _ = self.plan_candidate(cand, self._body_of_grasp(cand, c))  # from where the arm now is
+            if again is not None:
+                return c, cand, again, plan.perception_s, plan.planning_s + time.perf_counter() - t0
+        return cap, g, planned, plan.perception_s, plan.planning_s + time.perf_counter() - t0
+
+    def _name_of(self, body_id: int) -> str | None:
+        return self.names.get(body_id)
+
+
+def compute(setup: Setup, seed: int = 0, progress: Callable[[int, int], None] | None = None,
+            on_attempt: Callable[[dict], None] | None = None, episodes: list[int] | None = None
+            ) -> tuple[list[dict], list[dict]]:
+    """(attempt records, episode records) of every episode (sim/stats.py describes both);
+    `progress(done, total)` after each episode, `on_attempt(record)` after each attempt."""
+    attempts, eps = [], []
+    todo = list(range(setup.params.episodes)) if episodes is None else list(episodes)
+    with tempfile.TemporaryDirectory(prefix="binpick-sim-") as tmp:
+        for n, e in enumerate(todo, 1):
+            ep = Episode(setup, e, seed, Path(tmp))
+            try:
+                rec = ep.run(on_attempt)
+            finally:
+                ep.close()
+            attempts += ep.attempts
+            eps.append(rec)
+            if progress is not None:
+                progress(n, len(todo))
+    return attempts, eps
+
+
+def run(out: str | Path, params: Any, seed: int = 0, model: str | Path | None = None,
+        handeye: str | Path | None = None, progress: Callable[[int, int], None] | None = None,
+        on_attempt: Callable[[dict], None] | None = None) -> dict:
+    """Simulate params.episodes bins and write REPORT_DIR `out` atomically: report.json,
+    attempts.csv, the plots and meta.json. Bad input raises InputError before any simulation."""
+    from binpick_cli.formats import sim_report
+    from binpick_cli.formats.atomic import atomic_dir, write_json
+    from binpick_cli.formats.provenance import make_meta
+    from binpick_cli.sim import stats
+
+    if not isinstance(seed, int) or seed < 0:
+        raise InputError(f"expected a non-negative integer, got {seed!r}", field="--seed")
+    out = Path(out)
+    if out.is_file():
+        raise InputError("output exists and is a file", file=out, field="--out")
+    setup = load(params, model, handeye)
+    attempts, episodes = compute(setup, seed, progress, on_attempt)
+    budgets = {"perception_to_plan_s": params.budget_perception_to_plan_s, "pick_s": params.budget_pick_s}
+    warnings = []
+    if params.perception == "oracle":
+        warnings.append("oracle perception: masks and keypoints are the renderer's ground truth")
+    report = stats.summarize(attempts, episodes, budgets, seed=seed, params=params_mod.to_dict(params),
+                             warnings=warnings)
+    sim_report.validate(report, out / "report.json")
+    inputs = [Path(x) for x in (model, handeye) if x is not None]
+    with atomic_dir(out) as tmp:
+        stats.write_attempts_csv(tmp / "attempts.csv", attempts)
+        stats.plots(tmp, attempts, report)
+        write_json(tmp / "meta.json", make_meta(STAGE, params_mod.to_dict(params), seed, inputs))
+        sim_report.save(tmp / "report.json", report)
+    return report

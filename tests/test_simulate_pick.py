@@ -1,0 +1,159 @@
+"""simulate-pick: single parts picked with each gripper under the paper 002 success rule, an
+unreachable bin, the intrusion stop, determinism, bad input and the CLI."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import yaml
+
+from binpick_cli import params as params_mod
+from binpick_cli.errors import InputError
+from binpick_cli.formats import sim_report
+from binpick_cli.sim.stats import FAILURES
+from binpick_cli.stages import simulate_pick as stage
+
+
+def run_cli(args: list[str]) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "binpick_cli", *args], capture_output=True, text=True, timeout=600)
+
+DATA = Path(__file__).resolve().parents[1] / "data"
+FAST = ["image_width_px=320", "image_height_px=240", "episodes=1"]
+
+
+def params(*sets: str):
+    return params_mod.resolve(stage.Params, None, [*FAST, *sets])
+
+
+def simulate(*sets: str, seed: int = 0):
+    p = params(*sets)
+    return stage.compute(stage.load(p), seed)
+
+
+@pytest.mark.parametrize("gripper", ["suction_30mm", "robotiq_2f85"])
+def test_single_part_is_picked(gripper):
+    # seed 1 drops the part flat (seed 0 leaves it on its edge: no suction seal, a pose_rejected bin)
+    attempts, episodes = simulate(f"grasp_gripper={gripper}", "parts_per_bin=[1,1]", seed=1)
+    (ep,) = episodes
+    assert ep["parts_initial"] == 1 and ep["cleared"] and ep["end"] == "empty"
+    first = attempts[0]
+    assert first["success"] and first["failure"] is None and first["first_attempt"]
+    assert first["lift_m"] >= 0.05 and first["hold_s"] >= 2.0 - 1e-9
+    assert first["object_name"] == "usb_pack" and first["family"] in ("instance", "surface", "valley")
+    t = first["timing_s"]
+    assert t["perception"] > 0 and t["planning"] > 0 and t["execution"] > 0
+
+
+def test_a_part_dropped_during_the_hold_is_a_failure(monkeypatch):
+    """The success rule checks the hold, not only the lift: the jaws open 1 s into the 2 s hold."""
+    real_step = stage.Episode.step
+
+    def step(self, seconds, during=None):
+        if self.robot.holding() is not None and seconds == self.world.dt:
+            self._hold_t = getattr(self, "_hold_t", 0.0) + seconds
+            if abs(self._hold_t - 1.0) < seconds / 2:
+                self.robot.open_gripper()
+        return real_step(self, seconds, during)
+
+    monkeypatch.setattr(stage.Episode, "step", step)
+    attempts, _ = simulate("grasp_gripper=robotiq_2f85", "parts_per_bin=[1,1]", "max_attempts=1", seed=1)
+    (a,) = attempts
+    assert not a["success"] and a["failure"] == "slip_during_lift"
+    assert a["lift_m"] >= 0.05  # it was lifted: only the hold failed
+    assert 0.9 <= a["hold_s"] <= 1.1
+
+
+def test_unreachable_bin():
+    attempts, episodes = simulate("grasp_gripper=suction_30mm", "parts_per_bin=[1,1]", "robot_base_xyz_m=[0,-1.6,0]",
+                                  "max_consecutive_failures=2", seed=1)
+    assert [a["failure"] for a in attempts] == ["unreachable", "unreachable"]
+    assert episodes[0]["end"] == "failure_limit" and not episodes[0]["cleared"]
+
+
+def test_intruder_stops_the_arm_without_contact():
+    attempts, episodes = simulate("grasp_gripper=suction_30mm", "parts_per_bin=[1,1]", "monitor_enabled=true",
+                                  "intruder=true", "intruder_enter_s=0.5", "intruder_leave_s=2.0", seed=1)
+    stops = [s for a in attempts for s in a["stops"]]
+    assert stops, "the intruder should have stopped the arm"
+    assert all(0 <= s["latency_s"] < 0.5 for s in stops)
+    (ep,) = episodes
+    assert ep["intrusions"] and ep["min_intruder_distance_m"] > 0
+    assert attempts[-1]["success"]  # the arm went on once the space was clear
+
+
+def _comparable(attempts):
+    return [{k: v for k, v in a.items() if k not in ("timing_s", "capture_s")} | {"execution": a["timing_s"]["execution"]}
+            for a in attempts]
+
+
+def test_same_seed_same_attempts():
+    a1, e1 = simulate("grasp_gripper=suction_30mm", "parts_per_bin=[3,3]", seed=4)
+    a2, e2 = simulate("grasp_gripper=suction_30mm", "parts_per_bin=[3,3]", seed=4)
+    assert _comparable(a1) == _comparable(a2)
+    assert [e["sim_time_s"] for e in e1] == [e["sim_time_s"] for e in e2]
+
+
+# -- bad input ------------------------------------------------------------------------------------------
+def test_unknown_robot_urdf(tmp_path):
+    with pytest.raises(InputError, match="robot_urdf"):
+        stage.load(params(f"robot_urdf={tmp_path / 'nope.urdf'}"))
+
+
+def test_gripper_that_does_not_fit(tmp_path):
+    doc = yaml.safe_load((DATA / "grippers" / "robotiq_2f85.yaml").read_text())
+    doc["name"] = "long_fingers"
+    doc["finger"]["length"] = 1000
+    path = tmp_path / "long.yaml"
+    path.write_text(yaml.safe_dump(doc))
+    with pytest.raises(InputError) as exc:
+        stage.load(params(f"grasp_gripper={path}"))
+    assert "gripper" in str(exc.value) and str(path) in str(exc.value)
+
+
+def test_model_for_another_object_set():
+    model = DATA / "models" / "usb_pack.pt"
+    with pytest.raises(InputError, match="categories"):
+        stage.load(params("objects=[soap]", "perception=model"), model)
+
+
+def test_params_checked():
+    with pytest.raises(InputError, match="active_perception"):
+        params("active_perception=true")
+    with pytest.raises(InputError, match="parts_per_bin"):
+        params("parts_per_bin=[3,1]")
+
+
+# -- CLI ------------------------------------------------------------------------------------------------
+def test_cli_help():
+    r = run_cli(["simulate-pick", "--help"])
+    assert r.returncode == 0 and "REPORT_DIR" in r.stdout
+
+
+def test_cli_writes_the_report(tmp_path):
+    out = tmp_path / "sim"
+    r = run_cli(["simulate-pick", "-o", str(out), "--gripper", "suction_30mm", "--episodes", "1",
+                 "--set", "parts_per_bin=[2,2]", "--set", "image_width_px=320", "--set", "image_height_px=240", "-q"])
+    assert r.returncode == 0, r.stderr
+    rep = sim_report.load(out / "report.json")
+    assert rep["counts"]["episodes"] == 1 and rep["attempts"] >= 1
+    assert set(rep["failures"]) == set(FAILURES)
+    lines = (out / "attempts.csv").read_text().splitlines()
+    assert len(lines) == rep["attempts"] + 1
+    for png in ("cycle_time_hist.png", "success_by_clutter.png", "success_by_object.png"):
+        assert (out / png).stat().st_size > 1000
+    meta = json.loads((out / "meta.json").read_text())
+    assert meta["params"]["grasp_gripper"] == "suction_30mm"
+
+
+def test_cli_bad_input_exit_2_and_nothing_written(tmp_path):
+    out = tmp_path / "sim"
+    r = run_cli(["simulate-pick", "-o", str(out), "--set", "robot_urdf=missing.urdf"])
+    assert r.returncode == 2 and "robot_urdf" in r.stderr
+    assert not out.exists()
+    r = run_cli(["simulate-pick", "-o", str(out), "--model", str(tmp_path / "none.pt")])
+    assert r.returncode == 2 and "none.pt" in r.stderr
+    assert not out.exists()
