@@ -2,13 +2,17 @@
 perception, poses and grasps, and the simulation's speed. Writes benchmarks/results/sim.json.
 
 Runs (each the stage's compute() with its default Params but for the settings named):
-- suction_oracle: oracle perception, suction_30mm, 10 usb_pack per bin, 20 seeded bins.
+- suction_oracle: oracle perception, suction_30mm_long (the 30 mm cup on a 250 mm extension: on
+  the standard 100 mm tube of suction_30mm the Panda's wrist meets the walls of the 150 mm deep bin
+  for parts near them), 10 usb_pack per bin, 20 seeded bins.
   Goals: first-attempt success >= 0.95, every bin cleared, <= 1.2 attempts per part picked.
-- jaw_cuboids: oracle perception, robotiq_2f85, the three cuboids (soap, tissue, calcium_tablet)
-  mixed, 10 per bin, pose_method pnp (their DOPE cuboid keypoints), 10 seeded bins.
-  Goal: first-attempt success >= 0.90.
+- jaw_cuboids: oracle perception, robotiq_2f140 (the tissue box is 100 mm wide lying flat, over
+  the 2F-85's 85 mm stroke), the three cuboids (soap, tissue, calcium_tablet) mixed, 10 per bin,
+  pose_method pnp (their DOPE cuboid keypoints), 10 seeded bins. Goal: first-attempt success >= 0.90.
 - suction_model: the shipped data/models/usb_pack.pt in the loop (perception model), suction, the
   usb_pack bins of the first run (same seeds). Goal: first-attempt success >= 0.90.
+- context runs without a goal (--context-bins, 5): suction_short_tube_oracle (suction_30mm) and
+  jaw_2f85_cuboids (robotiq_2f85), the grippers the goals' runs replace.
 Every figure comes with its bootstrap 95 % interval (sim/stats.py) and the failure breakdown.
 
 Speed: simulated seconds per wall second in DIRECT mode (goal >= 5), measured two ways: physics
@@ -113,18 +117,24 @@ def main() -> None:
     ap.add_argument("--bins", type=int, default=20)
     ap.add_argument("--cuboid-bins", type=int, default=10)
     ap.add_argument("--model-bins", type=int, default=20)
+    ap.add_argument("--context-bins", type=int, default=5)
     ap.add_argument("--skip-model", action="store_true")
     ap.add_argument("--only", default="")
     a = ap.parse_args()
     res: dict = {"machine": {"platform": platform.platform(), "cpus": os.cpu_count(),
                              "loadavg_start": os.getloadavg()}, "seed": SEED, "goals": GOALS, "runs": {}}
     configs = {
-        "suction_oracle": (["grasp_gripper=suction_30mm", f"episodes={a.bins}", "objects=[usb_pack]",
+        "suction_oracle": (["grasp_gripper=suction_30mm_long", f"episodes={a.bins}", "objects=[usb_pack]",
                             "parts_per_bin=[10,10]"], None),
-        "jaw_cuboids": (["grasp_gripper=robotiq_2f85", f"episodes={a.cuboid_bins}",
+        "jaw_cuboids": (["grasp_gripper=robotiq_2f140", f"episodes={a.cuboid_bins}",
                          "objects=[soap,tissue,calcium_tablet]", "parts_per_bin=[10,10]", "pose_method=pnp"], None),
-        "suction_model": (["grasp_gripper=suction_30mm", f"episodes={a.model_bins}", "objects=[usb_pack]",
+        "suction_model": (["grasp_gripper=suction_30mm_long", f"episodes={a.model_bins}", "objects=[usb_pack]",
                            "parts_per_bin=[10,10]", "perception=model"], MODEL),
+        # context, no goal: the same cup on its standard 100 mm tube, and the narrower 2F-85 on the cuboids
+        "suction_short_tube_oracle": (["grasp_gripper=suction_30mm", f"episodes={a.context_bins}",
+                                       "objects=[usb_pack]", "parts_per_bin=[10,10]"], None),
+        "jaw_2f85_cuboids": (["grasp_gripper=robotiq_2f85", f"episodes={a.context_bins}",
+                              "objects=[soap,tissue,calcium_tablet]", "parts_per_bin=[10,10]", "pose_method=pnp"], None),
     }
     for name, (sets, model) in configs.items():
         if (a.only and name != a.only) or (name == "suction_model" and a.skip_model):

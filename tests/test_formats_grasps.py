@@ -37,7 +37,7 @@ def translation_z(d: float) -> np.ndarray:
 
 
 def test_builtin_grippers_load_in_metres():
-    assert gripper_fmt.builtin_names() == ["franka_hand", "robotiq_2f85", "suction_30mm"]
+    assert gripper_fmt.builtin_names() == ["franka_hand", "robotiq_2f140", "robotiq_2f85", "suction_30mm", "suction_30mm_long"]
     robotiq = gripper_fmt.load("robotiq_2f85")
     assert isinstance(robotiq, ParallelJaw) and robotiq.name == "robotiq_2f85"
     # the files are in mm: 85 mm stroke, 22 mm pads

@@ -219,6 +219,11 @@ def check_parallel(scene: GraspScene, gripper: ParallelJaw, T_cam_from_surface: 
     else:
         obj_now = closing & (np.abs(pts[:, 2] + depth) <= p.top_band_m) & (labels != BIN_WALL)
     res.object_points_grasp = pts[obj_now]
+    if res.ok and not obj_now.any():
+        # the part seen between the open jaws is not between them once centred and lowered (a thin
+        # ridge at the band's edge): there is nothing to squeeze
+        return CheckResult(False, "empty_grasp", {"what": "no part points between the fingers at the grasp"},
+                           T_grasp, res.T_cam_from_pregrasp, width, opening)
     return res
 
 

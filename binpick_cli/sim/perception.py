@@ -53,6 +53,7 @@ class Plan:
     planning_s: float
     num_instances: int
     num_poses_ok: int
+    predictions: list[dict] | None = None  # the network's COCO results (perception model)
 
 
 def capture(world, models: list[object_model.ObjectModel], cat_ids: dict, K: np.ndarray, width_px: int,
@@ -125,4 +126,25 @@ def plan(cap: Capture, categories: list[dict], models: dict[str, object_model.Ob
     t2 = time.perf_counter()
     insts = images[0]["instances"] if images else []
     return Plan(images[0] if images else {"instances": []}, grasps_image, t1 - t0, t2 - t1, len(insts),
-                sum(bool(i["ok"]) for i in insts))
+                sum(bool(i["ok"]) for i in insts), preds)
+
+
+def body_of(cap: Capture, instance: dict | None, predictions: list[dict] | None) -> int | None:
+    """The world body a grasp's instance (grasps.json `instance`) is: through its annotation id
+    (ground truth), or for a prediction the part most of whose visible pixels its mask covers."""
+    from binpick_cli.formats.label_set import mask_of
+
+    if not instance:
+        return None
+    if instance.get("ann_id") is not None:
+        rows = np.flatnonzero(cap.frame.ann_ids == instance["ann_id"])
+        return cap.rows_body[int(rows[0])] if len(rows) else None
+    d = instance.get("det_index")
+    if predictions is None or d is None or not 0 <= d < len(predictions):
+        return None
+    h, w = cap.frame.inst_mask.shape
+    values = cap.frame.inst_mask[mask_of(predictions[d]["segmentation"], h, w).astype(bool)]
+    values = values[values > 0]
+    if not len(values):
+        return None
+    return cap.rows_body[int(np.bincount(values).argmax()) - 1]

@@ -677,6 +677,17 @@ class Robot:
                                          force=float(self.gripper.max_force_n), maxVelocity=float(speed),
                                          physicsClientId=self.client)
 
+    def set_opening(self, opening_m: float) -> None:
+        """Put the fingers at opening_m at once (no simulation) and hold them there: the opening the
+        path checks are to see, before the arm moves."""
+        g = self.gripper
+        if not isinstance(g, ParallelJaw):
+            return
+        half = float(np.clip(opening_m, g.min_opening_m, g.max_opening_m)) / 2
+        for j in self.finger_joints:
+            self.p.resetJointState(self.body_id, j, half, 0.0, physicsClientId=self.client)
+        self._command_fingers(half)
+
     def opening_m(self) -> float:
         """Measured distance between the fingers' inner faces (m); 0 for a suction tool."""
         states = self.p.getJointStates(self.body_id, self.finger_joints, physicsClientId=self.client)

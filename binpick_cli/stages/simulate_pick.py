@@ -49,6 +49,7 @@ from binpick_cli.formats import gripper as gripper_fmt
 from binpick_cli.formats import handeye as handeye_fmt
 from binpick_cli.geometry import rotations, transforms
 from binpick_cli.grasp.gripper import ParallelJaw
+from binpick_cli.sim import perception
 from binpick_cli.sim.monitor import MonitorParams
 from binpick_cli.sim.robot import RobotParams
 from binpick_cli.stages import estimate_pose, infer, rank_grasps
@@ -87,7 +88,11 @@ class _StageParams:
     robot_base_yaw_deg: float = 90.0
     place_xyz_m: tuple[float, float, float] = (0.30, -0.35, 0.30)  # world: the TCP releases the part here
     transport_clearance_m: float = 0.15  # the TCP leaves the bin this far above its rim
-    max_candidates: int = 5  # ranked grasps planned per capture before giving up on it
+    max_candidates: int = 10  # ranked grasps planned per capture before giving up on it
+    max_candidates_per_part: int = 3  # ... of them at most this many on one part
+    recovery_push: bool = True  # nothing to pick: push the highest part over (push_highest)
+    taboo_radius_m: float = 0.02  # candidates this close to a grasp that failed since the last success are skipped
+    push_distance_m: float = 0.08
     retry: str = "recapture"
     max_attempts: int = 0  # per episode; 0: 3 x the parts dropped
     max_consecutive_failures: int = 3
@@ -118,17 +123,19 @@ class _StageParams:
             raise ValueError(f"camera_mode: expected one of {', '.join(CAMERA_MODES)}, got {self.camera_mode!r}")
         if self.retry not in RETRY:
             raise ValueError(f"retry: expected one of {', '.join(RETRY)}, got {self.retry!r}")
-        for name in ("camera_height_m", "lift_height_m", "transport_clearance_m", "hold_s", "attempt_timeout_s", "active_distance_m",
+        for name in ("camera_height_m", "lift_height_m", "transport_clearance_m", "push_distance_m", "hold_s", "attempt_timeout_s", "active_distance_m",
                      "budget_perception_to_plan_s", "budget_pick_s", "part_mass_scale", "settle_max_s"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name}: expected a positive number")
         if not 0 < self.success_lift_m <= self.lift_height_m:
             raise ValueError("success_lift_m: expected 0 < success_lift_m <= lift_height_m")
-        for name in ("handeye_error_deg", "handeye_error_m", "part_friction", "post_pick_settle_s", "max_attempts"):
+        for name in ("handeye_error_deg", "handeye_error_m", "part_friction", "post_pick_settle_s", "max_attempts",
+                     "taboo_radius_m"):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name}: expected a non-negative number")
-        if self.max_candidates < 1 or self.max_consecutive_failures < 1:
-            raise ValueError("max_candidates: expected max_candidates and max_consecutive_failures >= 1")
+        if self.max_candidates < 1 or self.max_consecutive_failures < 1 or self.max_candidates_per_part < 1:
+            raise ValueError("max_candidates: expected max_candidates, max_candidates_per_part and "
+                             "max_consecutive_failures >= 1")
         if self.physics_hz < 60:
             raise ValueError("physics_hz: expected >= 60")
         if self.active_perception and self.camera_mode != "eye_in_hand":
@@ -199,8 +206,6 @@ def load(p: Any, model_path: str | Path | None = None, handeye: str | Path | Non
         if model_path is None:
             raise InputError("perception model needs the network: pass --model", field="--model")
         net = infer.load_model(model_path, "cpu", group(p, "infer_").input_size)
-        from binpick_cli.sim import perception
-
         bad = perception.categories_match(net.categories, scene.categories)
         if bad:
             raise InputError(f"the model's categories are not this object set's ({', '.join(scene.categories[i]['name'] for i in range(len(scene.categories)))}): "
@@ -291,6 +296,8 @@ class Episode:
                                          half_extents_m=(0.3, 0.06, 0.06))
         self.min_intruder_distance_m = np.inf
         self.attempts: list[dict] = []
+        self.last_hit = ""  # what the last planned path hit, for the record
+        self.failed_at: list[np.ndarray] = []  # world positions of grasps that failed since the last success
         self.image_id = 0
 
     def close(self) -> None:
@@ -353,8 +360,6 @@ class Episode:
         return bool(res["reached"])
 
     def capture(self):
-        from binpick_cli.sim import perception
-
         sc, p = self.setup.scene, self.p
         if p.camera_mode == "eye_in_hand":
             floor = np.array([0.0, 0.0, self.world.bin_floor_z])
@@ -367,8 +372,6 @@ class Episode:
         return cap, T_base_from_cam
 
     def perceive_and_plan(self):
-        from binpick_cli.sim import perception
-
         t0 = time.perf_counter()
         cap, T_base_from_cam = self.capture()
         capture_s = time.perf_counter() - t0
@@ -395,6 +398,8 @@ class Episode:
         T_pre = T_wb @ np.asarray(g["T_base_from_pregrasp"], np.float64)
         margin = group(self.p, "grasp_").check_safety_margin_m
         failure = "unreachable"
+        if isinstance(self.setup.gripper, ParallelJaw) and g["extra"].get("opening_m") is not None:
+            self.robot.set_opening(g["extra"]["opening_m"])  # the jaws travel at the grasp's opening
         for turn in self._turns():
             Rz = transforms.make_T(rotations.matrix_from_axis_angle([0.0, 0.0, 1.0], turn))
             q_pre = self.robot.ik(T_pre @ Rz)
@@ -409,24 +414,18 @@ class Episode:
                                                 [b for b in self._obstacles() if b != target], margin)
             if hit is not None:
                 failure = "collision_before_contact"
+                names = {v: k for k, v in self.world.static_ids.items()}
+                self.last_hit = f"{hit['link']} with {names.get(hit['body']) or self.names.get(hit['body'], 'body')} (planned)"
                 continue
             return {"q_pre": q_pre, "q_grasp": q_grasp, "T_grasp": T_grasp @ Rz, "T_pre": T_pre @ Rz, "turn": turn}, None
         return None, failure
 
     # execution ----------------------------------------------------------------------------------------
-    def _body_of_grasp(self, g: dict, cap) -> int | None:
-        inst = g.get("instance") or {}
-        ann_id = inst.get("ann_id")
-        if ann_id is None:
-            return None
-        rows = np.flatnonzero(cap.frame.ann_ids == ann_id)
-        return cap.rows_body[int(rows[0])] if len(rows) else None
-
     def execute(self, g: dict, planned: dict, target: int | None) -> dict:
         """Run one planned grasp: {"failure", "lift_m", "hold_s", "execution_s", "held_body", "stops"}."""
         p, robot, world = self.p, self.robot, self.world
-        out: dict[str, Any] = {"failure": None, "lift_m": None, "hold_s": None, "held_body": None, "stops": [],
-                               "detail": None}
+        out: dict[str, Any] = {"failure": None, "phase": None, "lift_m": None, "hold_s": None, "held_body": None,
+                               "stops": [], "detail": None}
         t_start = self.clock.t
         hold_time = 0.0
         timeout = p.attempt_timeout_s
@@ -437,8 +436,8 @@ class Episode:
             out["stops"] += res.get("stops", [])
             return bool(res["reached"])
 
-        def finish(failure: str | None) -> dict:
-            out["failure"] = failure
+        def finish(failure: str | None, phase: str | None) -> dict:
+            out["failure"], out["phase"] = failure, phase
             out["execution_s"] = self.clock.t - t_start - hold_time
             if robot.holding() is not None or robot.attached is not None:
                 self._release()
@@ -449,7 +448,7 @@ class Episode:
         if parallel:
             robot.open_gripper(g["extra"].get("opening_m"))
         if not motion(robot.move_joints(planned["q_pre"], on_step=self.on_step, timeout_s=timeout)):
-            return finish("timeout")
+            return finish("timeout", "to_pregrasp")
         res = robot.move_line(planned["T_grasp"], on_step=self.on_step, timeout_s=timeout)
         out["stops"] += res.get("stops", [])
         touched = [(link, b) for link, b in robot.contacts(exclude={target} if target is not None else set())
@@ -457,18 +456,27 @@ class Episode:
         if touched:
             names = {v: k for k, v in world.static_ids.items()}
             out["detail"] = sorted({f"{link} with {names.get(b) or self.names.get(b, 'body')}" for link, b in touched})
-            return finish("collision_before_contact")
+            return finish("collision_before_contact", "approach")
         if not res["reached"]:
-            return finish("unreachable" if res.get("ik_failed") else "timeout")
+            if res.get("ik_failed"):
+                return finish("unreachable", "approach")
+            # the approach stalled short of the grasp: the tool stands on something
+            pressed = robot.contacts()
+            if pressed:
+                names = {v: k for k, v in world.static_ids.items()}
+                out["detail"] = sorted({f"{link} on {names.get(b) or self.names.get(b, 'body')}"
+                                        + (" (the target)" if b == target else "") for link, b in pressed})
+                return finish("collision_before_contact", "approach")
+            return finish("timeout", "approach")
         if parallel:
             grip = robot.close_gripper()
             if grip["saturated"]:
-                return finish("gripper_saturation")
+                return finish("gripper_saturation", "grip")
             held = grip["held"]
         else:
             held = robot.suction_on(sorted(part_ids))
         if held is None:
-            return finish("missed_grasp")
+            return finish("missed_grasp", "grip")
         out["held_body"] = held
         z0 = world.p.getBasePositionAndOrientation(held, physicsClientId=world.client)[0][2]
         p_tcp0 = self._in_tcp(held)
@@ -487,7 +495,13 @@ class Episode:
         z1 = world.p.getBasePositionAndOrientation(held, physicsClientId=world.client)[0][2]
         out["lift_m"] = float(z1 - z0)
         if not still_held() or z1 - z0 < p.success_lift_m:
-            return finish("slip_during_lift" if res["reached"] else "timeout")
+            if not res["reached"]:
+                # the lift stalled: what the held part is caught on
+                names = {v: k for k, v in world.static_ids.items()}
+                caught = {pt[2] for pt in world.p.getContactPoints(bodyA=held, physicsClientId=world.client)
+                          if pt[2] not in (held, robot.body_id)}
+                out["detail"] = sorted(f"held part on {names.get(b) or self.names.get(b, 'body')}" for b in caught)
+            return finish("slip_during_lift" if res["reached"] else "timeout", "lift")
         t_hold = self.clock.t
         held_s = 0.0
         dt = world.dt
@@ -500,7 +514,7 @@ class Episode:
         out["hold_s"] = float(held_s)
         z2 = world.p.getBasePositionAndOrientation(held, physicsClientId=world.client)[0][2]
         if not still_held() or z2 - z0 < p.success_lift_m:
-            return finish("slip_during_lift")
+            return finish("slip_during_lift", "hold")
         # out of the bin: straight up until the TCP is transport_clearance_m above the rim, so the part
         # hanging from the tool clears the walls on the way to the place point
         rim_z = self.world.bin_floor_z + self.setup.bin.inner_size_m[2]
@@ -510,7 +524,7 @@ class Episode:
             res = robot.move_line(T_out, on_step=self.on_step, timeout_s=timeout)
             out["stops"] += res.get("stops", [])
             if not still_held():
-                return finish("drop_during_transport")
+                return finish("drop_during_transport", "transport")
         # the part keeps the orientation it was lifted in where the arm allows (turning it in the jaws
         # changes the load on the grip), else the tool points straight down
         q_place = None
@@ -519,7 +533,7 @@ class Episode:
             if q_place is not None:
                 break
         if q_place is None:
-            return finish("unreachable")
+            return finish("unreachable", "transport")
         if self.monitor is not None:
             self.monitor.robot_bodies.append(held)  # the part in the tool is known, not an intruder
         res = robot.move_joints(q_place, on_step=self.on_step, timeout_s=timeout)
@@ -527,13 +541,13 @@ class Episode:
             self.monitor.robot_bodies.remove(held)
         out["stops"] += res.get("stops", [])
         if not still_held():
-            return finish("drop_during_transport")
+            return finish("drop_during_transport", "transport")
         if not res["reached"]:
-            return finish("timeout")
+            return finish("timeout", "transport")
         self._release()
         if held in {b.body_id for b in world.bodies}:
             world.remove(next(b for b in world.bodies if b.body_id == held))
-        return finish(None)
+        return finish(None, None)
 
     def _in_tcp(self, body: int) -> np.ndarray:
         """(3,) the body's position in the TCP frame now."""
@@ -581,35 +595,59 @@ class Episode:
             planned = chosen = None
             reasons: list[str] = []
             tried = 0
+            per_part: dict = {}
+            hits: list[str] = []
             while grasps and tried < p.max_candidates:
                 g = grasps.pop(0)
+                key = (g.get("instance") or {}).get("pose_index")
+                if key is not None and per_part.get(key, 0) >= p.max_candidates_per_part:
+                    continue  # the arm cannot get to this part: the next part, not the next sample on it
+                if self._taboo(g):
+                    continue  # where a grasp just failed, the same grasp would fail again
                 tried += 1
-                planned, why = self.plan_candidate(g, self._body_of_grasp(g, cap))
+                planned, why = self.plan_candidate(g, perception.body_of(cap, g.get("instance"), plan.predictions))
                 if planned is not None:
                     chosen = g
                     break
                 reasons.append(why)
+                if why == "collision_before_contact":
+                    hits.append(self.last_hit)
+                if key is not None:
+                    per_part[key] = per_part.get(key, 0) + 1
             planning_s = plan.planning_s + (time.perf_counter() - t0)
+            predictions = plan.predictions
             if chosen is not None and p.active_perception:
-                cap, chosen, planned, dt_perc, dt_plan = self._look_closer(cap, chosen, planned)
+                cap, chosen, planned, dt_perc, dt_plan, predictions = self._look_closer(cap, chosen, planned,
+                                                                                        predictions)
                 perception_s += dt_perc
                 planning_s += dt_plan
             exec_s = 0.0
             if chosen is None:
                 if reasons:
                     rec["failure"] = max(set(reasons), key=lambda r: (reasons.count(r), r == "unreachable"))
+                    rec["phase"] = "planning"
+                    if hits:
+                        rec["detail"] = sorted(set(hits))
                 elif plan.num_instances and plan.num_poses_ok == 0:
                     rec["failure"] = "pose_rejected"
                 else:
                     rec["failure"] = "no_candidate"
+                if p.recovery_push and self.world.bodies:
+                    t_push = self.clock.t
+                    rec["recovery"] = self.push_highest(cap, plan)
+                    exec_s = self.clock.t - t_push
+                    self.step(p.post_pick_settle_s)
+                    self.world.remove_escaped()
             else:
-                target = self._body_of_grasp(chosen, cap)
+                target = perception.body_of(cap, chosen.get("instance"), predictions)
                 rec.update(family=chosen["family"], candidate_rank=chosen["rank"], score=chosen["score"])
                 if target is not None:
                     rec["object_name"] = self._name_of(target)
                 res = self.execute(chosen, planned, target)
                 exec_s = res["execution_s"]
                 rec.update(lift_m=res["lift_m"], hold_s=res["hold_s"], stops=res["stops"], failure=res["failure"])
+                if res["failure"] is not None:
+                    rec["phase"] = res["phase"]
                 if res["detail"]:
                     rec["detail"] = res["detail"]
                 if res["held_body"] is not None:
@@ -627,6 +665,10 @@ class Episode:
                 progress(rec)
             first = rec["success"]
             failures_in_row = 0 if rec["success"] else failures_in_row + 1
+            if rec["success"]:
+                self.failed_at.clear()
+            elif planned is not None and rec.get("phase") not in (None, "planning"):
+                self.failed_at.append(planned["T_grasp"][:3, 3].copy())
         else:
             end = "empty" if not self.world.bodies else "max_attempts"
         picked = sum(a["success"] for a in self.attempts)
@@ -636,17 +678,79 @@ class Episode:
                 "min_intruder_distance_m": None if not np.isfinite(self.min_intruder_distance_m) else float(self.min_intruder_distance_m),
                 "intrusions": [] if self.monitor is None else list(self.monitor.log)}
 
-    def _look_closer(self, cap, g: dict, planned: dict):
+    def _taboo(self, g: dict) -> bool:
+        """True when the grasp lies within taboo_radius_m of a grasp executed and failed since the
+        last success."""
+        if not self.failed_at:
+            return False
+        x = (self.setup.T_world_from_base @ np.asarray(g["T_base_from_grasp"], np.float64))[:3, 3]
+        return bool(min(np.linalg.norm(x - f) for f in self.failed_at) < self.p.taboo_radius_m)
+
+    def push_highest(self, cap, plan) -> dict | None:
+        """Recovery when a capture gives nothing to pick (a part on its edge, leaning on a wall, in
+        a corner the arm cannot reach): the tool, pointing down, pushes the perceived instance
+        whose top is highest sideways at push_distance_m, 12 mm below its top, towards the bin's
+        centre, so it falls flat or away from the wall. Everything from perception: the instance
+        masks and the depth through the believed camera pose. Returns what was done, or None."""
+        from binpick_cli.formats.label_set import mask_of
+        from binpick_cli.geometry import camera as cam_geom
+
+        p, robot = self.p, self.robot
+        h, w = cap.frame.depth_m.shape
+        recs = plan.predictions if plan.predictions is not None else cap.annotations
+        T_world_from_cam = np.asarray(cap.image["T_world_from_cam"], np.float64)
+        best = None
+        for r in recs:
+            pts, _ = cam_geom.depth_to_points(cap.frame.K, cap.frame.depth_m, mask_of(r["segmentation"], h, w))
+            if len(pts) < 10:
+                continue
+            pts = transforms.apply(T_world_from_cam, pts)
+            top = pts[np.argsort(pts[:, 2])[-min(5, len(pts))]]  # the 5th highest: one noisy pixel is no top
+            if best is None or top[2] > best[0][2]:
+                best = (top, pts)
+        if best is None:
+            return None
+        best, pts = best
+        d = -best[:2]  # towards the bin's centre (the world origin)
+        d = d / np.linalg.norm(d) if np.linalg.norm(d) > 0.02 else np.array([1.0, 0.0])
+        z = max(best[2] - 0.012, self.world.bin_floor_z + 0.01)
+        # the tool comes down just behind the part (its seen extent against the push) and pushes
+        # through where the part was
+        back = float(np.min(pts[:, :2] @ d - best[:2] @ d))
+        start = np.array([*(best[:2] + (back - 0.02) * d), z])
+        R_down = np.diag([1.0, -1.0, -1.0])
+        rim_z = self.world.bin_floor_z + self.setup.bin.inner_size_m[2] + p.transport_clearance_m
+        above = transforms.make_T(R_down, [start[0], start[1], rim_z])
+        q = robot.ik(above)
+        out = {"kind": "push", "point_m": [float(v) for v in best], "direction": [float(d[0]), float(d[1])], "done": False}
+        if q is None:
+            return out
+        if isinstance(self.setup.gripper, ParallelJaw):
+            robot.close_gripper()
+            robot.suction_off()
+        timeout = p.attempt_timeout_s
+        ok = robot.move_joints(q, on_step=self.on_step, timeout_s=timeout)["reached"]
+        if ok:
+            robot.move_line(transforms.make_T(R_down, start), on_step=self.on_step, timeout_s=timeout)
+            end = start + np.array([*(p.push_distance_m * d), 0.0])
+            robot.move_line(transforms.make_T(R_down, end), on_step=self.on_step, timeout_s=timeout)
+            robot.move_line(transforms.make_T(R_down, [end[0], end[1], rim_z]), on_step=self.on_step, timeout_s=timeout)
+            out["done"] = True
+        robot.move_joints(np.asarray(group(p, "robot_").home_q), on_step=self.on_step, timeout_s=timeout)
+        if isinstance(self.setup.gripper, ParallelJaw):
+            robot.open_gripper()
+        return out
+
+    def _look_closer(self, cap, g: dict, planned: dict, predictions: list[dict] | None):
         """Active perception (paper 003 §III-B): the wrist camera moves to active_distance_m above
         the chosen grasp and the part is detected again; the new grasp nearest the old one (within
-        the part's reach, 3 cm) replaces it. Returns (capture, grasp, plan, perception s, planning s)."""
-        from binpick_cli.sim import perception
-
+        the part's reach, 3 cm) replaces it. Returns (capture, grasp, plan, perception s, planning s,
+        the capture's predictions)."""
         p = self.p
         centre = planned["T_grasp"][:3, 3]
         eye = centre + np.array([0.0, 0.0, p.active_distance_m])
         if not self._move_camera_to(_look_down(eye, centre)):
-            return cap, g, planned, 0.0, 0.0
+            return cap, g, planned, 0.0, 0.0, predictions
         T_true, T_base_from_cam = self._camera_now()
         sc = self.setup.scene
         near = perception.capture(self.world, sc.models, sc.cat_ids, sc.K, sc.width_px, sc.height_px, T_true,
@@ -663,13 +767,12 @@ class Episode:
             d = np.linalg.norm((T_wb @ np.asarray(cand["T_base_from_grasp"], np.float64))[:3, 3] - centre)
             if d < 0.03 and (best is None or d < best[0]):
                 best = (d, cand)
-        for cand, c in ((best[1], near) if best else (None, None), (g, cap)):
-            if cand is None:
-                continue
-            again, _ = self.plan_candidate(cand, self._body_of_grasp(cand, c))  # from where the arm now is
+        tries = ([(best[1], near, plan.predictions)] if best else []) + [(g, cap, predictions)]
+        for cand, c, preds in tries:
+            again, _ = self.plan_candidate(cand, perception.body_of(c, cand.get("instance"), preds))  # from here
             if again is not None:
-                return c, cand, again, plan.perception_s, plan.planning_s + time.perf_counter() - t0
-        return cap, g, planned, plan.perception_s, plan.planning_s + time.perf_counter() - t0
+                return c, cand, again, plan.perception_s, plan.planning_s + time.perf_counter() - t0, preds
+        return cap, g, planned, plan.perception_s, plan.planning_s + time.perf_counter() - t0, predictions
 
     def _name_of(self, body_id: int) -> str | None:
         return self.names.get(body_id)
