@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import subprocess
+import tempfile
 import sys
 from pathlib import Path
 
@@ -14,7 +15,7 @@ import yaml
 from binpick_cli import params as params_mod
 from binpick_cli.errors import InputError
 from binpick_cli.formats import sim_report
-from binpick_cli.sim.stats import FAILURES
+from binpick_cli.sim.stats import FAILURES, summarize
 from binpick_cli.stages import simulate_pick as stage
 
 
@@ -29,9 +30,9 @@ def params(*sets: str):
     return params_mod.resolve(stage.Params, None, [*FAST, *sets])
 
 
-def simulate(*sets: str, seed: int = 0):
+def simulate(*sets: str, seed: int = 0, model=None):
     p = params(*sets)
-    return stage.compute(stage.load(p), seed)
+    return stage.compute(stage.load(p, model), seed)
 
 
 @pytest.mark.parametrize("gripper", ["suction_30mm", "robotiq_2f85"])
@@ -67,6 +68,41 @@ def test_a_part_dropped_during_the_hold_is_a_failure(monkeypatch):
     assert 0.9 <= a["hold_s"] <= 1.1
 
 
+def test_push_topples_a_part_on_its_edge():
+    """Seed 0 leaves the part on its edge: no pose, no seal; the tool pushes it over and the next
+    capture picks it."""
+    attempts, episodes = simulate("grasp_gripper=suction_30mm_long", "parts_per_bin=[1,1]", seed=0)
+    first, second = attempts[:2]
+    assert first["failure"] == "pose_rejected" and first["recovery"]["done"]
+    assert second["success"] and episodes[0]["cleared"]
+
+
+def test_eye_in_hand_with_active_perception():
+    p = params("grasp_gripper=suction_30mm_long", "parts_per_bin=[1,1]", "camera_mode=eye_in_hand",
+               "active_perception=true")
+    ep = stage.Episode(stage.load(p), 0, 1, Path(tempfile.mkdtemp()))
+    try:
+        rec = ep.run()
+    finally:
+        ep.close()
+    assert rec["cleared"] and ep.attempts[0]["success"]
+    assert ep.image_id == 2  # the overview from above the bin, then the close look at the chosen part
+
+
+def test_network_in_the_loop():
+    attempts, episodes = simulate("grasp_gripper=suction_30mm_long", "parts_per_bin=[1,1]", "perception=model",
+                                  seed=1, model=DATA / "models" / "usb_pack.pt")
+    assert attempts[0]["success"] and episodes[0]["cleared"]
+
+
+def test_handeye_error_moves_the_grasp():
+    """The planner's camera pose 3 cm off: the cup comes down beside the part (the same bin is
+    picked at the first attempt with the true pose, test_single_part_is_picked)."""
+    attempts, _ = simulate("grasp_gripper=suction_30mm_long", "parts_per_bin=[1,1]", "handeye_error_m=0.03",
+                           "max_attempts=1", seed=1)
+    assert not attempts[0]["success"] and attempts[0]["failure"] in ("missed_grasp", "collision_before_contact")
+
+
 def test_unreachable_bin():
     attempts, episodes = simulate("grasp_gripper=suction_30mm", "parts_per_bin=[1,1]", "robot_base_xyz_m=[0,-1.6,0]",
                                   "max_consecutive_failures=2", seed=1)
@@ -75,14 +111,18 @@ def test_unreachable_bin():
 
 
 def test_intruder_stops_the_arm_without_contact():
+    # a quarter of the default workspace camera's pixels, so a quarter of the points: the test's speed
     attempts, episodes = simulate("grasp_gripper=suction_30mm", "parts_per_bin=[1,1]", "monitor_enabled=true",
+                                  "monitor_width_px=160", "monitor_height_px=120", "monitor_min_points=200",
                                   "intruder=true", "intruder_enter_s=0.5", "intruder_leave_s=2.0", seed=1)
     stops = [s for a in attempts for s in a["stops"]]
     assert stops, "the intruder should have stopped the arm"
-    assert all(0 <= s["latency_s"] < 0.5 for s in stops)
+    assert all(0 <= s["latency_s"] < 0.5 and s["min_distance_m"] > 0 for s in stops)
     (ep,) = episodes
     assert ep["intrusions"] and ep["min_intruder_distance_m"] > 0
     assert attempts[-1]["success"]  # the arm went on once the space was clear
+    rep = summarize(attempts, episodes)
+    assert rep["intrusion"]["stops"] == len(stops) and not rep["intrusion"]["contact"]
 
 
 def _comparable(attempts):

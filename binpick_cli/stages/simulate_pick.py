@@ -102,7 +102,7 @@ class _StageParams:
     attempt_timeout_s: float = 30.0  # simulated seconds of one motion
     post_pick_settle_s: float = 0.5
     active_perception: bool = False  # eye_in_hand: move the camera closer to the chosen part and re-detect
-    active_distance_m: float = 0.30
+    active_distance_m: float = 0.30  # camera above the chosen grasp (at least the tool's length + the pre-grasp)
     intruder: bool = False  # scenario: a block moves into the workspace (needs monitor_enabled)
     intruder_enter_s: float = 2.0  # simulated seconds after the episode starts
     intruder_leave_s: float = 4.0
@@ -295,6 +295,8 @@ class Episode:
                 self.intruder = Intruder(self.world, start, target, p.intruder_enter_s, p.intruder_leave_s,
                                          half_extents_m=(0.3, 0.06, 0.06))
         self.min_intruder_distance_m = np.inf
+        self._steps = 0
+        self._distance_every = max(1, int(round(mp.period_s / self.world.dt)))
         self.attempts: list[dict] = []
         self.last_hit = ""  # what the last planned path hit, for the record
         self.failed_at: list[np.ndarray] = []  # world positions of grasps that failed since the last success
@@ -330,9 +332,17 @@ class Episode:
         if self.monitor is None:
             return None
         verdict = self.monitor.update(self.clock.t)
-        if self.intruder is not None and verdict == "hold":
+        self._steps += 1
+        if self.intruder is not None and self._steps % self._distance_every == 0:
+            # the closest the intruder came to the arm, read at the monitor's rate: the "no contact" check
             self.min_intruder_distance_m = min(self.min_intruder_distance_m, self.intruder.min_distance(self.robot.body_id))
         return verdict
+
+    def _stops(self, res: dict) -> list[dict]:
+        """A motion's intrusion stops, each with the closest the intruder had come to the arm by the
+        motion's end (m)."""
+        d = None if not np.isfinite(self.min_intruder_distance_m) else float(self.min_intruder_distance_m)
+        return [{**s, "min_distance_m": d} for s in res.get("stops", [])]
 
     def step(self, seconds: float, during: Callable[[], None] | None = None) -> None:
         for _ in range(max(1, int(round(seconds / self.world.dt)))):
@@ -351,13 +361,22 @@ class Episode:
         return T_world_from_flange @ self.T_flange_from_cam, T_base_from_flange @ self.T_flange_from_cam_believed
 
     def _move_camera_to(self, T_world_from_cam: np.ndarray) -> bool:
-        """eye_in_hand: bring the wrist camera to a capture pose; False when unreachable."""
-        T_world_from_tcp = T_world_from_cam @ transforms.invert(self.T_flange_from_cam) @ self.robot.T_flange_from_tcp
-        q = self.robot.ik(T_world_from_tcp)
-        if q is None:
-            return False
-        res = self.robot.move_joints(q, on_step=self.on_step, timeout_s=self.p.attempt_timeout_s)
-        return bool(res["reached"])
+        """eye_in_hand: bring the wrist camera to a capture pose, turned about its optical axis by
+        0, 90, 180 or 270 deg (the first the arm reaches without the tool, which rides beside the
+        camera, meeting the bin or a part); False when none is reachable."""
+        margin = group(self.p, "grasp_").check_safety_margin_m
+        for turn in (0.0, np.pi / 2, np.pi, 3 * np.pi / 2):
+            T_cam = T_world_from_cam @ transforms.make_T(rotations.matrix_from_axis_angle([0.0, 0.0, 1.0], turn))
+            T_world_from_tcp = T_cam @ transforms.invert(self.T_flange_from_cam) @ self.robot.T_flange_from_tcp
+            q = self.robot.ik(T_world_from_tcp)
+            if q is None or self.robot.path_collision(q[None], self._obstacles(), margin) is not None:
+                continue
+            if self.robot.path_collision(np.stack([self.robot.q(), q]), self._obstacles(), margin) is None:
+                res = self.robot.move_joints(q, on_step=self.on_step, timeout_s=self.p.attempt_timeout_s)
+            else:  # a joint-space swing would sweep the tool through the bin: a straight line instead
+                res = self.robot.move_line(T_world_from_tcp, on_step=self.on_step, timeout_s=self.p.attempt_timeout_s)
+            return bool(res["reached"])
+        return False
 
     def capture(self):
         sc, p = self.setup.scene, self.p
@@ -433,7 +452,7 @@ class Episode:
         bin_ids = {b for k, b in world.static_ids.items() if k != "floor"}
 
         def motion(res: dict) -> bool:
-            out["stops"] += res.get("stops", [])
+            out["stops"] += self._stops(res)
             return bool(res["reached"])
 
         def finish(failure: str | None, phase: str | None) -> dict:
@@ -441,7 +460,8 @@ class Episode:
             out["execution_s"] = self.clock.t - t_start - hold_time
             if robot.holding() is not None or robot.attached is not None:
                 self._release()
-            robot.move_joints(np.asarray(group(p, "robot_").home_q), on_step=self.on_step, timeout_s=timeout)
+            out["stops"] += self._stops(robot.move_joints(np.asarray(group(p, "robot_").home_q), on_step=self.on_step,
+                                                          timeout_s=timeout))
             return out
 
         parallel = isinstance(self.setup.gripper, ParallelJaw)
@@ -450,7 +470,7 @@ class Episode:
         if not motion(robot.move_joints(planned["q_pre"], on_step=self.on_step, timeout_s=timeout)):
             return finish("timeout", "to_pregrasp")
         res = robot.move_line(planned["T_grasp"], on_step=self.on_step, timeout_s=timeout)
-        out["stops"] += res.get("stops", [])
+        out["stops"] += self._stops(res)
         touched = [(link, b) for link, b in robot.contacts(exclude={target} if target is not None else set())
                    if b in bin_ids or (b in part_ids and not link.startswith("tool_finger") and link != "tool_cup")]
         if touched:
@@ -491,7 +511,7 @@ class Episode:
         T_up = planned["T_grasp"].copy()
         T_up[2, 3] += p.lift_height_m
         res = robot.move_line(T_up, on_step=self.on_step, timeout_s=timeout)
-        out["stops"] += res.get("stops", [])
+        out["stops"] += self._stops(res)
         z1 = world.p.getBasePositionAndOrientation(held, physicsClientId=world.client)[0][2]
         out["lift_m"] = float(z1 - z0)
         if not still_held() or z1 - z0 < p.success_lift_m:
@@ -522,24 +542,29 @@ class Episode:
         if T_out[2, 3] < rim_z + p.transport_clearance_m:
             T_out[2, 3] = rim_z + p.transport_clearance_m
             res = robot.move_line(T_out, on_step=self.on_step, timeout_s=timeout)
-            out["stops"] += res.get("stops", [])
+            out["stops"] += self._stops(res)
             if not still_held():
                 return finish("drop_during_transport", "transport")
         # the part keeps the orientation it was lifted in where the arm allows (turning it in the jaws
         # changes the load on the grip), else the tool points straight down
-        q_place = None
+        q_place = T_place = None
         for R in (planned["T_grasp"][:3, :3], np.diag([1.0, -1.0, -1.0])):
-            q_place = robot.ik(transforms.make_T(R, p.place_xyz_m))
+            T_place = transforms.make_T(R, p.place_xyz_m)
+            q_place = robot.ik(T_place)
             if q_place is not None:
                 break
         if q_place is None:
             return finish("unreachable", "transport")
         if self.monitor is not None:
             self.monitor.robot_bodies.append(held)  # the part in the tool is known, not an intruder
-        res = robot.move_joints(q_place, on_step=self.on_step, timeout_s=timeout)
+        others = [b for b in self._obstacles() if b != held]
+        if robot.path_collision(np.stack([robot.q(), q_place]), others, group(p, "grasp_").check_safety_margin_m) is None:
+            res = robot.move_joints(q_place, on_step=self.on_step, timeout_s=timeout)
+        else:  # the joint-space swing would dip into the bin: a straight line above it instead
+            res = robot.move_line(T_place, on_step=self.on_step, timeout_s=timeout)
         if self.monitor is not None:
             self.monitor.robot_bodies.remove(held)
-        out["stops"] += res.get("stops", [])
+        out["stops"] += self._stops(res)
         if not still_held():
             return finish("drop_during_transport", "transport")
         if not res["reached"]:
@@ -689,8 +714,8 @@ class Episode:
     def push_highest(self, cap, plan) -> dict | None:
         """Recovery when a capture gives nothing to pick (a part on its edge, leaning on a wall, in
         a corner the arm cannot reach): the tool, pointing down, pushes the perceived instance
-        whose top is highest sideways at push_distance_m, 12 mm below its top, towards the bin's
-        centre, so it falls flat or away from the wall. Everything from perception: the instance
+        whose top is highest by push_distance_m, 12 mm below its top, across its thinnest
+        horizontal extent towards the bin's centre, so it falls flat or away from the wall. Everything from perception: the instance
         masks and the depth through the believed camera pose. Returns what was done, or None."""
         from binpick_cli.formats.label_set import mask_of
         from binpick_cli.geometry import camera as cam_geom
@@ -711,8 +736,12 @@ class Episode:
         if best is None:
             return None
         best, pts = best
-        d = -best[:2]  # towards the bin's centre (the world origin)
-        d = d / np.linalg.norm(d) if np.linalg.norm(d) > 0.02 else np.array([1.0, 0.0])
+        # across the part's thinnest horizontal extent (a part on its edge or leaning on a wall topples
+        # that way), pointing towards the bin's centre (the world origin)
+        xy = pts[:, :2] - pts[:, :2].mean(axis=0)
+        d = np.linalg.eigh(xy.T @ xy)[1][:, 0]
+        if d @ -best[:2] < 0:
+            d = -d
         z = max(best[2] - 0.012, self.world.bin_floor_z + 0.01)
         # the tool comes down just behind the part (its seen extent against the push) and pushes
         # through where the part was
@@ -748,7 +777,10 @@ class Episode:
         the capture's predictions)."""
         p = self.p
         centre = planned["T_grasp"][:3, 3]
-        eye = centre + np.array([0.0, 0.0, p.active_distance_m])
+        # no closer than keeps the tool's tip above the pre-grasp: the camera rides behind the tool
+        pre = group(p, "grasp_").check_pre_grasp_distance_m
+        reach = self.robot.T_flange_from_tcp[2, 3] - self.T_flange_from_cam[2, 3] + pre + 0.02
+        eye = centre + np.array([0.0, 0.0, max(p.active_distance_m, reach)])
         if not self._move_camera_to(_look_down(eye, centre)):
             return cap, g, planned, 0.0, 0.0, predictions
         T_true, T_base_from_cam = self._camera_now()
