@@ -14,6 +14,8 @@ from binpick_cli.geometry import transforms
 from binpick_cli.render.scene import BinWorld
 from binpick_cli.sim.monitor import Intruder, MonitorParams, WorkspaceMonitor
 
+CENTRE = (0.0, -0.52, 0.0)  # the robot base of simulate-pick's default cell
+
 SIZE, WALL = (0.4, 0.3, 0.15), 0.01
 
 
@@ -48,7 +50,7 @@ def visible_pixels(world, mon: WorkspaceMonitor, body_id: int) -> int:
 
 
 def test_params_validation():
-    assert MonitorParams().min_points == 800
+    assert MonitorParams().min_points == 800 and MonitorParams().workspace_centre_m == ()
     for bad in ({"width_px": 4}, {"period_s": 0.0}, {"fov_deg": 180.0}, {"cuboid_margin_m": -0.1},
                 {"workspace_min_z_m": 2.0}, {"workspace_centre_m": (0.0, 1.0)}, {"enabled": 1}):
         field = next(iter(bad))
@@ -57,7 +59,7 @@ def test_params_validation():
 
 
 def test_camera_geometry():
-    mon = WorkspaceMonitor(None, MonitorParams(), [])
+    mon = WorkspaceMonitor(None, MonitorParams(workspace_centre_m=CENTRE), [])
     assert mon.T_world_from_cam[:3, 3] == pytest.approx([0.0, -0.52, 2.0])
     # the optical axis points straight down, and the horizontal field of view is fov_deg
     assert mon.T_world_from_cam[:3, 2] == pytest.approx([0.0, 0.0, -1.0])
@@ -67,13 +69,13 @@ def test_camera_geometry():
 
 
 def test_empty_workspace_and_intruders(world):
-    mon = WorkspaceMonitor(world, MonitorParams(), bin_cuboids())
+    mon = WorkspaceMonitor(world, MonitorParams(workspace_centre_m=CENTRE), bin_cuboids())
     pts = mon.points()
     assert len(pts) > 0.9 * 320 * 240  # floor, bin and parts fill nearly the whole view
     # the bin, its parts (grown by the margin) and the floor are all known: nothing is left
     assert mon.count() <= 5
     # without the margin the tops of parts and wall edges leak a few dozen points, still far under 800
-    assert WorkspaceMonitor(world, MonitorParams(cuboid_margin_m=0.0), bin_cuboids()).count() < 200
+    assert WorkspaceMonitor(world, MonitorParams(cuboid_margin_m=0.0, workspace_centre_m=CENTRE), bin_cuboids()).count() < 200
 
     inside = Intruder(world, [0.3, -0.3, 0.9], [0.3, -0.3, 0.9], 0.0, 0.0)
     try:
@@ -94,13 +96,13 @@ def test_extra_box_filtered_as_cuboid_or_robot(world):
     half, pos = (0.1, 0.1, 0.4), (0.0, -0.52, 0.4)  # a robot stand-in at the base
     box = static_box(world, half, pos)
     try:
-        mon = WorkspaceMonitor(world, MonitorParams(), bin_cuboids())
+        mon = WorkspaceMonitor(world, MonitorParams(workspace_centre_m=CENTRE), bin_cuboids())
         assert visible_pixels(world, mon, box) > 800
         assert mon.count() > 800
         cuboid = (transforms.translation(pos), np.array(half))
-        assert WorkspaceMonitor(world, MonitorParams(), bin_cuboids() + [cuboid]).count() <= 5
+        assert WorkspaceMonitor(world, MonitorParams(workspace_centre_m=CENTRE), bin_cuboids() + [cuboid]).count() <= 5
         # as a robot body: its AABB is read at each check, so moving it keeps it filtered
-        robot = WorkspaceMonitor(world, MonitorParams(), bin_cuboids(), robot_body=box)
+        robot = WorkspaceMonitor(world, MonitorParams(workspace_centre_m=CENTRE), bin_cuboids(), robot_body=box)
         assert robot.count() <= 5
         world.p.resetBasePositionAndOrientation(box, [0.3, -0.6, 0.4], [0, 0, 0, 1], physicsClientId=world.client)
         assert robot.count() <= 5
@@ -109,7 +111,7 @@ def test_extra_box_filtered_as_cuboid_or_robot(world):
 
 
 def test_update_hold_and_resume(world):
-    params = MonitorParams()
+    params = MonitorParams(workspace_centre_m=CENTRE)
     mon = WorkspaceMonitor(world, params, bin_cuboids())
     truth = WorkspaceMonitor(world, params, bin_cuboids())
     # in from +y (outside the radius and out of view) to above the bin, back out again
@@ -188,4 +190,4 @@ def test_min_distance(world):
 
 def test_params_are_frozen():
     with pytest.raises(dataclasses.FrozenInstanceError):
-        MonitorParams().enabled = True  # type: ignore[misc]
+        MonitorParams(workspace_centre_m=CENTRE).enabled = True  # type: ignore[misc]

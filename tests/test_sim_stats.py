@@ -15,7 +15,7 @@ from binpick_cli.sim import stats
 
 
 def attempt(episode, index, first, obj, parts, failure, timing, stops=()):
-    """An attempt record of sim_spec.md; success iff no failure."""
+    """An attempt record as stages/simulate_pick.py makes them; success iff no failure."""
     return {"episode": episode, "attempt": index, "capture": index, "first_attempt": first, "object_name": obj,
             "parts_in_bin": parts, "family": None if obj is None else "instance", "gripper": "robotiq_2f85",
             "candidate_rank": None if obj is None else 1, "score": None if obj is None else 0.5 + 0.03 * index,
@@ -42,9 +42,9 @@ ATTEMPTS = [
 ]
 EPISODES = [
     {"episode": 0, "seed": 10, "parts_initial": 4, "parts_picked": 4, "attempts": 6, "cleared": True, "end": "empty",
-     "sim_time_s": 20.0, "wall_time_s": 3.5},
+     "sim_time_s": 20.0, "wall_time_s": 3.5, "min_intruder_distance_m": 0.12},
     {"episode": 1, "seed": 11, "parts_initial": 12, "parts_picked": 2, "attempts": 6, "cleared": False,
-     "end": "failure_limit", "sim_time_s": 16.0, "wall_time_s": 4.0},
+     "end": "failure_limit", "sim_time_s": 16.0, "wall_time_s": 4.0, "min_intruder_distance_m": 0.0},
 ]
 BUDGETS = {"perception_to_plan_s": 0.1, "pick_s": 1.0}
 
@@ -65,7 +65,7 @@ def test_hand_computed_rates_and_counts(report):
     assert report["schema"] == "binpick.sim_report" and report["schema_version"] == 1
     assert report["attempts"] == 12
     assert report["counts"] == {"episodes": 2, "attempts": 12, "parts_initial": 16, "parts_picked": 6,
-                                "bins_cleared": 1}
+                                "bins_cleared": 1, "picked_other_part": 0}
     assert report["success_rate"] == 6 / 12
     # first attempts at a part: each episode's first and every one after a success (7, of which 3 succeed)
     assert report["success_rate_first_attempt"] == 3 / 7
@@ -129,12 +129,16 @@ def test_by_object_and_by_clutter(report):
 def test_intrusion(report):
     intr = report["intrusion"]
     assert intr["stops"] == 3 and intr["attempts_with_stops"] == 2
-    assert intr["min_distance_m"] == 0.0 and intr["contact"] is True  # a stop at distance 0 is a contact
+    # the closest the intruder came over the episodes (not the stops'): 0 is a contact
+    assert intr["min_distance_m"] == 0.0 and intr["contact"] is True
     lat = [0.02, 0.03, 0.05]
     assert intr["latency_s"]["p50"] == pytest.approx(np.percentile(lat, 50)) and intr["latency_s"]["max"] == 0.05
     clear = stats.summarize(ATTEMPTS[:4], EPISODES[:1])["intrusion"]
     assert clear["stops"] == 1 and clear["min_distance_m"] == 0.12 and clear["contact"] is False
-    none = stats.summarize(ATTEMPTS[:1], EPISODES[:1])["intrusion"]
+    contact_without_stop = stats.summarize(ATTEMPTS[:1], EPISODES[1:])["intrusion"]
+    assert contact_without_stop["stops"] == 0 and contact_without_stop["contact"] is True
+    no_intruder = [{k: v for k, v in e.items() if k != "min_intruder_distance_m"} for e in EPISODES[:1]]
+    none = stats.summarize(ATTEMPTS[:1], no_intruder)["intrusion"]
     assert none == {"stops": 0, "attempts_with_stops": 0, "latency_s": dict.fromkeys(["p50", "p90", "p95", "mean",
                                                                                        "max"]),
                     "min_distance_m": None, "contact": False}
@@ -207,8 +211,8 @@ def test_attempts_csv_round_trip(tmp_path):
     assert len(rows) == len(ATTEMPTS)
     assert tuple(stats.CSV_COLUMNS) == ("episode", "attempt", "capture", "first_attempt", "object_name",
                                         "parts_in_bin", "family", "gripper", "candidate_rank", "score", "success",
-                                        "failure", "lift_m", "hold_s", "perception_s", "planning_s", "execution_s",
-                                        "cycle_s", "stops")
+                                        "failure", "phase", "picked_target", "lift_m", "hold_s", "perception_s",
+                                        "planning_s", "execution_s", "cycle_s", "stops", "recovery", "detail")
 
     def opt(text, tp):
         return None if text == "" else tp(text)

@@ -26,6 +26,11 @@ DATA = Path(__file__).resolve().parents[1] / "data"
 FAST = ["image_width_px=320", "image_height_px=240", "episodes=1"]
 
 
+# a quarter of the default workspace camera's pixels (a quarter of the points: min_points 200): speed
+INTRUSION = ("grasp_gripper=suction_30mm", "parts_per_bin=[1,1]", "monitor_enabled=true", "monitor_width_px=160",
+             "monitor_height_px=120", "intruder=true")
+
+
 def params(*sets: str):
     return params_mod.resolve(stage.Params, None, [*FAST, *sets])
 
@@ -111,10 +116,7 @@ def test_unreachable_bin():
 
 
 def test_intruder_stops_the_arm_without_contact():
-    # a quarter of the default workspace camera's pixels, so a quarter of the points: the test's speed
-    attempts, episodes = simulate("grasp_gripper=suction_30mm", "parts_per_bin=[1,1]", "monitor_enabled=true",
-                                  "monitor_width_px=160", "monitor_height_px=120", "monitor_min_points=200",
-                                  "intruder=true", "intruder_enter_s=0.5", "intruder_leave_s=2.0", seed=1)
+    attempts, episodes = simulate(*INTRUSION, "monitor_min_points=200", seed=1)
     stops = [s for a in attempts for s in a["stops"]]
     assert stops, "the intruder should have stopped the arm"
     assert all(0 <= s["latency_s"] < 0.5 and s["min_distance_m"] > 0 for s in stops)
@@ -123,6 +125,15 @@ def test_intruder_stops_the_arm_without_contact():
     assert attempts[-1]["success"]  # the arm went on once the space was clear
     rep = summarize(attempts, episodes)
     assert rep["intrusion"]["stops"] == len(stops) and not rep["intrusion"]["contact"]
+
+
+def test_without_the_stop_the_intruder_hits_the_arm():
+    """The same scenario with a monitor that never fires: the block meets the arm on its way to the
+    place point (so the test above shows the stop, not a harmless intruder)."""
+    attempts, episodes = simulate(*INTRUSION, "monitor_min_points=100000000", seed=1)
+    assert not [s for a in attempts for s in a["stops"]]
+    assert episodes[0]["min_intruder_distance_m"] <= 0
+    assert summarize(attempts, episodes)["intrusion"]["contact"]
 
 
 def _comparable(attempts):

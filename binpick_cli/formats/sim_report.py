@@ -36,7 +36,7 @@ TIMINGS = ("perception", "planning", "execution", "perception_to_plan", "cycle")
 # parts in the bin at capture time: (name, lowest, highest or None)
 CLUTTER_BUCKETS = (("1-3", None, 3), ("4-6", 4, 6), ("7-10", 7, 10), ("11+", 11, None))
 EPISODE_ENDS = ("empty", "failure_limit", "max_attempts")
-COUNTS = ("episodes", "attempts", "parts_initial", "parts_picked", "bins_cleared")
+COUNTS = ("episodes", "attempts", "parts_initial", "parts_picked", "bins_cleared", "picked_other_part")
 
 
 def _fail(message: str, source, field: str) -> NoReturn:

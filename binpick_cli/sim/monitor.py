@@ -40,7 +40,7 @@ class MonitorParams:
     min_points: int = 800  # paper 003 §VI, for an Xtion at 640 x 480 (see the module docstring)
     period_s: float = 0.05  # simulated time between camera reads
     cuboid_margin_m: float = 0.03  # known cuboids and robot AABBs are grown by this
-    workspace_centre_m: tuple[float, float, float] = (0.0, -0.52, 0.0)  # the robot base by default
+    workspace_centre_m: tuple[float, ...] = ()  # [x, y, z] world; [] (simulate-pick): the robot's base
     workspace_radius_m: float = 1.0  # horizontal distance from workspace_centre_m
     workspace_min_z_m: float = 0.02  # the floor (z = 0) lies below
     workspace_max_z_m: float = 1.5
@@ -64,8 +64,8 @@ class MonitorParams:
         if not _finite(self.fov_deg) or not 0 < self.fov_deg < 180:
             raise ValueError("fov_deg: expected an angle in (0, 180) degrees")
         c = self.workspace_centre_m
-        if not (isinstance(c, (tuple, list)) and len(c) == 3 and all(_finite(v) for v in c)):
-            raise ValueError("workspace_centre_m: expected [x, y, z] in metres")
+        if not (isinstance(c, (tuple, list)) and len(c) in (0, 3) and all(_finite(v) for v in c)):
+            raise ValueError("workspace_centre_m: expected [x, y, z] in metres, or [] for the robot's base")
         object.__setattr__(self, "workspace_centre_m", tuple(float(v) for v in c))
         if not (_finite(self.workspace_min_z_m) and _finite(self.workspace_max_z_m)):
             raise ValueError("workspace_min_z_m, workspace_max_z_m: expected numbers in metres")
@@ -104,6 +104,8 @@ class WorkspaceMonitor:
         f = (w / 2) / math.tan(math.radians(params.fov_deg) / 2)
         self.K = camera.make_K(f, f, (w - 1) / 2, (h - 1) / 2)
         # OpenCV camera looking down: x along world +x, y along world -y, z along world -z
+        if len(params.workspace_centre_m) != 3:
+            raise ValueError("workspace_centre_m: the monitor needs the workspace's centre [x, y, z]")
         centre = np.asarray(params.workspace_centre_m)
         self.T_world_from_cam = transforms.make_T(np.diag([1.0, -1.0, -1.0]),
                                                   centre + [0.0, 0.0, params.camera_height_m])

@@ -84,12 +84,15 @@ def capture(world, models: list[object_model.ObjectModel], cat_ids: dict, K: np.
 
 
 def categories_match(model_categories: list[dict], categories: list[dict]) -> list[str]:
-    """The network's categories that are not the scene's (same id and name): empty when they match."""
-    names = {c["id"]: c["name"] for c in categories}
-    return [f"{c['id']} {c['name']}" for c in model_categories if names.get(c["id"]) != c["name"]]
+    """How the network's categories differ from the scene's (each id with its name, both ways: a
+    model of fewer classes would never see some parts): empty when they are the same."""
+    mine = {c["id"]: c["name"] for c in model_categories}
+    scene = {c["id"]: c["name"] for c in categories}
+    out = [f"{i} {n} (not in the scene)" for i, n in mine.items() if scene.get(i) != n]
+    return out + [f"{i} {n} (not in the model)" for i, n in scene.items() if mine.get(i) != n]
 
 
-def predict(net, infer_params, cap: Capture, categories: list[dict]) -> list[dict]:
+def predict(net, infer_params, cap: Capture) -> list[dict]:
     """COCO results of the network on the capture's RGB image (stages.infer)."""
     from binpick_cli.stages import infer
 
@@ -107,7 +110,7 @@ def plan(cap: Capture, categories: list[dict], models: dict[str, object_model.Ob
     t0 = time.perf_counter()
     coco = {**dataset_fmt.empty_coco(categories), "images": [cap.image], "annotations": cap.annotations,
             "bin": bin_fmt.to_doc(bin_)}
-    preds = predict(net, infer_params, cap, categories) if net is not None else None
+    preds = predict(net, infer_params, cap) if net is not None else None
     models, cat_class = estimate_pose.models_of(coco, SOURCE.parent, SOURCE, models)
     per_image = estimate_pose.gather(coco, SOURCE, pose_params, preds, SOURCE if preds is not None else None, cat_class)
     frames = {cap.image["id"]: cap.frame}

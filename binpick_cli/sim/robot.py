@@ -359,6 +359,8 @@ class Robot:
         self._all_upper = [upper[j] for j in self._movable]
         self._all_range = [max(upper[j] - lower[j], 1e-3) for j in self._movable]
         self.attached: int | None = None
+        # called after every physics step this class takes (motions, fingers): the caller's clock
+        self.step_hook: Callable[[], None] | None = None
         self._constraint: int | None = None
         self._T_link_from_attached: np.ndarray | None = None
         for j in self.finger_joints:
@@ -551,6 +553,8 @@ class Robot:
         self.p.stepSimulation(physicsClientId=self.client)
         if self.attached is not None:
             self.update_hold()
+        if self.step_hook is not None:
+            self.step_hook()
 
     def _follow(self, qs: np.ndarray, durations: np.ndarray, on_step: Callable | None, timeout_s: float) -> dict:
         """Track the piecewise-linear joint path through qs (K, n) with segment durations (K-1,) s."""
@@ -634,22 +638,21 @@ class Robot:
         T = max(float(np.max(np.abs(q1 - q0))) / self.params.max_joint_speed_rad_s, self.world.dt)
         return self._follow(np.stack([q0, q1]), np.array([T]), on_step, timeout_s)
 
-    def move_line(self, T_world_from_tcp_target: np.ndarray, on_step: Callable | None = None,
-                  timeout_s: float = 10.0) -> dict:
-        """Straight line of the TCP (orientation slerped) at max_cartesian_speed_m_s, simulated.
-
-        Every waypoint (<= 1 cm, <= 5 deg apart) is solved before the arm moves, each IK seeded by
-        the previous one; a waypoint without a solution (or an IK branch flip) means no motion and
-        ik_failed. Returns move_joints' dict plus "ik_failed"."""
+    def line_path(self, T_world_from_tcp_target: np.ndarray, q_start=None) -> np.ndarray | None:
+        """Joint waypoints (K, n) of the TCP's straight line from its pose at q_start (default: now)
+        to the target, orientation slerped, waypoints <= 1 cm and <= 5 deg apart, each IK seeded by
+        the previous one: exactly what move_line follows. None when a waypoint has no solution or
+        the IK jumps to another branch. The sim state is left as it was."""
         from scipy.spatial.transform import Rotation, Slerp
 
-        T0 = self.T_world_from_tcp()
+        q0 = self.q() if q_start is None else np.asarray(q_start, np.float64)
+        T0 = self.T_world_from_tcp(q0)
         T1 = np.asarray(T_world_from_tcp_target, np.float64)
         d = float(np.linalg.norm(T1[:3, 3] - T0[:3, 3]))
         ang = rotations.angle_between_rad(T0[:3, :3], T1[:3, :3])
         n = max(1, math.ceil(d / _LINE_STEP_M - 1e-9), math.ceil(ang / _LINE_STEP_RAD - 1e-9))
         slerp = Slerp([0.0, 1.0], Rotation.from_matrix(np.stack([T0[:3, :3], T1[:3, :3]])))
-        qs = [self.q()]
+        qs = [q0]
         for k in range(1, n + 1):
             s = k / n
             Tk = transforms.make_T(slerp([s]).as_matrix()[0], T0[:3, 3] + (T1[:3, 3] - T0[:3, 3]) * s)
@@ -657,10 +660,23 @@ class Robot:
                 Tk = T1
             qk = self._ik_near(Tk, qs[-1])
             if qk is None or float(np.max(np.abs(qk - qs[-1]))) > _LINE_MAX_JUMP_RAD:
-                return {"reached": False, "sim_time_s": 0.0, "held_s": 0.0, "stops": [], "ik_failed": True}
+                return None
             qs.append(qk)
-        qs_arr = np.stack(qs)
-        seg_m = d / n
+        return np.stack(qs)
+
+    def move_line(self, T_world_from_tcp_target: np.ndarray, on_step: Callable | None = None,
+                  timeout_s: float = 10.0) -> dict:
+        """Straight line of the TCP (orientation slerped) at max_cartesian_speed_m_s, simulated.
+
+        Every waypoint (<= 1 cm, <= 5 deg apart) is solved before the arm moves, each IK seeded by
+        the previous one; a waypoint without a solution (or an IK branch flip) means no motion and
+        ik_failed. Returns move_joints' dict plus "ik_failed"."""
+        T1 = np.asarray(T_world_from_tcp_target, np.float64)
+        qs_arr = self.line_path(T1)
+        if qs_arr is None:
+            return {"reached": False, "sim_time_s": 0.0, "held_s": 0.0, "stops": [], "ik_failed": True}
+        n = len(qs_arr) - 1
+        seg_m = float(np.linalg.norm(T1[:3, 3] - self.T_world_from_tcp()[:3, 3])) / n
         durations = np.array([max(seg_m / self.params.max_cartesian_speed_m_s,
                                   float(np.max(np.abs(qs_arr[k + 1] - qs_arr[k]))) / self.params.max_joint_speed_rad_s,
                                   self.world.dt) for k in range(n)])

@@ -2,8 +2,8 @@
 failure counts per category, stage-time percentiles, timing-budget violations, success by object and
 by clutter, intrusion stops; and the report's other files (attempts.csv, the PNG plots).
 
-Input records are the attempt and episode dicts of notes/sim_spec.md (one per pick attempt, one per
-episode). Perception and planning times are wall seconds of our code, execution simulated seconds.
+Input records are the attempt and episode dicts stages/simulate_pick.py makes (FORMATS.md, "Simulated picks",
+describes every field). Perception and planning times are wall seconds of our code, execution simulated seconds.
 Undefined figures (no attempts, no values) are None, never NaN, so the report stays valid JSON.
 """
 
@@ -28,8 +28,10 @@ BOOTSTRAP = {"method": "percentile", "confidence": 0.95, "n_resamples": 2000}
 NO_OBJECT = "(none)"  # by_object key of attempts that chose no part (e.g. no_candidate)
 # attempt-record fields copied as they are, then the flattened timings and the number of stops
 _RECORD_COLUMNS = ("episode", "attempt", "capture", "first_attempt", "object_name", "parts_in_bin", "family",
-                   "gripper", "candidate_rank", "score", "success", "failure", "lift_m", "hold_s")
-CSV_COLUMNS = _RECORD_COLUMNS + ("perception_s", "planning_s", "execution_s", "cycle_s", "stops")
+                   "gripper", "candidate_rank", "score", "success", "failure", "phase", "picked_target", "lift_m",
+                   "hold_s")
+CSV_COLUMNS = _RECORD_COLUMNS + ("perception_s", "planning_s", "execution_s", "cycle_s", "stops", "recovery",
+                                 "detail")
 PLOT_FILES = ("cycle_time_hist.png", "success_by_clutter.png", "success_by_object.png")
 
 
@@ -123,7 +125,9 @@ def summarize(attempts: list[dict], episodes: list[dict], budgets: dict[str, flo
                   for name, _, _ in CLUTTER_BUCKETS if name in buckets}
 
     stops = [s for a in attempts for s in a["stops"]]
-    distances = [float(s["min_distance_m"]) for s in stops]
+    # the closest any intruder came to the arm over whole episodes (not only while it was stopped):
+    # that is what says "no contact"
+    distances = [float(e["min_intruder_distance_m"]) for e in episodes if e.get("min_intruder_distance_m") is not None]
 
     return {
         "schema": SCHEMA,
@@ -138,7 +142,9 @@ def summarize(attempts: list[dict], episodes: list[dict], budgets: dict[str, flo
         "attempts_per_part": n / parts_picked if parts_picked else None,
         "picks_per_sim_hour": parts_picked / sim_time_s * 3600.0 if sim_time_s > 0 else None,
         "counts": {"episodes": len(episodes), "attempts": n, "parts_initial": parts_initial,
-                   "parts_picked": parts_picked, "bins_cleared": sum(bool(e["cleared"]) for e in episodes)},
+                   "parts_picked": parts_picked, "bins_cleared": sum(bool(e["cleared"]) for e in episodes),
+                   # picks that lifted another part than the grasp's target (counted as picks)
+                   "picked_other_part": sum(a.get("picked_target") is False and bool(a["success"]) for a in attempts)},
         "failures": failures,
         "timing_s": {key: percentiles(t[key]) for key in TIMINGS},
         "budget_violations": {
@@ -176,8 +182,11 @@ def _cell(v: Any) -> Any:
 def attempt_row(a: dict) -> dict[str, Any]:
     """One attempt record flattened to the CSV_COLUMNS (Python values, before the CSV text)."""
     row = {key: a.get(key) for key in _RECORD_COLUMNS}
+    rec = a.get("recovery")
     row.update(perception_s=a["timing_s"]["perception"], planning_s=a["timing_s"]["planning"],
-               execution_s=a["timing_s"]["execution"], cycle_s=_cycle(a), stops=len(a["stops"]))
+               execution_s=a["timing_s"]["execution"], cycle_s=_cycle(a), stops=len(a["stops"]),
+               recovery=None if not rec else rec["kind"] + ("" if rec.get("done") else " (not reached)"),
+               detail="; ".join(a["detail"]) if a.get("detail") else None)
     return row
 
 

@@ -58,7 +58,6 @@ STAGE = "simulate-pick"
 PERCEPTION = ("oracle", "model")
 CAMERA_MODES = ("eye_to_hand", "eye_in_hand")
 RETRY = ("recapture", "next_candidate")
-HELD_DRIFT_M = 0.02  # a part that moved this far in the tool since the grip is no longer held
 GROUPS: dict[str, type] = {"robot_": RobotParams, "monitor_": MonitorParams, "pose_": estimate_pose.Params,
                            "grasp_": rank_grasps.Params, "infer_": infer.Params}
 
@@ -103,9 +102,10 @@ class _StageParams:
     post_pick_settle_s: float = 0.5
     active_perception: bool = False  # eye_in_hand: move the camera closer to the chosen part and re-detect
     active_distance_m: float = 0.30  # camera above the chosen grasp (at least the tool's length + the pre-grasp)
-    intruder: bool = False  # scenario: a block moves into the workspace (needs monitor_enabled)
-    intruder_enter_s: float = 2.0  # simulated seconds after the episode starts
-    intruder_leave_s: float = 4.0
+    intruder: bool = False  # scenario: a block moves in over the place point (stopped for by monitor_enabled)
+    intruder_enter_s: float = 4.0  # simulated seconds after the episode starts
+    intruder_leave_s: float = 9.0
+    intruder_speed_m_s: float = 1.0
     budget_perception_to_plan_s: float = 0.1  # paper 002 §4.4
     budget_pick_s: float = 1.0
 
@@ -123,7 +123,7 @@ class _StageParams:
             raise ValueError(f"camera_mode: expected one of {', '.join(CAMERA_MODES)}, got {self.camera_mode!r}")
         if self.retry not in RETRY:
             raise ValueError(f"retry: expected one of {', '.join(RETRY)}, got {self.retry!r}")
-        for name in ("camera_height_m", "lift_height_m", "transport_clearance_m", "push_distance_m", "hold_s", "attempt_timeout_s", "active_distance_m",
+        for name in ("camera_height_m", "lift_height_m", "transport_clearance_m", "push_distance_m", "intruder_speed_m_s", "hold_s", "attempt_timeout_s", "active_distance_m",
                      "budget_perception_to_plan_s", "budget_pick_s", "part_mass_scale", "settle_max_s"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name}: expected a positive number")
@@ -188,7 +188,7 @@ def T_world_from_base(p: Any) -> np.ndarray:
     return transforms.make_T(R, p.robot_base_xyz_m)
 
 
-def load(p: Any, model_path: str | Path | None = None, handeye: str | Path | None = None) -> Setup:
+def load(p: Any, model_path: str | Path | None = None, handeye: str | Path | None = None, device: str = "cpu") -> Setup:
     """Load and check the objects, camera, gripper (and that it fits the robot), the network and
     the hand-eye calibration; bad input raises InputError before any simulation."""
     from binpick_cli.sim import robot as robot_mod
@@ -199,16 +199,21 @@ def load(p: Any, model_path: str | Path | None = None, handeye: str | Path | Non
     gp = group(p, "grasp_")
     gripper = gripper_fmt.load(gp.gripper)
     robot_mod.check_fit(gripper, group(p, "robot_"), gp.gripper)
-    with tempfile.TemporaryDirectory(prefix="binpick-sim-urdf-") as tmp:
-        robot_mod.build_urdf(group(p, "robot_"), gripper, Path(tmp))  # an unknown URDF or flange link fails here
+    bin_ = bin_fmt.Bin(tuple(p.bin_size_m), p.bin_wall_thickness_m, "world", np.eye(4))
+    # the robot in an empty cell: an unknown URDF or flange link, or home_q that does not fit, fail here
+    from binpick_cli.render.scene import BinWorld
+
+    with tempfile.TemporaryDirectory(prefix="binpick-sim-check-") as tmp, \
+            BinWorld(p.bin_size_m, p.bin_wall_thickness_m, p.physics_hz, Path(tmp) / "meshes") as world:
+        robot_mod.Robot(world, gripper, group(p, "robot_"), T_world_from_base(p), Path(tmp))
     net = None
     if p.perception == "model":
         if model_path is None:
             raise InputError("perception model needs the network: pass --model", field="--model")
-        net = infer.load_model(model_path, "cpu", group(p, "infer_").input_size)
+        net = infer.load_model(model_path, infer.resolve_device(device), group(p, "infer_").input_size)
         bad = perception.categories_match(net.categories, scene.categories)
         if bad:
-            raise InputError(f"the model's categories are not this object set's ({', '.join(scene.categories[i]['name'] for i in range(len(scene.categories)))}): "
+            raise InputError(f"the model is for another object set than {', '.join(m.name for m in scene.models)}: "
                              f"{', '.join(bad)}", file=model_path, field="categories")
     elif model_path is not None:
         raise InputError("--model is used only with perception model (--set perception=model)", field="--model")
@@ -219,7 +224,6 @@ def load(p: Any, model_path: str | Path | None = None, handeye: str | Path | Non
         if he["setup"] != want:
             raise InputError(f"expected a {want} calibration (camera_mode {want}), got {he['setup']}", file=handeye,
                              field="setup")
-    bin_ = bin_fmt.Bin(tuple(p.bin_size_m), p.bin_wall_thickness_m, "world", np.eye(4))
     return Setup(scene, rd, gripper, bin_, T_world_from_base(p), he, net, p)
 
 
@@ -280,23 +284,27 @@ class Episode:
         self.T_flange_from_cam_believed, self.T_base_from_cam_believed = self._believed()
         self.monitor = self.intruder = None
         mp = group(p, "monitor_")
+        if not mp.workspace_centre_m:  # the arm's workspace: around its base
+            mp = dataclasses.replace(mp, workspace_centre_m=tuple(setup.T_world_from_base[:3, 3]))
         if mp.enabled:
+            # known cuboids (paper 003 §VI): the bin's slabs, and its inside up to 10 cm above the rim,
+            # where the parts lie (so a hand reaching into the bin itself is not seen, as in the paper)
             cuboids = [(T, half) for _, T, half in bin_fmt.boxes(setup.bin)]
             (lx, ly, lz), t = setup.bin.inner_size_m, setup.bin.wall_thickness_m
             cuboids.append((transforms.translation([0.0, 0.0, t + lz / 2 + 0.05]), np.array([lx / 2, ly / 2, lz / 2 + 0.05])))
             self.monitor = WorkspaceMonitor(self.world, mp, cuboids, robot_body=self.robot.body_id)
-            if p.intruder:
-                base = setup.T_world_from_base[:3, 3]
-                # a forearm reaching in horizontally between the robot and the place point: a block
-                # standing on the floor shows too few points to the workspace camera (sim/monitor.py)
-                target = 0.5 * (base + np.array(p.place_xyz_m))
-                target[2] = 0.4
-                start = target + np.array([1.6, 0.0, 0.0])
-                self.intruder = Intruder(self.world, start, target, p.intruder_enter_s, p.intruder_leave_s,
-                                         half_extents_m=(0.3, 0.06, 0.06))
+        if p.intruder:
+            # a forearm reaching in horizontally to just beside the place point, where the arm is bound
+            # (a block standing on the floor shows too few points to the workspace camera, sim/monitor.py)
+            target = np.array(p.place_xyz_m) + np.array([0.2, 0.0, 0.12])
+            start = target + np.array([1.4, 0.0, 0.0])
+            self.intruder = Intruder(self.world, start, target, p.intruder_enter_s, p.intruder_leave_s,
+                                     speed_m_s=p.intruder_speed_m_s, half_extents_m=(0.3, 0.06, 0.06))
         self.min_intruder_distance_m = np.inf
         self._steps = 0
         self._distance_every = max(1, int(round(mp.period_s / self.world.dt)))
+        self.verdict: str | None = None
+        self.robot.step_hook = self._tick
         self.attempts: list[dict] = []
         self.last_hit = ""  # what the last planned path hit, for the record
         self.failed_at: list[np.ndarray] = []  # world positions of grasps that failed since the last success
@@ -324,19 +332,23 @@ class Episode:
         T = handeye_fmt.transform(he) if he is not None else _perturbed(T_true, *self.believed_error, self._he_rng)
         return None, T
 
-    def on_step(self, _t: float | None = None) -> str | None:
-        """Called after every physics step of a robot motion: the clock, the intruder, the monitor."""
+    def _tick(self) -> None:
+        """After every physics step (the robot's own, through its step_hook, and this class's): the
+        clock, the intruder, the monitor's verdict."""
         self.clock.t += self.world.dt
+        self._steps += 1
         if self.intruder is not None:
             self.intruder.update(self.clock.t)
-        if self.monitor is None:
-            return None
-        verdict = self.monitor.update(self.clock.t)
-        self._steps += 1
-        if self.intruder is not None and self._steps % self._distance_every == 0:
-            # the closest the intruder came to the arm, read at the monitor's rate: the "no contact" check
-            self.min_intruder_distance_m = min(self.min_intruder_distance_m, self.intruder.min_distance(self.robot.body_id))
-        return verdict
+            if self._steps % self._distance_every == 0:
+                # the closest the intruder comes to the arm, read at the monitor's rate: the "no contact" check
+                self.min_intruder_distance_m = min(self.min_intruder_distance_m,
+                                                   self.intruder.min_distance(self.robot.body_id))
+        if self.monitor is not None:
+            self.verdict = self.monitor.update(self.clock.t)
+
+    def on_step(self, _t: float | None = None) -> str | None:
+        """A robot motion's per-step callback: "hold" while the monitor sees an intrusion."""
+        return self.verdict
 
     def _stops(self, res: dict) -> list[dict]:
         """A motion's intrusion stops, each with the closest the intruder had come to the arm by the
@@ -349,7 +361,7 @@ class Episode:
             self.world.p.stepSimulation(physicsClientId=self.world.client)
             if during is not None:
                 during()
-            self.on_step()
+            self._tick()
 
     # capture ------------------------------------------------------------------------------------------
     def _camera_now(self) -> tuple[np.ndarray, np.ndarray]:
@@ -424,28 +436,28 @@ class Episode:
             q_pre = self.robot.ik(T_pre @ Rz)
             if q_pre is None:
                 continue
-            q_grasp = self.robot.ik(T_grasp @ Rz, seeds=[q_pre])
-            if q_grasp is None:
+            line = self.robot.line_path(T_grasp @ Rz, q_start=q_pre)  # the approach move_line will follow
+            if line is None:
                 continue
+            q_grasp = line[-1]
             hit = self.robot.path_collision(np.stack([self.robot.q(), q_pre]), self._obstacles(), margin)
             if hit is None:
-                hit = self.robot.path_collision(np.stack([q_pre, q_grasp]),
-                                                [b for b in self._obstacles() if b != target], margin)
+                hit = self.robot.path_collision(line, [b for b in self._obstacles() if b != target], margin)
             if hit is not None:
                 failure = "collision_before_contact"
-                names = {v: k for k, v in self.world.static_ids.items()}
-                self.last_hit = f"{hit['link']} with {names.get(hit['body']) or self.names.get(hit['body'], 'body')} (planned)"
+                self.last_hit = f"{hit['link']} with {self._body_name(hit['body'])} (planned)"
                 continue
             return {"q_pre": q_pre, "q_grasp": q_grasp, "T_grasp": T_grasp @ Rz, "T_pre": T_pre @ Rz, "turn": turn}, None
         return None, failure
 
     # execution ----------------------------------------------------------------------------------------
     def execute(self, g: dict, planned: dict, target: int | None) -> dict:
-        """Run one planned grasp: {"failure", "lift_m", "hold_s", "execution_s", "held_body", "stops"}."""
+        """Run one planned grasp: {"failure", "phase", "lift_m", "hold_s", "hold_test_s" (simulated
+        seconds of the hold test, which the attempt's execution time leaves out), "held_body",
+        "stops", "detail"}."""
         p, robot, world = self.p, self.robot, self.world
         out: dict[str, Any] = {"failure": None, "phase": None, "lift_m": None, "hold_s": None, "held_body": None,
                                "stops": [], "detail": None}
-        t_start = self.clock.t
         hold_time = 0.0
         timeout = p.attempt_timeout_s
         part_ids = {b.body_id for b in world.bodies}
@@ -457,7 +469,7 @@ class Episode:
 
         def finish(failure: str | None, phase: str | None) -> dict:
             out["failure"], out["phase"] = failure, phase
-            out["execution_s"] = self.clock.t - t_start - hold_time
+            out["hold_test_s"] = hold_time
             if robot.holding() is not None or robot.attached is not None:
                 self._release()
             out["stops"] += self._stops(robot.move_joints(np.asarray(group(p, "robot_").home_q), on_step=self.on_step,
@@ -474,8 +486,7 @@ class Episode:
         touched = [(link, b) for link, b in robot.contacts(exclude={target} if target is not None else set())
                    if b in bin_ids or (b in part_ids and not link.startswith("tool_finger") and link != "tool_cup")]
         if touched:
-            names = {v: k for k, v in world.static_ids.items()}
-            out["detail"] = sorted({f"{link} with {names.get(b) or self.names.get(b, 'body')}" for link, b in touched})
+            out["detail"] = sorted({f"{link} with {self._body_name(b)}" for link, b in touched})
             return finish("collision_before_contact", "approach")
         if not res["reached"]:
             if res.get("ik_failed"):
@@ -483,9 +494,8 @@ class Episode:
             # the approach stalled short of the grasp: the tool stands on something
             pressed = robot.contacts()
             if pressed:
-                names = {v: k for k, v in world.static_ids.items()}
-                out["detail"] = sorted({f"{link} on {names.get(b) or self.names.get(b, 'body')}"
-                                        + (" (the target)" if b == target else "") for link, b in pressed})
+                out["detail"] = sorted({f"{link} on {self._body_name(b)}" + (" (the target)" if b == target else "")
+                                        for link, b in pressed})
                 return finish("collision_before_contact", "approach")
             return finish("timeout", "approach")
         if parallel:
@@ -499,14 +509,9 @@ class Episode:
             return finish("missed_grasp", "grip")
         out["held_body"] = held
         z0 = world.p.getBasePositionAndOrientation(held, physicsClientId=world.client)[0][2]
-        p_tcp0 = self._in_tcp(held)
-
         def still_held() -> bool:
-            # held: still fixed by the cup's seal or the jaws' grip (sim/robot.py), and where it was
-            # gripped relative to the tool
-            if robot.attached != held:
-                return False
-            return float(np.linalg.norm(self._in_tcp(held) - p_tcp0)) < HELD_DRIFT_M
+            # the cup's seal or the jaws' grip (sim/robot.py) lets go once the part drifts in the tool
+            return robot.attached == held
 
         T_up = planned["T_grasp"].copy()
         T_up[2, 3] += p.lift_height_m
@@ -517,10 +522,9 @@ class Episode:
         if not still_held() or z1 - z0 < p.success_lift_m:
             if not res["reached"]:
                 # the lift stalled: what the held part is caught on
-                names = {v: k for k, v in world.static_ids.items()}
                 caught = {pt[2] for pt in world.p.getContactPoints(bodyA=held, physicsClientId=world.client)
                           if pt[2] not in (held, robot.body_id)}
-                out["detail"] = sorted(f"held part on {names.get(b) or self.names.get(b, 'body')}" for b in caught)
+                out["detail"] = sorted(f"held part on {self._body_name(b)}" for b in caught)
             return finish("slip_during_lift" if res["reached"] else "timeout", "lift")
         t_hold = self.clock.t
         held_s = 0.0
@@ -574,11 +578,6 @@ class Episode:
             world.remove(next(b for b in world.bodies if b.body_id == held))
         return finish(None, None)
 
-    def _in_tcp(self, body: int) -> np.ndarray:
-        """(3,) the body's position in the TCP frame now."""
-        pos = self.world.p.getBasePositionAndOrientation(body, physicsClientId=self.world.client)[0]
-        return transforms.apply(transforms.invert(self.robot.T_world_from_tcp()), np.asarray(pos))
-
     def _release(self) -> None:
         if isinstance(self.setup.gripper, ParallelJaw):
             self.robot.open_gripper()
@@ -603,6 +602,8 @@ class Episode:
                 end = "failure_limit"
                 break
             parts_in_bin = len(self.world.bodies)
+            t_sim0 = self.clock.t  # the attempt's simulated time: camera moves, motions, pushes, return home
+            reused = bool(pending)
             if pending:
                 cap, plan, grasps = pending.pop()
                 perception_s, capture_s = 0.0, 0.0
@@ -639,14 +640,15 @@ class Episode:
                     hits.append(self.last_hit)
                 if key is not None:
                     per_part[key] = per_part.get(key, 0) + 1
-            planning_s = plan.planning_s + (time.perf_counter() - t0)
+            # a reused capture's rank-grasps time was counted with its first attempt
+            planning_s = (0.0 if reused else plan.planning_s) + (time.perf_counter() - t0)
             predictions = plan.predictions
             if chosen is not None and p.active_perception:
                 cap, chosen, planned, dt_perc, dt_plan, predictions = self._look_closer(cap, chosen, planned,
                                                                                         predictions)
                 perception_s += dt_perc
                 planning_s += dt_plan
-            exec_s = 0.0
+            hold_test_s = 0.0
             if chosen is None:
                 if reasons:
                     rec["failure"] = max(set(reasons), key=lambda r: (reasons.count(r), r == "unreachable"))
@@ -658,18 +660,14 @@ class Episode:
                 else:
                     rec["failure"] = "no_candidate"
                 if p.recovery_push and self.world.bodies:
-                    t_push = self.clock.t
                     rec["recovery"] = self.push_highest(cap, plan)
-                    exec_s = self.clock.t - t_push
-                    self.step(p.post_pick_settle_s)
-                    self.world.remove_escaped()
             else:
                 target = perception.body_of(cap, chosen.get("instance"), predictions)
                 rec.update(family=chosen["family"], candidate_rank=chosen["rank"], score=chosen["score"])
                 if target is not None:
                     rec["object_name"] = self._name_of(target)
                 res = self.execute(chosen, planned, target)
-                exec_s = res["execution_s"]
+                hold_test_s = res["hold_test_s"]
                 rec.update(lift_m=res["lift_m"], hold_s=res["hold_s"], stops=res["stops"], failure=res["failure"])
                 if res["failure"] is not None:
                     rec["phase"] = res["phase"]
@@ -679,11 +677,14 @@ class Episode:
                     rec["object_name"] = self._name_of(res["held_body"]) or rec["object_name"]
                     rec["picked_target"] = res["held_body"] == target
                 rec["success"] = res["failure"] is None
-                self.step(p.post_pick_settle_s)
-                self.world.remove_escaped()
                 if (not rec["success"] and p.retry == "next_candidate" and grasps
-                        and res["failure"] in ("unreachable", "timeout")):
+                        and (res["phase"] == "to_pregrasp" or (res["phase"] == "approach" and not res["detail"]))):
+                    # the arm never touched anything: the scene is as captured, its next candidate holds
                     pending.append((cap, plan, grasps))
+            exec_s = self.clock.t - t_sim0 - hold_test_s
+            if chosen is not None or rec.get("recovery"):
+                self.step(p.post_pick_settle_s)  # the parts come to rest; no robot time
+                self.world.remove_escaped()
             rec["timing_s"] = {"perception": perception_s, "planning": planning_s, "execution": exec_s}
             self.attempts.append(rec)
             if progress is not None:
@@ -758,13 +759,13 @@ class Episode:
             robot.close_gripper()
             robot.suction_off()
         timeout = p.attempt_timeout_s
-        ok = robot.move_joints(q, on_step=self.on_step, timeout_s=timeout)["reached"]
-        if ok:
-            robot.move_line(transforms.make_T(R_down, start), on_step=self.on_step, timeout_s=timeout)
+        if robot.move_joints(q, on_step=self.on_step, timeout_s=timeout)["reached"]:
             end = start + np.array([*(p.push_distance_m * d), 0.0])
-            robot.move_line(transforms.make_T(R_down, end), on_step=self.on_step, timeout_s=timeout)
+            down = robot.move_line(transforms.make_T(R_down, start), on_step=self.on_step, timeout_s=timeout)
+            # "done": the tool got down beside the part and through the push (a part in the way stalls it)
+            push = robot.move_line(transforms.make_T(R_down, end), on_step=self.on_step, timeout_s=timeout)
+            out["done"] = bool(down["reached"] and push["reached"])
             robot.move_line(transforms.make_T(R_down, [end[0], end[1], rim_z]), on_step=self.on_step, timeout_s=timeout)
-            out["done"] = True
         robot.move_joints(np.asarray(group(p, "robot_").home_q), on_step=self.on_step, timeout_s=timeout)
         if isinstance(self.setup.gripper, ParallelJaw):
             robot.open_gripper()
@@ -809,6 +810,15 @@ class Episode:
     def _name_of(self, body_id: int) -> str | None:
         return self.names.get(body_id)
 
+    def _body_name(self, body_id: int) -> str:
+        """What a body is, for failure details: a bin slab, the floor, an object name, the intruder."""
+        static = {v: k for k, v in self.world.static_ids.items()}
+        if body_id in static:
+            return static[body_id]
+        if self.intruder is not None and body_id == self.intruder.body_id:
+            return "intruder"
+        return self.names.get(body_id, f"body {body_id}")
+
 
 def compute(setup: Setup, seed: int = 0, progress: Callable[[int, int], None] | None = None,
             on_attempt: Callable[[dict], None] | None = None, episodes: list[int] | None = None
@@ -833,20 +843,29 @@ def compute(setup: Setup, seed: int = 0, progress: Callable[[int, int], None] | 
 
 def run(out: str | Path, params: Any, seed: int = 0, model: str | Path | None = None,
         handeye: str | Path | None = None, progress: Callable[[int, int], None] | None = None,
-        on_attempt: Callable[[dict], None] | None = None) -> dict:
+        on_attempt: Callable[[dict], None] | None = None, device: str = "cpu") -> dict:
     """Simulate params.episodes bins and write REPORT_DIR `out` atomically: report.json,
     attempts.csv, the plots and meta.json. Bad input raises InputError before any simulation."""
-    from binpick_cli.formats import sim_report
-    from binpick_cli.formats.atomic import atomic_dir, write_json
-    from binpick_cli.formats.provenance import make_meta
-    from binpick_cli.sim import stats
+    from binpick_cli.formats.atomic import atomic_dir
 
     if not isinstance(seed, int) or seed < 0:
         raise InputError(f"expected a non-negative integer, got {seed!r}", field="--seed")
     out = Path(out)
     if out.is_file():
         raise InputError("output exists and is a file", file=out, field="--out")
-    setup = load(params, model, handeye)
+    setup = load(params, model, handeye, device)
+    with atomic_dir(out) as tmp:  # entered first: an output that cannot be written fails before the simulation
+        report = _simulate_into(tmp, setup, params, seed, model, handeye, progress, on_attempt)
+    return report
+
+
+def _simulate_into(tmp: Path, setup: Setup, params: Any, seed: int, model, handeye, progress, on_attempt) -> dict:
+    """The simulation, its report and files, written into the (temporary) folder tmp."""
+    from binpick_cli.formats import sim_report
+    from binpick_cli.formats.atomic import write_json
+    from binpick_cli.formats.provenance import make_meta
+    from binpick_cli.sim import stats
+
     attempts, episodes = compute(setup, seed, progress, on_attempt)
     budgets = {"perception_to_plan_s": params.budget_perception_to_plan_s, "pick_s": params.budget_pick_s}
     warnings = []
@@ -854,11 +873,10 @@ def run(out: str | Path, params: Any, seed: int = 0, model: str | Path | None = 
         warnings.append("oracle perception: masks and keypoints are the renderer's ground truth")
     report = stats.summarize(attempts, episodes, budgets, seed=seed, params=params_mod.to_dict(params),
                              warnings=warnings)
-    sim_report.validate(report, out / "report.json")
+    sim_report.validate(report, tmp / "report.json")
     inputs = [Path(x) for x in (model, handeye) if x is not None]
-    with atomic_dir(out) as tmp:
-        stats.write_attempts_csv(tmp / "attempts.csv", attempts)
-        stats.plots(tmp, attempts, report)
-        write_json(tmp / "meta.json", make_meta(STAGE, params_mod.to_dict(params), seed, inputs))
-        sim_report.save(tmp / "report.json", report)
+    stats.write_attempts_csv(tmp / "attempts.csv", attempts)
+    stats.plots(tmp, attempts, report)
+    write_json(tmp / "meta.json", make_meta(STAGE, params_mod.to_dict(params), seed, inputs))
+    sim_report.save(tmp / "report.json", report)
     return report
