@@ -9,6 +9,7 @@ import tempfile
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 import yaml
 
@@ -108,6 +109,50 @@ def test_handeye_error_moves_the_grasp():
     assert not attempts[0]["success"] and attempts[0]["failure"] in ("missed_grasp", "collision_before_contact")
 
 
+def _handeye(tmp_path, setup: str, T: np.ndarray) -> Path:
+    key = "T_base_from_cam" if setup == "eye_to_hand" else "T_flange_from_cam"
+    path = tmp_path / f"{setup}.json"
+    path.write_text(json.dumps({"schema": "binpick.handeye", "schema_version": 1, "setup": setup, key: T.tolist()}))
+    return path
+
+
+def test_handeye_file_is_what_the_planner_believes(tmp_path):
+    """The true eye-to-hand transform in a handeye.json: picked as with the truth; the same file
+    6 cm off: missed; a calibration of the other setup: bad input."""
+    p = params("grasp_gripper=suction_30mm_long", "parts_per_bin=[1,1]", "max_attempts=1")
+    true = np.linalg.inv(stage.T_world_from_base(p)) @ stage._look_down(np.array([0.0, 0.0, 0.71]),
+                                                                        np.array([0.0, 0.0, 0.01]))
+    attempts, _ = stage.compute(stage.load(p, handeye=_handeye(tmp_path, "eye_to_hand", true)), 1)
+    assert attempts[0]["success"]
+    off = true.copy()
+    off[:3, 3] += [0.06, 0.0, 0.0]
+    attempts, _ = stage.compute(stage.load(p, handeye=_handeye(tmp_path, "eye_to_hand", off)), 1)
+    assert not attempts[0]["success"]
+    with pytest.raises(InputError) as exc:
+        stage.load(p, handeye=_handeye(tmp_path, "eye_in_hand", np.eye(4)))
+    assert exc.value.field == "setup"
+
+
+def test_without_recovery_an_edge_part_ends_the_episode():
+    attempts, episodes = simulate("grasp_gripper=suction_30mm_long", "parts_per_bin=[1,1]", "recovery_push=false",
+                                  "max_consecutive_failures=2", seed=0)
+    assert [a["failure"] for a in attempts] == ["pose_rejected", "pose_rejected"]
+    assert "recovery" not in attempts[0] and episodes[0]["end"] == "failure_limit"
+
+
+def test_gripper_time_is_on_the_clock():
+    """Closing the jaws steps the physics, and the episode's clock (execution times, picks per
+    simulated hour) counts those steps: closing from fully open takes 85 mm / 0.1 m/s."""
+    p = params("grasp_gripper=robotiq_2f85", "parts_per_bin=[1,1]")
+    ep = stage.Episode(stage.load(p), 0, 1, Path(tempfile.mkdtemp()))
+    try:
+        t0 = ep.clock.t
+        ep.robot.close_gripper()
+        assert ep.clock.t - t0 >= 0.085 / ep.p.robot_gripper_close_speed_m_s - 0.01
+    finally:
+        ep.close()
+
+
 def test_unreachable_bin():
     attempts, episodes = simulate("grasp_gripper=suction_30mm", "parts_per_bin=[1,1]", "robot_base_xyz_m=[0,-1.6,0]",
                                   "max_consecutive_failures=2", seed=1)
@@ -167,8 +212,12 @@ def test_gripper_that_does_not_fit(tmp_path):
 
 def test_model_for_another_object_set():
     model = DATA / "models" / "usb_pack.pt"
-    with pytest.raises(InputError, match="categories"):
+    with pytest.raises(InputError) as exc:
         stage.load(params("objects=[soap]", "perception=model"), model)
+    assert exc.value.field == "categories" and "not in the model" in str(exc.value)
+    # a superset of the model's classes is another object set too: the network would never see the soap
+    with pytest.raises(InputError, match="soap"):
+        stage.load(params("objects=[usb_pack,soap]", "perception=model", "parts_per_bin=[2,2]"), model)
 
 
 def test_params_checked():

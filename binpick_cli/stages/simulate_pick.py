@@ -71,6 +71,7 @@ class _StageParams:
     bin_size_m: tuple[float, float, float] = (0.40, 0.30, 0.15)
     bin_wall_thickness_m: float = 0.01
     part_friction: float = 0.0  # 0: each object model's own
+    gripper_max_force_n: float = 0.0  # 0: the gripper YAML's max_force_n (jaw grip / cup hold)
     part_mass_scale: float = 1.0
     physics_hz: float = 240.0
     settle_max_s: float = 3.0
@@ -130,7 +131,7 @@ class _StageParams:
         if not 0 < self.success_lift_m <= self.lift_height_m:
             raise ValueError("success_lift_m: expected 0 < success_lift_m <= lift_height_m")
         for name in ("handeye_error_deg", "handeye_error_m", "part_friction", "post_pick_settle_s", "max_attempts",
-                     "taboo_radius_m"):
+                     "taboo_radius_m", "gripper_max_force_n"):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name}: expected a non-negative number")
         if self.max_candidates < 1 or self.max_consecutive_failures < 1 or self.max_candidates_per_part < 1:
@@ -198,6 +199,8 @@ def load(p: Any, model_path: str | Path | None = None, handeye: str | Path | Non
     scene = render_dataset.load_setup(rd)
     gp = group(p, "grasp_")
     gripper = gripper_fmt.load(gp.gripper)
+    if p.gripper_max_force_n > 0:  # the jaws' grip or the cup's hold, instead of the YAML's figure
+        gripper = dataclasses.replace(gripper, max_force_n=p.gripper_max_force_n)
     robot_mod.check_fit(gripper, group(p, "robot_"), gp.gripper)
     bin_ = bin_fmt.Bin(tuple(p.bin_size_m), p.bin_wall_thickness_m, "world", np.eye(4))
     # the robot in an empty cell: an unknown URDF or flange link, or home_q that does not fit, fail here
@@ -871,6 +874,11 @@ def _simulate_into(tmp: Path, setup: Setup, params: Any, seed: int, model, hande
     warnings = []
     if params.perception == "oracle":
         warnings.append("oracle perception: masks and keypoints are the renderer's ground truth")
+    if params.intruder and not group(params, "monitor_").enabled:
+        warnings.append("intruder without monitor_enabled: nothing stops the arm for it")
+    if handeye is not None and (params.handeye_error_deg or params.handeye_error_m):
+        warnings.append("handeye_error_deg / handeye_error_m are not used with --handeye (its transform is what "
+                        "the planner believes)")
     report = stats.summarize(attempts, episodes, budgets, seed=seed, params=params_mod.to_dict(params),
                              warnings=warnings)
     sim_report.validate(report, tmp / "report.json")
