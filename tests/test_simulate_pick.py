@@ -153,6 +153,14 @@ def test_gripper_time_is_on_the_clock():
         ep.close()
 
 
+def test_another_arm_from_pybullet_data():
+    """The KUKA iiwa of pybullet_data with the tool on its last link picks the single part too."""
+    attempts, episodes = simulate("grasp_gripper=suction_30mm_long", "parts_per_bin=[1,1]",
+                                  "robot_urdf=kuka_iiwa/model.urdf", "robot_flange_link=lbr_iiwa_link_7",
+                                  "robot_home_q=[0,0.5,0,-1.2,0,1.2,0]", seed=1)
+    assert attempts[0]["success"] and episodes[0]["cleared"]
+
+
 def test_unreachable_bin():
     attempts, episodes = simulate("grasp_gripper=suction_30mm", "parts_per_bin=[1,1]", "robot_base_xyz_m=[0,-1.6,0]",
                                   "max_consecutive_failures=2", seed=1)
