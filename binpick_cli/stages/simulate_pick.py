@@ -10,8 +10,9 @@ default) carrying a tool built from a rank-grasps gripper YAML (sim/robot.py). E
   -> estimate-pose -> rank-grasps (grasps in the base frame through the believed hand-eye)
   -> planning: the ranked grasps in order (at most max_candidates): IK of the pre-grasp and the
      grasp (a parallel jaw also turned 180 deg about its approach, a suction cup at four turns),
-     the joint-space path to the pre-grasp checked against the bin and the parts with the safety
-     margin (rank-grasps' check_safety_margin_m)
+     the joint-space path to the pre-grasp and the approach's own waypoints checked against the bin
+     with the safety margin (rank-grasps' check_safety_margin_m; the parts only the gripper meets,
+     and rank-grasps checked it against the depth: the planner uses no ground truth)
   -> execution: joint move to the pre-grasp, straight-line approach, grip, straight lift by
      lift_height_m, hold_s of holding still, transport to the place point, release.
 
@@ -420,13 +421,16 @@ class Episode:
         return [0.0, np.pi] if isinstance(self.setup.gripper, ParallelJaw) else [0.0, np.pi / 2, np.pi, 3 * np.pi / 2]
 
     def _obstacles(self) -> list[int]:
-        return [b for k, b in self.world.static_ids.items() if k != "floor"] + [b.body_id for b in self.world.bodies]
+        """What the planner checks the arm against: the bin, whose model it knows. The parts it knows
+        only as seen (rank-grasps checked the gripper among them against the depth); the true
+        bodies would be the simulator's ground truth, which no real planner has."""
+        return [b for k, b in self.world.static_ids.items() if k != "floor"]
 
-    def plan_candidate(self, g: dict, target: int | None = None) -> tuple[dict | None, str | None]:
+    def plan_candidate(self, g: dict) -> tuple[dict | None, str | None]:
         """IK and path check of one ranked grasp: ({q_pre, q_grasp, T_grasp, T_pre, turn}, None) or
-        (None, failure). The arm's joint path to the pre-grasp and on to the grasp is checked
-        against the bin and the parts (the target excluded on the approach, which ends on it) with
-        the safety margin: rank-grasps checked the gripper, this checks the arm behind it."""
+        (None, failure). The arm's joint path to the pre-grasp and on along the approach is checked
+        against the bin with the safety margin: rank-grasps checked the gripper, this checks the
+        arm behind it."""
         T_wb = self.setup.T_world_from_base
         T_grasp = T_wb @ np.asarray(g["T_base_from_grasp"], np.float64)
         T_pre = T_wb @ np.asarray(g["T_base_from_pregrasp"], np.float64)
@@ -445,7 +449,7 @@ class Episode:
             q_grasp = line[-1]
             hit = self.robot.path_collision(np.stack([self.robot.q(), q_pre]), self._obstacles(), margin)
             if hit is None:
-                hit = self.robot.path_collision(line, [b for b in self._obstacles() if b != target], margin)
+                hit = self.robot.path_collision(line, self._obstacles(), margin)
             if hit is not None:
                 failure = "collision_before_contact"
                 self.last_hit = f"{hit['link']} with {self._body_name(hit['body'])} (planned)"
@@ -564,8 +568,8 @@ class Episode:
             return finish("unreachable", "transport")
         if self.monitor is not None:
             self.monitor.robot_bodies.append(held)  # the part in the tool is known, not an intruder
-        others = [b for b in self._obstacles() if b != held]
-        if robot.path_collision(np.stack([robot.q(), q_place]), others, group(p, "grasp_").check_safety_margin_m) is None:
+        if robot.path_collision(np.stack([robot.q(), q_place]), self._obstacles(),
+                                group(p, "grasp_").check_safety_margin_m) is None:
             res = robot.move_joints(q_place, on_step=self.on_step, timeout_s=timeout)
         else:  # the joint-space swing would dip into the bin: a straight line above it instead
             res = robot.move_line(T_place, on_step=self.on_step, timeout_s=timeout)
@@ -634,7 +638,7 @@ class Episode:
                 if self._taboo(g):
                     continue  # where a grasp just failed, the same grasp would fail again
                 tried += 1
-                planned, why = self.plan_candidate(g, perception.body_of(cap, g.get("instance"), plan.predictions))
+                planned, why = self.plan_candidate(g)
                 if planned is not None:
                     chosen = g
                     break
@@ -805,7 +809,7 @@ class Episode:
                 best = (d, cand)
         tries = ([(best[1], near, plan.predictions)] if best else []) + [(g, cap, predictions)]
         for cand, c, preds in tries:
-            again, _ = self.plan_candidate(cand, perception.body_of(c, cand.get("instance"), preds))  # from here
+            again, _ = self.plan_candidate(cand)  # from where the arm now is
             if again is not None:
                 return c, cand, again, plan.perception_s, plan.planning_s + time.perf_counter() - t0, preds
         return cap, g, planned, plan.perception_s, plan.planning_s + time.perf_counter() - t0, predictions
