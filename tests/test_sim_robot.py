@@ -345,7 +345,7 @@ def test_suction_loses_a_box_too_heavy_for_the_cup(make):
     bid = floor_box(world, mass_kg=mass)
     out = pick(world, robot, bid)
     assert out["held_after_grip"] == bid  # the seal test passes on the flat top ...
-    assert out["held"] is None and robot.attached is None  # ... but update_suction lost it in the lift
+    assert out["held"] is None and robot.attached is None  # ... but update_hold lost it in the lift
     assert out["rise_m"] < 0.02
 
 

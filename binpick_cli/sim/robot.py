@@ -15,11 +15,14 @@ T_flange_from_tcp is a pure translation by the tool length along z.
 
 Motion is simulated, not teleported: joint-space and straight-line moves drive the arm with
 position control and step the world's physics once per world.dt, calling back after every step
-so a monitor can pause the motion. The fingers close, then squeeze with about 10 N (not
-max_force_n: see _SQUEEZE_SPEED_M_S). The suction cup is a fixed constraint created when a ray
-seal test passes, with its force capped at the cup's holding force, and removed when the part
-drifts; the tool's links sit in a collision group of their own (_TOOL_GROUP) so the seal rays,
-which start inside the cup, can skip them.
+so a monitor can pause the motion (and through step_hook after every step this class takes, the
+fingers' included, so the caller's clock sees all of them). The fingers close, then squeeze with
+about 10 N (not max_force_n: see _SQUEEZE_SPEED_M_S); a part touching both is then held by a
+friction-limited constraint of at most 2 mu max_force_n (close_gripper). The suction cup is a fixed
+constraint created when a ray seal test passes, with its force capped at the cup's holding force.
+Both are removed when the part drifts more than hold_max_drift_m (update_hold); the tool's links
+sit in a collision group of their own (_TOOL_GROUP) so the seal rays, which start inside the cup,
+can skip them.
 Everything is deterministic: no global RNG, and IK restarts come from a Generator with a fixed seed.
 """
 

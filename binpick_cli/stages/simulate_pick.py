@@ -193,6 +193,7 @@ def T_world_from_base(p: Any) -> np.ndarray:
 def load(p: Any, model_path: str | Path | None = None, handeye: str | Path | None = None, device: str = "cpu") -> Setup:
     """Load and check the objects, camera, gripper (and that it fits the robot), the network and
     the hand-eye calibration; bad input raises InputError before any simulation."""
+    from binpick_cli.render.scene import BinWorld
     from binpick_cli.sim import robot as robot_mod
     from binpick_cli.stages import render_dataset
 
@@ -205,8 +206,6 @@ def load(p: Any, model_path: str | Path | None = None, handeye: str | Path | Non
     robot_mod.check_fit(gripper, group(p, "robot_"), gp.gripper)
     bin_ = bin_fmt.Bin(tuple(p.bin_size_m), p.bin_wall_thickness_m, "world", np.eye(4))
     # the robot in an empty cell: an unknown URDF or flange link, or home_q that does not fit, fail here
-    from binpick_cli.render.scene import BinWorld
-
     with tempfile.TemporaryDirectory(prefix="binpick-sim-check-") as tmp, \
             BinWorld(p.bin_size_m, p.bin_wall_thickness_m, p.physics_hz, Path(tmp) / "meshes") as world:
         robot_mod.Robot(world, gripper, group(p, "robot_"), T_world_from_base(p), Path(tmp))
@@ -593,6 +592,8 @@ class Episode:
 
     # the loop -----------------------------------------------------------------------------------------
     def run(self, progress: Callable[[dict], None] | None = None) -> dict:
+        """Pick until the bin is empty or a limit ends the episode; self.attempts gets one record per
+        attempt (`progress(record)` after each); returns the episode record."""
         p = self.p
         t_wall = time.perf_counter()
         max_attempts = p.max_attempts or 3 * self.parts_initial
@@ -600,7 +601,7 @@ class Episode:
         first = True
         end = "max_attempts"
         capture_index = 0
-        pending: list[tuple] = []  # (plan, cap, grasps left) for retry next_candidate
+        pending: list[tuple] = []  # (capture, plan, grasps left) for retry next_candidate
         while len(self.attempts) < max_attempts:
             if not self.world.bodies:
                 end = "empty"
