@@ -27,7 +27,7 @@ With poses from predictions pass the same --predictions. --gripper is a built-in
 dataset's coco.json (render-dataset writes it) or --bin. --handeye (with --robot-poses for
 eye-in-hand) adds T_base_from_grasp, the pre-grasp and the controller's quaternion + position.
 --strategy orders the feasible grasps: score, highest, least_occluded or nearest
-(--set reference_point_cam_m=[x,y,z]); under score, instance grasps (S >= 0.92 by Algorithm 2)
+(--set reference_point_cam_m=\\[x,y,z]); under score, instance grasps (S >= 0.92 by Algorithm 2)
 come before the other families' S(g).
 
 Examples:

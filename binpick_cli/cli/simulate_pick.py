@@ -9,26 +9,33 @@ import typer
 
 from binpick_cli.cli import common, console
 
-HELP = """Closed-loop picking in pybullet: a robot arm empties simulated bins with binpick's own
-perception, estimate-pose and rank-grasps, and REPORT_DIR says how often it succeeds, why it
-fails and how long each step takes (paper 002 §4.3-4.4).
+HELP = """Closed-loop picking in pybullet: a robot arm empties simulated bins with
+binpick's own perception, estimate-pose and rank-grasps, and REPORT_DIR says
+how often it succeeds, why it fails and how long each step takes (paper 002
+§4.3-4.4).
 
-Each episode drops --set parts_per_bin=[min,max] parts of --set objects=[...] (render-dataset's
-scene generator) into a bin in front of the Franka Panda of pybullet_data (--set robot_urdf=...
-for another arm) carrying --gripper (a rank-grasps gripper: robotiq_2f85, robotiq_2f140,
-franka_hand, suction_30mm, suction_30mm_long or a YAML; in the default 150 mm deep bin the Panda's
-wrist meets the walls behind short tools like suction_30mm's 100 mm tube: suction_30mm_long). Per attempt: capture from a camera above the bin (or on the wrist:
---set camera_mode=eye_in_hand), perception (oracle: the renderer's masks and keypoints; --model:
-the network), estimate-pose, rank-grasps, IK and a collision-checked path to the pre-grasp, a
-straight approach, grip, lift, hold, transport and release. Success: the part rose >= 5 cm, was
-still held after 2 s and reached the place point. The planner's camera pose comes from --handeye
-(then handeye_error_* are not used) or is the true one off by --set handeye_error_deg=... /
-handeye_error_m=.... --device runs the network (--model) on cpu, cuda or auto.
+Each episode drops --set parts_per_bin=\\[min,max] parts of --set
+objects=\\[...] (render-dataset's scene generator) into a bin in front of the
+Franka Panda of pybullet_data (--set robot_urdf=... for another arm)
+carrying --gripper (a rank-grasps gripper: robotiq_2f85, robotiq_2f140,
+franka_hand, suction_30mm, suction_30mm_long or a YAML; in the default 150
+mm deep bin the Panda's wrist meets the walls behind short tools like
+suction_30mm's 100 mm tube: suction_30mm_long). Per attempt: capture from a
+camera above the bin (or on the wrist: --set camera_mode=eye_in_hand),
+perception (oracle: the renderer's masks and keypoints; --model: the
+network), estimate-pose, rank-grasps, IK and a collision-checked path to the
+pre-grasp, a straight approach, grip, lift, hold, transport and release.
+Success: the part rose >= 5 cm, was still held after 2 s and reached the
+place point. The planner's camera pose comes from --handeye (then
+handeye_error_* are not used) or is the true one off by --set
+handeye_error_deg=... / handeye_error_m=.... --device runs the network
+(--model) on cpu, cuda or auto.
 
-REPORT_DIR gets report.json (success rates with bootstrap 95 % intervals, failures by category,
-timing percentiles, budget violations, picks per simulated hour), attempts.csv, three plots and
-meta.json. Parameters of the sub-stages carry prefixes: robot_, monitor_ (workspace-intrusion
-stop), pose_ (estimate-pose), grasp_ (rank-grasps), infer_; see --print-params.
+REPORT_DIR gets report.json (success rates with bootstrap 95 % intervals,
+failures by category, timing percentiles, budget violations, picks per
+simulated hour), attempts.csv, three plots and meta.json. Parameters of the
+sub-stages carry prefixes: robot_, monitor_ (workspace-intrusion stop),
+pose_ (estimate-pose), grasp_ (rank-grasps), infer_; see --print-params.
 
 Examples:
 
@@ -36,7 +43,7 @@ Examples:
 
   binpick simulate-pick -o sim_report --model data/models/usb_pack.pt --gripper suction_30mm_long
 
-  binpick simulate-pick -o sim_report --gripper robotiq_2f140 --set objects=[soap,tissue,calcium_tablet] --set pose_method=pnp
+  binpick simulate-pick -o sim_report --gripper robotiq_2f140 --set objects=\\[soap,tissue,calcium_tablet] --set pose_method=pnp
 
   binpick simulate-pick -o sim_report --episodes 1 --set monitor_enabled=true --set intruder=true
 """
