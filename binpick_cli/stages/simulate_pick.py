@@ -4,7 +4,7 @@ One episode = one bin: the parts of render-dataset's scene generator (same objec
 drop and settle, render/scene.py) in front of a robot arm (the Franka Panda of pybullet_data by
 default) carrying a tool built from a rank-grasps gripper YAML (sim/robot.py). Each attempt:
 
-  capture (sim/perception.py: RGB + noisy depth from the true camera pose; the planner is given
+  capture (stages/simulate_pick_capture.py: RGB + noisy depth from the true camera pose; the planner is given
   the believed pose, from --handeye or the true one perturbed by handeye_error_deg / _m)
   -> perception (oracle: the renderer's masks and keypoints; model: the network, stages.infer)
   -> estimate-pose -> rank-grasps (grasps in the base frame through the believed hand-eye)
@@ -50,7 +50,7 @@ from binpick_cli.formats import gripper as gripper_fmt
 from binpick_cli.formats import handeye as handeye_fmt
 from binpick_cli.geometry import rotations, transforms
 from binpick_cli.grasp.gripper import ParallelJaw
-from binpick_cli.sim import perception
+from binpick_cli.stages import simulate_pick_capture as perception
 from binpick_cli.sim.monitor import MonitorParams
 from binpick_cli.sim.robot import RobotParams
 from binpick_cli.stages import estimate_pose, infer, rank_grasps

@@ -1,4 +1,5 @@
-"""One capture of the simulated cell and binpick's own perception and planning on it, in memory.
+"""simulate-pick's capture and the perception and planning chain on it, in memory (a stage module:
+it runs estimate-pose, rank-grasps and infer, which sim/ may not import).
 
 capture(): the camera renders the world (RGB, clean depth, body ids); the renderer's ground truth
 gives the annotations of the frame exactly as render-dataset writes them (render/annotate.py), and
