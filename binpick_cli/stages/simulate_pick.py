@@ -4,33 +4,38 @@ One episode = one bin: the parts of render-dataset's scene generator (same objec
 drop and settle, render/scene.py) in front of a robot arm (the Franka Panda of pybullet_data by
 default) carrying a tool built from a rank-grasps gripper YAML (sim/robot.py). Each attempt:
 
-  capture (stages/simulate_pick_capture.py: RGB + noisy depth from the true camera pose; the planner is given
-  the believed pose, from --handeye or the true one perturbed by handeye_error_deg / _m)
+  capture (stages/simulate_pick_capture.py: RGB + noisy depth from the true camera pose; the
+  planner is given the believed pose, from --handeye or the true one perturbed by
+  handeye_error_deg / _m)
   -> perception (oracle: the renderer's masks and keypoints; model: the network, stages.infer)
   -> estimate-pose -> rank-grasps (grasps in the base frame through the believed hand-eye)
-  -> planning: the ranked grasps in order (at most max_candidates): IK of the pre-grasp and the
-     grasp (a parallel jaw also turned 180 deg about its approach, a suction cup at four turns),
-     the joint-space path to the pre-grasp and the approach's own waypoints checked against the bin
-     with the safety margin (rank-grasps' check_safety_margin_m; the parts only the gripper meets,
-     and rank-grasps checked it against the depth: the planner uses no ground truth)
+  -> planning: the ranked grasps in order (at most max_candidates, max_candidates_per_part on one
+     part, none within taboo_radius_m of a grasp that failed since the last pick): IK of the
+     pre-grasp (a parallel jaw also turned 180 deg about its approach, a suction cup at four
+     turns), the joint-space path to it and the approach's own waypoints checked against the bin
+     with the safety margin (rank-grasps' check_safety_margin_m; among the parts only the gripper
+     goes, and rank-grasps checked it against the depth: the planner uses no ground truth)
   -> execution: joint move to the pre-grasp, straight-line approach, grip, straight lift by
-     lift_height_m, hold_s of holding still, transport to the place point, release.
+     lift_height_m, hold_s of holding still, out above the rim, transport to the place point,
+     release, back home. Nothing to pick: with recovery_push the tool pushes a part over.
 
 Success (paper 002 §4.4): the part rose by >= success_lift_m and was still held after hold_s,
 and reached the place point. Failures (paper 002 §4.3) in sim/stats.py FAILURES: no_candidate
 (no feasible grasp), pose_rejected (every pose failed or was rejected by the protective check),
 unreachable (IK failed for every candidate tried), collision_before_contact (the planned path
-collides, or a robot link touched the bin or another part before the grip), missed_grasp (the
-gripper closed or sucked on nothing), gripper_saturation (the jaws closed to their stroke limit),
-slip_during_lift, drop_during_transport, timeout (a motion did not finish in attempt_timeout_s).
+meets the bin, or a robot link touched the bin or another part before the grip, or the approach
+stalled on something), missed_grasp (the cup found no seal), gripper_saturation (the jaws closed
+to their stroke limit: nothing between them), slip_during_lift (lost in the lift or the hold),
+drop_during_transport, timeout (a motion did not finish, e.g. a lift stalled by a caught part).
 
 After a failure the next attempt takes a new capture (paper 003's second attempt) or, with
-retry: next_candidate, the next feasible candidate of the same capture while the scene did not
-change. An episode ends when the bin is empty, after max_consecutive_failures failures in a row,
-or after max_attempts attempts. Timing per attempt: perception and planning are wall seconds of
-binpick's code, execution is simulated seconds of motion (approach to release, the hold test not
-counted). With monitor_enabled a workspace camera stops the arm while something unknown is in the
-workspace (paper 003 §VI, sim/monitor.py); intruder: true moves a block into the workspace.
+retry: next_candidate, the next feasible candidate of the same capture when the failed attempt
+touched nothing. An episode ends when the bin is empty, after max_consecutive_failures failures
+in a row, or after max_attempts attempts. Timing per attempt: perception and planning are wall
+seconds of binpick's code (the render is the sensor's), execution is simulated seconds of all
+the robot did in the attempt but the hold test. With monitor_enabled a workspace camera stops the
+arm while something unknown is in the workspace (paper 003 §VI, sim/monitor.py); intruder: true
+moves a block in beside the place point.
 """
 
 from __future__ import annotations
