@@ -207,6 +207,16 @@ class BinWorld:
         T_world_from_com = transforms.make_T(rotations.matrix_from_quat_xyzw(q), pos)
         return T_world_from_com @ transforms.translation(-body.com_obj)
 
+    def instance_mask(self, body_ids: np.ndarray) -> np.ndarray:
+        """(H,W) uint16 instance mask from a rendered body id image (H,W) int32 (-1 = none): row + 1
+        of self.bodies where a part is seen, 0 for everything else (bin, floor, and any body that is
+        not a part, such as a robot)."""
+        size = max([b.body_id for b in self.bodies] + [int(body_ids.max()), 0]) + 2
+        row_of_body = np.zeros(size, np.uint16)  # body id + 1 -> row + 1, a table lookup
+        for row, body in enumerate(self.bodies):
+            row_of_body[body.body_id + 1] = row + 1
+        return row_of_body[body_ids + 1]
+
     def remove(self, body: Body) -> None:
         self.p.removeBody(body.body_id, physicsClientId=self.client)
         self.bodies.remove(body)

@@ -329,11 +329,7 @@ def render_scene(params: Params, setup: Setup, scene_index: int, seed: int, work
                                                       params.near_m, params.far_m, sc.light)
             instances = [annotate.Instance(b.model_index, T_cam_from_world @ world.T_world_from_obj(b))
                          for b in world.bodies]
-            row_of_body = np.zeros(max(b.body_id for b in world.bodies) + 2 if world.bodies else 1, np.uint16)
-            for row, body in enumerate(world.bodies):
-                row_of_body[body.body_id + 1] = row + 1
-            # body id -> row + 1 by table lookup; static bodies and background (-1) map to 0
-            inst_mask = row_of_body[np.clip(body_seg + 1, 0, len(row_of_body) - 1)]
+            inst_mask = world.instance_mask(body_seg)
             # annotation is Python-heavy, so it stays on this thread: pybullet's calls hold the GIL,
             # and a second thread only gains on GIL-free work (OpenCV, large numpy operations)
             arrays, anns = annotate.annotate(setup.models, setup.cat_ids, instances, inst_mask, depth_clean, setup.K,

@@ -64,6 +64,7 @@ STAGE = "simulate-pick"
 PERCEPTION = ("oracle", "model")
 CAMERA_MODES = ("eye_to_hand", "eye_in_hand")
 RETRY = ("recapture", "next_candidate")
+R_DOWN = np.diag([1.0, -1.0, -1.0])  # a tool frame whose approach (z) points straight down, x along world x
 GROUPS: dict[str, type] = {"robot_": RobotParams, "monitor_": MonitorParams, "pose_": estimate_pose.Params,
                            "grasp_": rank_grasps.Params, "infer_": infer.Params}
 
@@ -284,8 +285,18 @@ class Episode:
         self.clock = _Clock(self.world.dt)
         self.robot = Robot(self.world, setup.gripper, group(p, "robot_"), setup.T_world_from_base, work_dir)
         self.T_base_from_world = transforms.invert(setup.T_world_from_base)
-        self.believed_error = (p.handeye_error_deg, p.handeye_error_m)
+        # the component parameters, built once (each group() call builds and checks a dataclass)
+        self.pose_p, self.grasp_p, self.infer_p = group(p, "pose_"), group(p, "grasp_"), group(p, "infer_")
+        self.margin_m = self.grasp_p.check_safety_margin_m
+        self.home_q = np.asarray(group(p, "robot_").home_q)
+        self.models = {m.name: m for m in sc.models}
+        # what the planner checks the arm against: the bin, whose model it knows. The parts it knows only
+        # as seen (rank-grasps checked the gripper among them against the depth); their true bodies are
+        # the simulator's ground truth, which no real planner has
+        self.bin_ids = [b for k, b in self.world.static_ids.items() if k != "floor"]
+        self.transport_z = self.world.bin_floor_z + setup.bin.inner_size_m[2] + p.transport_clearance_m
         floor = np.array([0.0, 0.0, self.world.bin_floor_z])
+        # the fixed camera (eye_to_hand), and the overview pose the wrist camera goes to (eye_in_hand)
         self.T_world_from_cam_fixed = _look_down(floor + [0.0, 0.0, p.camera_height_m], floor)
         self._he_rng = np.random.default_rng([seed, index, 7])
         self.T_flange_from_cam = transforms.make_T(None, p.wrist_camera_offset_m)
@@ -314,7 +325,6 @@ class Episode:
         self.verdict: str | None = None
         self.robot.step_hook = self._tick
         self.attempts: list[dict] = []
-        self.last_hit = ""  # what the last planned path hit, for the record
         self.failed_at: list[np.ndarray] = []  # world positions of grasps that failed since the last success
         self.image_id = 0
 
@@ -334,11 +344,12 @@ class Episode:
     def _believed(self) -> tuple[np.ndarray | None, np.ndarray | None]:
         p, he = self.p, self.setup.handeye
         if p.camera_mode == "eye_in_hand":
-            T = handeye_fmt.transform(he) if he is not None else _perturbed(self.T_flange_from_cam, *self.believed_error, self._he_rng)
-            return T, None
-        T_true = self.T_base_from_world @ self.T_world_from_cam_fixed
-        T = handeye_fmt.transform(he) if he is not None else _perturbed(T_true, *self.believed_error, self._he_rng)
-        return None, T
+            true = self.T_flange_from_cam
+        else:
+            true = self.T_base_from_world @ self.T_world_from_cam_fixed
+        T = handeye_fmt.transform(he) if he is not None else _perturbed(true, p.handeye_error_deg, p.handeye_error_m,
+                                                                         self._he_rng)
+        return (T, None) if p.camera_mode == "eye_in_hand" else (None, T)
 
     def _tick(self) -> None:
         """After every physics step (the robot's own, through its step_hook, and this class's): the
@@ -383,15 +394,15 @@ class Episode:
     def _move_camera_to(self, T_world_from_cam: np.ndarray) -> bool:
         """eye_in_hand: bring the wrist camera to a capture pose, turned about its optical axis by
         0, 90, 180 or 270 deg (the first the arm reaches without the tool, which rides beside the
-        camera, meeting the bin or a part); False when none is reachable."""
-        margin = group(self.p, "grasp_").check_safety_margin_m
+        camera, meeting the bin); False when none is reachable."""
+        margin = self.margin_m
         for turn in (0.0, np.pi / 2, np.pi, 3 * np.pi / 2):
             T_cam = T_world_from_cam @ transforms.make_T(rotations.matrix_from_axis_angle([0.0, 0.0, 1.0], turn))
             T_world_from_tcp = T_cam @ transforms.invert(self.T_flange_from_cam) @ self.robot.T_flange_from_tcp
             q = self.robot.ik(T_world_from_tcp)
-            if q is None or self.robot.path_collision(q[None], self._obstacles(), margin) is not None:
+            if q is None or self.robot.path_collision(q[None], self.bin_ids, margin) is not None:
                 continue
-            if self.robot.path_collision(np.stack([self.robot.q(), q]), self._obstacles(), margin) is None:
+            if self.robot.path_collision(np.stack([self.robot.q(), q]), self.bin_ids, margin) is None:
                 res = self.robot.move_joints(q, on_step=self.on_step, timeout_s=self.p.attempt_timeout_s)
             else:  # a joint-space swing would sweep the tool through the bin: a straight line instead
                 res = self.robot.move_line(T_world_from_tcp, on_step=self.on_step, timeout_s=self.p.attempt_timeout_s)
@@ -399,47 +410,47 @@ class Episode:
         return False
 
     def capture(self):
-        sc, p = self.setup.scene, self.p
-        if p.camera_mode == "eye_in_hand":
-            floor = np.array([0.0, 0.0, self.world.bin_floor_z])
-            self._move_camera_to(_look_down(floor + [0.0, 0.0, p.camera_height_m], floor))
+        p = self.p
+        if p.camera_mode == "eye_in_hand":  # the wrist camera to the overview pose of the fixed camera
+            self._move_camera_to(self.T_world_from_cam_fixed)
+        return self._capture_here()
+
+    def _capture_here(self):
+        """(capture from where the camera is now, the believed T_base_from_cam it was taken with)."""
+        sc = self.setup.scene
         T_true, T_base_from_cam = self._camera_now()
-        T_believed_world = self.setup.T_world_from_base @ T_base_from_cam
         cap = perception.capture(self.world, sc.models, sc.cat_ids, sc.K, sc.width_px, sc.height_px, T_true,
-                                 T_believed_world, self.image_id, self.setup.rd_params, sc.camera, self.rng)
+                                 self.setup.T_world_from_base @ T_base_from_cam, self.image_id, self.setup.rd_params,
+                                 sc.camera, self.rng)
         self.image_id += 1
         return cap, T_base_from_cam
+
+    def _plan(self, cap, T_base_from_cam: np.ndarray):
+        """Perception, estimate-pose and rank-grasps on a capture (stages/simulate_pick_capture.py)."""
+        return perception.plan(cap, self.setup.scene.categories, self.models, self.pose_p, self.grasp_p,
+                               self.setup.gripper, self.setup.bin, T_base_from_cam, self.seed, self.setup.net,
+                               self.infer_p)
 
     def perceive_and_plan(self):
         t0 = time.perf_counter()
         cap, T_base_from_cam = self.capture()
         capture_s = time.perf_counter() - t0
-        models = {m.name: m for m in self.setup.scene.models}
-        plan = perception.plan(cap, self.setup.scene.categories, models, group(self.p, "pose_"),
-                               group(self.p, "grasp_"), self.setup.gripper, self.setup.bin, T_base_from_cam,
-                               self.seed, self.setup.net, group(self.p, "infer_"))
-        return cap, plan, capture_s
+        return cap, self._plan(cap, T_base_from_cam), capture_s
 
     # planning -----------------------------------------------------------------------------------------
     def _turns(self) -> list[float]:
         return [0.0, np.pi] if isinstance(self.setup.gripper, ParallelJaw) else [0.0, np.pi / 2, np.pi, 3 * np.pi / 2]
 
-    def _obstacles(self) -> list[int]:
-        """What the planner checks the arm against: the bin, whose model it knows. The parts it knows
-        only as seen (rank-grasps checked the gripper among them against the depth); the true
-        bodies would be the simulator's ground truth, which no real planner has."""
-        return [b for k, b in self.world.static_ids.items() if k != "floor"]
-
-    def plan_candidate(self, g: dict) -> tuple[dict | None, str | None]:
-        """IK and path check of one ranked grasp: ({q_pre, q_grasp, T_grasp, T_pre, turn}, None) or
-        (None, failure). The arm's joint path to the pre-grasp and on along the approach is checked
+    def plan_candidate(self, g: dict) -> tuple[dict | None, str | None, str | None]:
+        """IK and path check of one ranked grasp: ({q_pre, q_grasp, T_grasp, T_pre, turn}, None, None)
+        or (None, failure, what the last planned path hit). The arm's joint path to the pre-grasp and on along the approach is checked
         against the bin with the safety margin: rank-grasps checked the gripper, this checks the
         arm behind it."""
         T_wb = self.setup.T_world_from_base
         T_grasp = T_wb @ np.asarray(g["T_base_from_grasp"], np.float64)
         T_pre = T_wb @ np.asarray(g["T_base_from_pregrasp"], np.float64)
-        margin = group(self.p, "grasp_").check_safety_margin_m
-        failure = "unreachable"
+        margin = self.margin_m
+        failure, hit_what = "unreachable", None
         if isinstance(self.setup.gripper, ParallelJaw) and g["extra"].get("opening_m") is not None:
             self.robot.set_opening(g["extra"]["opening_m"])  # the jaws travel at the grasp's opening
         for turn in self._turns():
@@ -451,15 +462,16 @@ class Episode:
             if line is None:
                 continue
             q_grasp = line[-1]
-            hit = self.robot.path_collision(np.stack([self.robot.q(), q_pre]), self._obstacles(), margin)
+            hit = self.robot.path_collision(np.stack([self.robot.q(), q_pre]), self.bin_ids, margin)
             if hit is None:
-                hit = self.robot.path_collision(line, self._obstacles(), margin)
+                hit = self.robot.path_collision(line, self.bin_ids, margin)
             if hit is not None:
                 failure = "collision_before_contact"
-                self.last_hit = f"{hit['link']} with {self._body_name(hit['body'])} (planned)"
+                hit_what = f"{hit['link']} with {self._body_name(hit['body'])} (planned)"
                 continue
-            return {"q_pre": q_pre, "q_grasp": q_grasp, "T_grasp": T_grasp @ Rz, "T_pre": T_pre @ Rz, "turn": turn}, None
-        return None, failure
+            return ({"q_pre": q_pre, "q_grasp": q_grasp, "T_grasp": T_grasp @ Rz, "T_pre": T_pre @ Rz, "turn": turn},
+                    None, None)
+        return None, failure, hit_what
 
     # execution ----------------------------------------------------------------------------------------
     def execute(self, g: dict, planned: dict, target: int | None) -> dict:
@@ -472,25 +484,22 @@ class Episode:
         hold_time = 0.0
         timeout = p.attempt_timeout_s
         part_ids = {b.body_id for b in world.bodies}
-        bin_ids = {b for k, b in world.static_ids.items() if k != "floor"}
-
-        def motion(res: dict) -> bool:
-            out["stops"] += self._stops(res)
-            return bool(res["reached"])
+        bin_ids = set(self.bin_ids)
 
         def finish(failure: str | None, phase: str | None) -> dict:
             out["failure"], out["phase"] = failure, phase
             out["hold_test_s"] = hold_time
             if robot.holding() is not None or robot.attached is not None:
                 self._release()
-            out["stops"] += self._stops(robot.move_joints(np.asarray(group(p, "robot_").home_q), on_step=self.on_step,
-                                                          timeout_s=timeout))
+            out["stops"] += self._stops(robot.move_joints(self.home_q, on_step=self.on_step, timeout_s=timeout))
             return out
 
         parallel = isinstance(self.setup.gripper, ParallelJaw)
         if parallel:
             robot.open_gripper(g["extra"].get("opening_m"))
-        if not motion(robot.move_joints(planned["q_pre"], on_step=self.on_step, timeout_s=timeout)):
+        res = robot.move_joints(planned["q_pre"], on_step=self.on_step, timeout_s=timeout)
+        out["stops"] += self._stops(res)
+        if not res["reached"]:
             return finish("timeout", "to_pregrasp")
         res = robot.move_line(planned["T_grasp"], on_step=self.on_step, timeout_s=timeout)
         out["stops"] += self._stops(res)
@@ -520,6 +529,7 @@ class Episode:
             return finish("missed_grasp", "grip")
         out["held_body"] = held
         z0 = world.p.getBasePositionAndOrientation(held, physicsClientId=world.client)[0][2]
+
         def still_held() -> bool:
             # the cup's seal or the jaws' grip (sim/robot.py) lets go once the part drifts in the tool
             return robot.attached == held
@@ -552,10 +562,9 @@ class Episode:
             return finish("slip_during_lift", "hold")
         # out of the bin: straight up until the TCP is transport_clearance_m above the rim, so the part
         # hanging from the tool clears the walls on the way to the place point
-        rim_z = self.world.bin_floor_z + self.setup.bin.inner_size_m[2]
         T_out = robot.T_world_from_tcp()
-        if T_out[2, 3] < rim_z + p.transport_clearance_m:
-            T_out[2, 3] = rim_z + p.transport_clearance_m
+        if T_out[2, 3] < self.transport_z:
+            T_out[2, 3] = self.transport_z
             res = robot.move_line(T_out, on_step=self.on_step, timeout_s=timeout)
             out["stops"] += self._stops(res)
             if not still_held():
@@ -563,7 +572,7 @@ class Episode:
         # the part keeps the orientation it was lifted in where the arm allows (turning it in the jaws
         # changes the load on the grip), else the tool points straight down
         q_place = T_place = None
-        for R in (planned["T_grasp"][:3, :3], np.diag([1.0, -1.0, -1.0])):
+        for R in (planned["T_grasp"][:3, :3], R_DOWN):
             T_place = transforms.make_T(R, p.place_xyz_m)
             q_place = robot.ik(T_place)
             if q_place is not None:
@@ -572,8 +581,7 @@ class Episode:
             return finish("unreachable", "transport")
         if self.monitor is not None:
             self.monitor.robot_bodies.append(held)  # the part in the tool is known, not an intruder
-        if robot.path_collision(np.stack([robot.q(), q_place]), self._obstacles(),
-                                group(p, "grasp_").check_safety_margin_m) is None:
+        if robot.path_collision(np.stack([robot.q(), q_place]), self.bin_ids, self.margin_m) is None:
             res = robot.move_joints(q_place, on_step=self.on_step, timeout_s=timeout)
         else:  # the joint-space swing would dip into the bin: a straight line above it instead
             res = robot.move_line(T_place, on_step=self.on_step, timeout_s=timeout)
@@ -585,8 +593,9 @@ class Episode:
         if not res["reached"]:
             return finish("timeout", "transport")
         self._release()
-        if held in {b.body_id for b in world.bodies}:
-            world.remove(next(b for b in world.bodies if b.body_id == held))
+        body = next((b for b in world.bodies if b.body_id == held), None)
+        if body is not None:  # placed: out of the cell
+            world.remove(body)
         return finish(None, None)
 
     def _release(self) -> None:
@@ -644,13 +653,13 @@ class Episode:
                 if self._taboo(g):
                     continue  # where a grasp just failed, the same grasp would fail again
                 tried += 1
-                planned, why = self.plan_candidate(g)
+                planned, why, hit_what = self.plan_candidate(g)
                 if planned is not None:
                     chosen = g
                     break
                 reasons.append(why)
-                if why == "collision_before_contact":
-                    hits.append(self.last_hit)
+                if hit_what is not None:
+                    hits.append(hit_what)
                 if key is not None:
                     per_part[key] = per_part.get(key, 0) + 1
             # a reused capture's rank-grasps time was counted with its first attempt
@@ -729,8 +738,9 @@ class Episode:
         """Recovery when a capture gives nothing to pick (a part on its edge, leaning on a wall, in
         a corner the arm cannot reach): the tool, pointing down, pushes the perceived instance
         whose top is highest by push_distance_m, 12 mm below its top, across its thinnest
-        horizontal extent towards the bin's centre, so it falls flat or away from the wall. Everything from perception: the instance
-        masks and the depth through the believed camera pose. Returns what was done, or None."""
+        horizontal extent towards the bin's centre, so it falls flat or away from the wall.
+        Everything from perception: the instance masks and the depth through the believed camera
+        pose. Returns what was done, or None."""
         from binpick_cli.formats.label_set import mask_of
         from binpick_cli.geometry import camera as cam_geom
 
@@ -761,9 +771,7 @@ class Episode:
         # through where the part was
         back = float(np.min(pts[:, :2] @ d - best[:2] @ d))
         start = np.array([*(best[:2] + (back - 0.02) * d), z])
-        R_down = np.diag([1.0, -1.0, -1.0])
-        rim_z = self.world.bin_floor_z + self.setup.bin.inner_size_m[2] + p.transport_clearance_m
-        above = transforms.make_T(R_down, [start[0], start[1], rim_z])
+        above = transforms.make_T(R_DOWN, [start[0], start[1], self.transport_z])
         q = robot.ik(above)
         out = {"kind": "push", "point_m": [float(v) for v in best], "direction": [float(d[0]), float(d[1])], "done": False}
         if q is None:
@@ -774,12 +782,13 @@ class Episode:
         timeout = p.attempt_timeout_s
         if robot.move_joints(q, on_step=self.on_step, timeout_s=timeout)["reached"]:
             end = start + np.array([*(p.push_distance_m * d), 0.0])
-            down = robot.move_line(transforms.make_T(R_down, start), on_step=self.on_step, timeout_s=timeout)
+            down = robot.move_line(transforms.make_T(R_DOWN, start), on_step=self.on_step, timeout_s=timeout)
             # "done": the tool got down beside the part and through the push (a part in the way stalls it)
-            push = robot.move_line(transforms.make_T(R_down, end), on_step=self.on_step, timeout_s=timeout)
+            push = robot.move_line(transforms.make_T(R_DOWN, end), on_step=self.on_step, timeout_s=timeout)
             out["done"] = bool(down["reached"] and push["reached"])
-            robot.move_line(transforms.make_T(R_down, [end[0], end[1], rim_z]), on_step=self.on_step, timeout_s=timeout)
-        robot.move_joints(np.asarray(group(p, "robot_").home_q), on_step=self.on_step, timeout_s=timeout)
+            robot.move_line(transforms.make_T(R_DOWN, [end[0], end[1], self.transport_z]), on_step=self.on_step,
+                            timeout_s=timeout)
+        robot.move_joints(self.home_q, on_step=self.on_step, timeout_s=timeout)
         if isinstance(self.setup.gripper, ParallelJaw):
             robot.open_gripper()
         return out
@@ -792,20 +801,13 @@ class Episode:
         p = self.p
         centre = planned["T_grasp"][:3, 3]
         # no closer than keeps the tool's tip above the pre-grasp: the camera rides behind the tool
-        pre = group(p, "grasp_").check_pre_grasp_distance_m
+        pre = self.grasp_p.check_pre_grasp_distance_m
         reach = self.robot.T_flange_from_tcp[2, 3] - self.T_flange_from_cam[2, 3] + pre + 0.02
         eye = centre + np.array([0.0, 0.0, max(p.active_distance_m, reach)])
         if not self._move_camera_to(_look_down(eye, centre)):
             return cap, g, planned, 0.0, 0.0, predictions
-        T_true, T_base_from_cam = self._camera_now()
-        sc = self.setup.scene
-        near = perception.capture(self.world, sc.models, sc.cat_ids, sc.K, sc.width_px, sc.height_px, T_true,
-                                  self.setup.T_world_from_base @ T_base_from_cam, self.image_id, self.setup.rd_params,
-                                  sc.camera, self.rng)
-        self.image_id += 1
-        plan = perception.plan(near, sc.categories, {m.name: m for m in sc.models}, group(p, "pose_"),
-                               group(p, "grasp_"), self.setup.gripper, self.setup.bin, T_base_from_cam, self.seed,
-                               self.setup.net, group(p, "infer_"))
+        near, T_base_from_cam = self._capture_here()
+        plan = self._plan(near, T_base_from_cam)
         t0 = time.perf_counter()
         T_wb = self.setup.T_world_from_base
         best = None
@@ -815,7 +817,7 @@ class Episode:
                 best = (d, cand)
         tries = ([(best[1], near, plan.predictions)] if best else []) + [(g, cap, predictions)]
         for cand, c, preds in tries:
-            again, _ = self.plan_candidate(cand)  # from where the arm now is
+            again, _, _ = self.plan_candidate(cand)  # from where the arm now is
             if again is not None:
                 return c, cand, again, plan.perception_s, plan.planning_s + time.perf_counter() - t0, preds
         return cap, g, planned, plan.perception_s, plan.planning_s + time.perf_counter() - t0, predictions

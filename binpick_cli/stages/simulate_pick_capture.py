@@ -40,7 +40,6 @@ class Capture:
     frame: dataset_fmt.Frame
     annotations: list[dict]  # ground truth, as render-dataset's coco.json has them
     rows_body: list[int]
-    T_world_from_cam_true: np.ndarray
 
 
 @dataclasses.dataclass
@@ -69,11 +68,7 @@ def capture(world, models: list[object_model.ObjectModel], cat_ids: dict, K: np.
                                               rd_params.far_m)
     T_cam_from_world = transforms.invert(T_world_from_cam_true)
     instances = [annotate.Instance(b.model_index, T_cam_from_world @ world.T_world_from_obj(b)) for b in world.bodies]
-    row_of_body = np.zeros(max([b.body_id for b in world.bodies] + [int(body_seg.max()), 0]) + 2, np.uint16)
-    for row, body in enumerate(world.bodies):
-        row_of_body[body.body_id + 1] = row + 1
-    # robot links, the intruder and the bin map to 0 (background) like everything that is not a part
-    inst_mask = row_of_body[np.clip(body_seg + 1, 0, len(row_of_body) - 1)]
+    inst_mask = world.instance_mask(body_seg)  # robot links and the intruder are background, as the bin
     arrays, anns = annotate.annotate(models, cat_ids, instances, inst_mask, depth_clean, K, image_id,
                                      rd_params.min_visib_fract, rd_params.low_visibility, rd_params.kpt_occlusion_tol_m)
     depth = sensor.noisy_depth(depth_clean, K, render_dataset.depth_noise(rd_params, camera), rng)
@@ -81,7 +76,7 @@ def capture(world, models: list[object_model.ObjectModel], cat_ids: dict, K: np.
                               T_world_from_cam=T_world_from_cam_believed, **arrays)
     image = {"id": image_id, "file_name": f"rgb/{image_id:06d}.png", "width": width_px, "height": height_px,
              "K": K.tolist(), "T_world_from_cam": T_world_from_cam_believed.tolist()}
-    return Capture(image, rgb, frame, anns, [b.body_id for b in world.bodies], T_world_from_cam_true)
+    return Capture(image, rgb, frame, anns, [b.body_id for b in world.bodies])
 
 
 def categories_match(model_categories: list[dict], categories: list[dict]) -> list[str]:
