@@ -38,9 +38,10 @@ HERE = Path(__file__).resolve().parent
 REPO = HERE.parent
 sys.path.insert(0, str(REPO))
 
+from binpick_cli.report.paper import TABLE2_MULTI_TASK  # noqa: E402
+
 RESULTS = HERE / "results" / "network.json"
-PAPER_TABLE1 = {"bbox": {"P": 0.953, "R": 0.952, "mAP50": 0.954}, "segm": {"P": 0.871, "R": 0.872, "mAP50": 0.800},
-                "keypoints": {"P": 0.901, "R": 0.864, "mAP50": 0.926}}
+PAPER_TABLE1 = TABLE2_MULTI_TASK  # the multi-task row over both sides (paper 000 Tables 1 and 2)
 GOALS = {"bbox": 0.97, "segm": 0.90, "keypoints": 0.95}
 
 

@@ -68,6 +68,12 @@ def test_golden_pose_metrics_file():
     pin = golden["objects"][1]
     assert pin["re_median_deg"] == pytest.approx(2.0, abs=1e-9) and pin["symmetric"] is True
     assert pin["normal_median_deg"] == pytest.approx(2.0, abs=1e-9)
+    # two paired poses: te 5 mm and 0 (a symmetric flip), normals off by 0 and 2 deg
+    assert o["te_std_m"] == pytest.approx(0.0025, abs=1e-12)
+    assert o["normal_std_deg"] == pytest.approx(1.0, abs=1e-9)
+    t, rate = golden["curves"]["thresholds_m"], golden["curves"]["all"]
+    assert t[0] == 0.0 and t[-1] == pytest.approx(0.1) and len(rate) == len(t)
+    assert all(b >= a for a, b in zip(rate, rate[1:])) and rate[-1] == pytest.approx(2 / 3)  # 2 of 3 targets posed
 
 
 def test_round_trip(tmp_path):
@@ -91,6 +97,9 @@ def test_round_trip(tmp_path):
     (lambda d: d["objects"][1].update(symmetric="yes"), "objects[1].symmetric"),
     (lambda d: d.update(objects={}), "objects"),
     (lambda d: d["overall"].update(failures={"x": "1"}), "overall.failures"),
+    (lambda d: d["overall"].update(te_std_m=-1.0), "overall.te_std_m"),
+    (lambda d: d["curves"].update(all=[0.5]), "curves.all"),
+    (lambda d: d["curves"].update(thresholds_m=[0.1, 0.0]), "curves.thresholds_m"),
 ])
 def test_rejections_name_the_field(tmp_path, mutate, field):
     doc = copy.deepcopy(_golden_case())

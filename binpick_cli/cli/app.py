@@ -35,7 +35,7 @@ def _root(version: bool = typer.Option(False, "--version", callback=_version, is
 
 def _register() -> None:
     from binpick_cli.cli import annotate_convert, estimate_pose, evaluate, infer, render_dataset, train
-    from binpick_cli.cli import calibrate_handeye, rank_grasps, simulate_pick
+    from binpick_cli.cli import calibrate_handeye, rank_grasps, report, simulate_pick
 
     render_dataset.register(app)
     annotate_convert.register(app)
@@ -46,6 +46,7 @@ def _register() -> None:
     calibrate_handeye.register(app)
     rank_grasps.register(app)
     simulate_pick.register(app)
+    report.register(app)
 
 
 _register()

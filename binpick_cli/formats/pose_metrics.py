@@ -12,7 +12,9 @@ BOP results CSV; FORMATS.md has the field table.
            te_median_m, te_mean_m, re_median_deg, re_mean_deg, normal_median_deg, normal_mean_deg,
            add_mean_m, adds_mean_m, mssd_median_m, mspd_median_px,       # over matched poses
            auc_add, auc_adds, auc, within_diameter_fraction,             # over targets (miss = fail)
-           AR_MSSD, AR_MSPD, AR}                                         # BOP'19 recalls over targets
+           AR_MSSD, AR_MSPD, AR,                                         # BOP'19 recalls over targets
+           te_std_m, re_std_deg, normal_std_deg}                         # optional (paper 000 Table 4's ±)
+  curves: {thresholds_m: [T], all: [T], <object>: [T]}                  # optional: pass rate vs ADD(-S)
 
 Errors are non-negative numbers or null (no matched pose); rates are in [0, 1] or null (no target).
 Metres and degrees, pixels for MSPD.
@@ -33,6 +35,7 @@ SOURCES = ("poses", "bop_csv")
 COUNTS = ("targets", "estimates", "matched", "misses", "false_positives", "failed", "ignored")
 ERRORS = ("te_median_m", "te_mean_m", "re_median_deg", "re_mean_deg", "normal_median_deg", "normal_mean_deg",
           "add_mean_m", "adds_mean_m", "mssd_median_m", "mspd_median_px")
+STDS = ("te_std_m", "re_std_deg", "normal_std_deg")  # optional: files written before they existed lack them
 RATES = ("auc_add", "auc_adds", "auc", "within_diameter_fraction", "AR_MSSD", "AR_MSPD", "AR")
 
 
@@ -59,6 +62,10 @@ def _group(g: Any, source: str | Path, where: str) -> None:
         if key not in g:
             raise InputError("missing", file=source, field=f"{where}.{key}")
         if g[key] is not None and not (is_number(g[key]) and g[key] >= 0):
+            raise InputError(f"expected a non-negative number or null, got {g[key]!r}", file=source,
+                             field=f"{where}.{key}")
+    for key in STDS:
+        if g.get(key) is not None and not (is_number(g[key]) and g[key] >= 0):
             raise InputError(f"expected a non-negative number or null, got {g[key]!r}", file=source,
                              field=f"{where}.{key}")
     for key in RATES:
@@ -97,8 +104,26 @@ def validate(doc: Any, source: str | Path) -> dict:
                     raise InputError("expected a positive number (metres)", file=source, field=f"{where}.diameter_m")
                 if not isinstance(g.get("symmetric"), bool):
                     raise InputError("expected true or false", file=source, field=f"{where}.symmetric")
+    if "curves" in doc:
+        _curves(doc["curves"], source)
     check_warnings(doc, source)
     return doc
+
+
+def _curves(curves: Any, source: str | Path) -> None:
+    """Optional accuracy-threshold curves: thresholds_m (T,) increasing from 0, and per group name
+    (all, object names) the pass rate (T,) in [0, 1]."""
+    if not isinstance(curves, dict):
+        raise InputError("expected a mapping", file=source, field="curves")
+    t = curves.get("thresholds_m")
+    if not (isinstance(t, list) and len(t) >= 2 and all(is_number(x) for x in t)
+            and all(b > a for a, b in zip(t, t[1:]))):
+        raise InputError("expected an increasing list of at least 2 numbers", file=source, field="curves.thresholds_m")
+    for name, v in curves.items():
+        if name == "thresholds_m":
+            continue
+        if not (isinstance(v, list) and len(v) == len(t) and all(is_number(x) and 0.0 <= x <= 1.0 for x in v)):
+            raise InputError(f"expected {len(t)} numbers in [0, 1]", file=source, field=f"curves.{name}")
 
 
 def load(path: str | Path) -> dict:

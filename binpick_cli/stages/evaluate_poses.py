@@ -235,7 +235,7 @@ def _stat(values: list[float], how: str) -> float | None:
     v = [x for x in values if x is not None]
     if not v:
         return None
-    r = float(np.median(v) if how == "median" else np.mean(v))
+    r = float({"median": np.median, "mean": np.mean, "std": np.std}[how](v))
     return r if np.isfinite(r) else None  # e.g. MSPD of a pose with points on the camera plane
 
 
@@ -262,6 +262,9 @@ def _group(gts: list[dict], ests: list[dict], params: PoseParams) -> dict:
         "te_median_m": _stat(err["te"], "median"), "te_mean_m": _stat(err["te"], "mean"),
         "re_median_deg": _stat(err["re"], "median"), "re_mean_deg": _stat(err["re"], "mean"),
         "normal_median_deg": _stat(err["normal"], "median"), "normal_mean_deg": _stat(err["normal"], "mean"),
+        # population standard deviations: paper 000 Table 4 reports mean ± std
+        "te_std_m": _stat(err["te"], "std"), "re_std_deg": _stat(err["re"], "std"),
+        "normal_std_deg": _stat(err["normal"], "std"),
         "add_mean_m": _stat(err["add"], "mean"), "adds_mean_m": _stat(err["adds"], "mean"),
         "mssd_median_m": _stat(err["mssd"], "median"), "mspd_median_px": _stat(err["mspd"], "median"),
         "auc_add": pe.accuracy_auc(add, params.auc_max_m) if n else None,
@@ -328,6 +331,7 @@ def compute(cases: list[Case], models: dict[str, Model], params: PoseParams, sou
     doc = {"schema": pm_fmt.SCHEMA, "schema_version": pm_fmt.SCHEMA_VERSION, "source": source,
            "images": len(cases), "params": params_mod.to_dict(params),
            "overall": _group(gt_recs, est_recs, params), "classes": classes, "objects": objects,
+           "curves": {k: [float(x) for x in v] for k, v in curves.items()},
            "warnings": list(warnings or [])}
     return PoseEvaluation(metrics=doc, curves=curves)
 
