@@ -219,6 +219,10 @@ def test_params_select_what_is_shown(run_dir, tmp_path):
     assert "dataset_preview_000000.png" in names and "dataset_preview_000001.png" not in names
     assert not any(n.startswith("grasps_overlay") for n in names)
     assert "<title>cell 3</title>" in _text(out)
+    # an input set to "" is left out, though its file is there (e.g. a train run of an older model)
+    page = stage.run(run_dir, out, stage.Params(train_run=""))
+    assert "model_losses.png" not in {f.name for f in page.figures()}
+    assert "No training run in this folder" in _text(out)
 
 
 def test_rerun_replaces_the_outputs(run_dir, tmp_path):

@@ -39,7 +39,7 @@ TASKS = (("bbox", "Box"), ("segm", "Mask"), ("keypoints", "Keypoint"))
 @dataclasses.dataclass(frozen=True)
 class Params:
     title: str = "binpick run report"
-    # inputs, relative to RUN_DIR (pipelines/demo.mk's layout)
+    # inputs, relative to RUN_DIR (pipelines/demo.mk's layout); "" leaves that input out
     dataset: str = "dataset"  # render-dataset output (coco.json, preview/)
     eval_dataset: str = "splits/val"  # the held-out set infer, evaluate, estimate-pose and rank-grasps ran on
     train_dataset: str = "splits/train"
@@ -88,9 +88,6 @@ class Inputs:
     sim_plots: dict[str, Path] = dataclasses.field(default_factory=dict)
     read: list[Path] = dataclasses.field(default_factory=list)
 
-    def path(self, rel: str) -> Path:
-        return self.run_dir / rel
-
 
 def gather(run_dir: str | Path, p: Params) -> Inputs:
     """Load what RUN_DIR holds, each file through its format module (bad files raise InputError)."""
@@ -109,46 +106,46 @@ def gather(run_dir: str | Path, p: Params) -> Inputs:
         raise InputError("expected the folder of a pipeline run", file=run_dir, field="RUN_DIR")
     inp = Inputs(run_dir, p)
 
-    def load(rel: str, loader: Callable[[Path], Any]) -> Any:
-        f = inp.path(rel)
-        if not f.is_file():
+    def at(rel: str, *parts: str) -> Path | None:
+        """RUN_DIR/rel/parts, or None for an input left out (rel "")."""
+        return run_dir.joinpath(rel, *parts) if rel else None
+
+    def load(f: Path | None, loader: Callable[[Path], Any]) -> Any:
+        if f is None or not f.is_file():
             return None
         inp.read.append(f)
         return loader(f)
 
-    inp.dataset = load(f"{p.dataset}/coco.json", dataset_fmt.load_coco)
+    def pngs(folder: Path | None, pattern: str) -> list[Path]:
+        return sorted(folder.glob(pattern)) if folder is not None and folder.is_dir() else []
+
+    inp.dataset = load(at(p.dataset, "coco.json"), dataset_fmt.load_coco)
     for split, rel in (("train", p.train_dataset), ("val", p.eval_dataset)):
-        doc = load(f"{rel}/coco.json", dataset_fmt.load_coco)
+        doc = load(at(rel, "coco.json"), dataset_fmt.load_coco)
         if doc is not None:
             inp.splits[split] = doc
-    preview_dir = inp.path(p.dataset) / "preview"
-    inp.previews = sorted(preview_dir.glob("*.png"))[: p.preview_images] if preview_dir.is_dir() else []
-    inp.read += inp.previews
-    inp.train_meta = load(f"{p.train_run}/meta.json", lambda f: validate_meta(read_document(f), f))
-    inp.train_rows = load(f"{p.train_run}/results.csv", _read_results_csv)
-    if inp.path(p.predictions).is_file():
-        meta = predictions_fmt.meta_path(inp.path(p.predictions))
-        inp.predictions_meta = load(str(meta.relative_to(run_dir)), _read_predictions_meta)
-    inp.metrics = load(p.metrics, metrics_fmt.load)
-    pr_dir = inp.path(p.detection_plots)
-    inp.pr_plots = sorted(pr_dir.glob("pr_*.png")) if pr_dir.is_dir() else []
-    inp.read += inp.pr_plots
-    inp.poses = load(p.poses, poses_fmt.load)
-    inp.pose_metrics = load(p.pose_metrics, pm_fmt.load)
-    inp.grasps = load(p.grasps, grasps_fmt.load)
-    ov_dir = inp.path(p.grasp_overlays)
-    if inp.grasps is not None and ov_dir.is_dir():
-        for im in inp.grasps["images"][: p.grasp_images]:
-            f = ov_dir / f"{int(im['image_id']):06d}.png"
-            if f.is_file():
-                inp.overlays[int(im["image_id"])] = f
-                inp.read.append(f)
-    inp.sim = load(f"{p.sim}/report.json", sim_fmt.load)
-    for name in ("cycle_time_hist.png", "success_by_clutter.png", "success_by_object.png"):
-        f = inp.path(p.sim) / name
-        if inp.sim is not None and f.is_file():
-            inp.sim_plots[name] = f
-            inp.read.append(f)
+    inp.previews = pngs(at(p.dataset, "preview"), "*.png")[: p.preview_images]
+    inp.train_meta = load(at(p.train_run, "meta.json"), lambda f: validate_meta(read_document(f), f))
+    inp.train_rows = load(at(p.train_run, "results.csv"), _read_results_csv)
+    pred = at(p.predictions)
+    if pred is not None and pred.is_file():
+        inp.predictions_meta = load(predictions_fmt.meta_path(pred), _read_predictions_meta)
+    inp.metrics = load(at(p.metrics), metrics_fmt.load)
+    inp.pr_plots = pngs(at(p.detection_plots), "pr_*.png")
+    inp.poses = load(at(p.poses), poses_fmt.load)
+    inp.pose_metrics = load(at(p.pose_metrics), pm_fmt.load)
+    inp.grasps = load(at(p.grasps), grasps_fmt.load)
+    ov_dir = at(p.grasp_overlays)
+    for im in (inp.grasps or {}).get("images", [])[: p.grasp_images]:
+        f = ov_dir / f"{int(im['image_id']):06d}.png" if ov_dir is not None else None
+        if f is not None and f.is_file():
+            inp.overlays[int(im["image_id"])] = f
+    inp.sim = load(at(p.sim, "report.json"), sim_fmt.load)
+    if inp.sim is not None:
+        for name in ("cycle_time_hist.png", "success_by_clutter.png", "success_by_object.png"):
+            if at(p.sim, name).is_file():
+                inp.sim_plots[name] = at(p.sim, name)
+    inp.read += inp.previews + inp.pr_plots + list(inp.overlays.values()) + list(inp.sim_plots.values())
     if not any(x is not None for x in (inp.dataset, inp.metrics, inp.poses, inp.pose_metrics, inp.grasps, inp.sim,
                                        inp.predictions_meta, inp.train_meta)):
         raise InputError(f"holds none of the files the report reads ({p.dataset}/coco.json, {p.metrics}, "
@@ -215,17 +212,18 @@ def _missing(what: str, how: str) -> Paragraph:
 # -- sections -----------------------------------------------------------------------------------------
 def _overview(inp: Inputs) -> Section:
     p = inp.params
-    rows = [("render-dataset", f"{p.dataset}/coco.json", inp.dataset),
-            ("annotate-convert --split", f"{p.eval_dataset}/coco.json", inp.splits.get("val")),
-            ("train", f"{p.train_run}/meta.json", inp.train_meta),
-            ("infer", p.predictions, inp.predictions_meta),
-            ("evaluate", p.metrics, inp.metrics),
-            ("estimate-pose", p.poses, inp.poses),
-            ("evaluate (poses)", p.pose_metrics, inp.pose_metrics),
-            ("rank-grasps", p.grasps, inp.grasps),
-            ("simulate-pick", f"{p.sim}/report.json", inp.sim)]
-    stages = Table("Stages found in the run", ("stage", "file", "status"),
-                   tuple((s, f, "found" if d is not None else "not in this run") for s, f, d in rows))
+    rows = [("render-dataset", p.dataset, "/coco.json", inp.dataset),
+            ("annotate-convert --split", p.eval_dataset, "/coco.json", inp.splits.get("val")),
+            ("train", p.train_run, "/meta.json", inp.train_meta),
+            ("infer", p.predictions, ".meta.json", inp.predictions_meta),
+            ("evaluate", p.metrics, "", inp.metrics),
+            ("estimate-pose", p.poses, "", inp.poses),
+            ("evaluate (poses)", p.pose_metrics, "", inp.pose_metrics),
+            ("rank-grasps", p.grasps, "", inp.grasps),
+            ("simulate-pick", p.sim, "/report.json", inp.sim)]
+    stages = Table("Stages found in the run", ("stage", "file", "status"), tuple(
+        (s, rel + tail if rel else "–", "found" if d is not None else ("not in this run" if rel else "left out"))
+        for s, rel, tail, d in rows))
     head: list[tuple[str, str]] = []
     if inp.metrics is not None:
         for task, label in TASKS:
