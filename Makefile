@@ -7,22 +7,29 @@ BIN := $(VENV)/bin
 TORCH_PIN ?= torch==2.13.0
 PYTEST_ARGS ?=
 
-.PHONY: setup test demo bench bench-render bench-network bench-pose bench-handeye bench-grasps bench-sim clean help
+.PHONY: setup test demo demo-cuboids bench bench-render bench-network bench-pose bench-handeye bench-grasps bench-sim clean help
 
 help:
 	@echo "make setup    create .venv and install binpick with everything it needs"
 	@echo "make test     run the test suite"
-	@echo "make demo     render a small dataset of the default object with preview overlays (demo_out/)"
+	@echo "make demo     the whole chain on usb_packs, rendered data to report (demo_out/demo/report.html); TRAIN=1 trains"
+	@echo "              a model (default: 1 when a GPU is there, else the shipped one), DEVICE=cpu|cuda, DEMO_OUT=DIR"
+	@echo "make demo-cuboids   the same on soap, tissue and calcium tablets (pnp poses, Robotiq 2F-140)"
+	@echo "make demo-clean     remove the demo's outputs (DEMO=cuboids for the other pipeline)"
+	@echo "make shards   render in shards (-j), merge, split and train with torchrun (pipelines/shards.mk)"
 	@echo "make bench    run every benchmark (make bench-render / bench-network / bench-pose / bench-handeye / bench-grasps / bench-sim: one stage)"
 
 setup: $(VENV)/.installed
 
 $(VENV)/.installed: pyproject.toml
 	@# open3d needs libusb-1.0 at import time; install the Debian package only if it is missing.
-	@# python3-venv provides ensurepip on Debian; both are installed only when missing.
+	@# python3-venv provides ensurepip on Debian; chromium and its driver run the report's browser test.
+	@# Each is installed only when missing.
 	@missing=""; \
 	$(PY) -c "import ctypes.util, sys; sys.exit(0 if ctypes.util.find_library('usb-1.0') else 1)" || missing="libusb-1.0-0"; \
 	$(PY) -c "import ensurepip" 2>/dev/null || missing="$$missing python3-venv"; \
+	command -v chromium >/dev/null || missing="$$missing chromium"; \
+	command -v chromedriver >/dev/null || missing="$$missing chromium-driver"; \
 	if [ -n "$$missing" ]; then \
 	  echo "installing Debian packages:$$missing"; \
 	  SUDO=$$( [ "$$(id -u)" = 0 ] || echo sudo ); \
@@ -37,8 +44,15 @@ $(VENV)/.installed: pyproject.toml
 test: setup
 	$(BIN)/python -m pytest -q $(PYTEST_ARGS)
 
-demo: setup
-	$(MAKE) -f pipelines/demo.mk BIN=$(abspath $(BIN))
+# The stage targets and their variables (DEMO, DEMO_PARAMS, DEMO_OUT, TRAIN, DEVICE) are in
+# pipelines/demo.mk, the sharded rendering and torchrun training in pipelines/shards.mk.
+SETUP_STAMP := $(VENV)/.installed
+demo shards: setup
+include pipelines/demo.mk
+include pipelines/shards.mk
+
+demo-cuboids:
+	$(MAKE) demo DEMO=cuboids
 
 bench: bench-render bench-network bench-pose bench-handeye bench-grasps bench-sim
 
@@ -66,4 +80,4 @@ bench-sim: setup
 	$(BIN)/python benchmarks/bench_sim.py $(BENCH_SIM_ARGS)
 
 clean:
-	rm -rf demo_out benchmarks/work .pytest_cache
+	rm -rf demo_out $(DEMO_OUT) $(SHARDS_OUT) benchmarks/work .pytest_cache

@@ -12,17 +12,21 @@ from binpick_cli.cli import common, console
 
 HELP = """One page that tells a pipeline run's story, read from the run's own files.
 
-RUN_DIR is the folder of a run laid out as pipelines/demo.mk writes it (each input's path is a
-parameter, relative to RUN_DIR: dataset, eval_dataset, train_run, predictions, metrics, poses,
-pose_metrics, grasps, grasp_overlays, sim). Sections: overview, dataset (counts, visibility, preview
-overlays), model (training curves or the checkpoint used), detection accuracy in paper 000 Table 1
-form beside the paper's numbers, latency in Table 3 form, pose errors in Table 4 form with the
-ADD(-S) curve, grasp overlays with sub-scores and rejection reasons, and the simulated picks
-(success with 95 % intervals, failure breakdown, timing, cycle-time histogram). A stage the run
-lacks leaves its section with a line that says so.
+RUN_DIR is the folder of a run laid out as pipelines/demo.mk writes it (each
+input's path is a parameter, relative to RUN_DIR: dataset, eval_dataset,
+train_run, predictions, metrics, poses, pose_metrics, grasps,
+grasp_overlays, sim). Sections: overview, dataset (counts, visibility,
+preview overlays), model (training curves or the checkpoint used), detection
+accuracy in paper 000 Table 1 form beside the paper's numbers, latency in
+Table 3 form, pose errors in Table 4 form with the ADD(-S) curve, grasp
+overlays with sub-scores and rejection reasons, and the simulated picks
+(success with 95 % intervals, failure breakdown, timing, cycle-time
+histogram). A stage the run lacks leaves its section with a line that says
+so.
 
-Writes OUT (.html: one self-contained file, images inline), the same report as Markdown beside it
-(OUT with .md, figures in OUT-stem_files/) and OUT.meta.json.
+Writes OUT (.html: one self-contained file, images inline), the same report
+as Markdown beside it (OUT with .md, figures in OUT-stem_files/) and
+OUT.meta.json.
 
 Examples:
 
