@@ -12,10 +12,10 @@ from binpick_cli.errors import InputError
 
 HELP = """Convert labelled datasets between formats, or merge / split them.
 
-Formats: binpick, coco (also Roboflow's COCO export), via, labelme, yolo-seg, yolo-pose, bop,
-dope.
-Bad records stop the run (exit 2, naming file, record and field) unless --lenient, which drops
-them and lists them in DST/dropped.json.
+Formats: binpick, coco (also Roboflow's COCO export), via, labelme,
+yolo-seg, yolo-pose, bop, dope. Bad records stop the run (exit 2, naming
+file, record and field) unless --lenient, which drops them and lists them in
+DST/dropped.json.
 
 Examples:
 

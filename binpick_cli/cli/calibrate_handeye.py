@@ -13,18 +13,22 @@ from binpick_cli.errors import InputError
 
 HELP = """Camera intrinsics and the hand-eye transform, with an accuracy report.
 
---setup eye-in-hand (camera on the flange: T_flange_from_cam) or eye-to-hand (fixed camera:
-T_base_from_cam). All five OpenCV AX=XB methods (tsai, park, horaud, andreff, daniilidis) and the
-robot-world AX=ZB methods (shah, li) side by side, then a joint maximum-likelihood refinement of the
-hand-eye transform, the board pose and a correction of every robot pose: board-corner reprojection
-errors of all images (robust loss) plus a prior on the robot corrections (--set
-refine_robot_rot_sigma_deg / refine_robot_trans_sigma_m; 0 keeps the robot poses exact). Report:
-AX vs XB residuals, chain consistency, reprojection RMS, k-fold hold-out, warnings.
+--setup eye-in-hand (camera on the flange: T_flange_from_cam) or eye-to-hand
+(fixed camera: T_base_from_cam). All five OpenCV AX=XB methods (tsai, park,
+horaud, andreff, daniilidis) and the robot-world AX=ZB methods (shah, li)
+side by side, then a joint maximum-likelihood refinement of the hand-eye
+transform, the board pose and a correction of every robot pose: board-corner
+reprojection errors of all images (robust loss) plus a prior on the robot
+corrections (--set refine_robot_rot_sigma_deg / refine_robot_trans_sigma_m;
+0 keeps the robot poses exact). Report: AX vs XB residuals, chain
+consistency, reprojection RMS, k-fold hold-out, warnings.
 
-SAMPLES: a folder of images + robot_poses.json (binpick.robot_poses, T_base_from_flange per image),
-a pose-pairs JSON (binpick.pose_pairs, or MoveIt's pose_samples.json), or the Tabb layout
-(images/, robot_cali.txt, calibration_object.txt); recognised automatically or with --format.
---intrinsics-only calibrates the camera alone from a folder of images (binpick.intrinsics).
+SAMPLES: a folder of images + robot_poses.json (binpick.robot_poses,
+T_base_from_flange per image), a pose-pairs JSON (binpick.pose_pairs, or
+MoveIt's pose_samples.json), or the Tabb layout (images/, robot_cali.txt,
+calibration_object.txt); recognised automatically or with --format.
+--intrinsics-only calibrates the camera alone from a folder of images
+(binpick.intrinsics).
 
 Examples:
 

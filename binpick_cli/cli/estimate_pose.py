@@ -13,20 +13,23 @@ from binpick_cli.errors import InputError
 
 HELP = """6D poses (T_cam_from_obj) of every instance, from predictions or the ground truth, plus depth.
 
-Methods (--method): planar-keypoints (paper 000: four keypoints lifted onto a plane fitted to the
-masked depth, frame from two edges), pnp (paper 001: model keypoints against 2D keypoints with
-OpenCV solvePnP), register (paper 004: FPFH + RANSAC against the CAD model, then point-to-plane
-ICP; --set register_init=pnp starts ICP from another method's pose, the global search where that
-fails), pca (paper 003: the
-principal axes of the instance's point cloud).
+Methods (--method): planar-keypoints (paper 000: four keypoints lifted onto
+a plane fitted to the masked depth, frame from two edges), pnp (paper 001:
+model keypoints against 2D keypoints with OpenCV solvePnP), register (paper
+004: FPFH + RANSAC against the CAD model, then point-to-plane ICP; --set
+register_init=pnp starts ICP from another method's pose, the global search
+where that fails), pca (paper 003: the principal axes of the instance's
+point cloud).
 
-DATASET is a dataset folder (coco.json + frames/*.npz with depth and K). PREDICTIONS is binpick
-infer's predictions.json; with --use-gt the dataset's own annotations are used instead, so pose
-accuracy can be measured apart from detection (binpick evaluate DATASET poses.json). --cgp adds
-paper 001's protective check (keep / replace / reject each translation against the measured
-point cloud); --handeye (with --robot-poses for eye-in-hand) adds T_base_from_obj and the
-controller's quaternion + translation. An instance that cannot be solved is recorded with its
-failure reason; method parameters are --set <method>_<name>=value (see --print-params).
+DATASET is a dataset folder (coco.json + frames/*.npz with depth and K).
+PREDICTIONS is binpick infer's predictions.json; with --use-gt the dataset's
+own annotations are used instead, so pose accuracy can be measured apart
+from detection (binpick evaluate DATASET poses.json). --cgp adds paper 001's
+protective check (keep / replace / reject each translation against the
+measured point cloud); --handeye (with --robot-poses for eye-in-hand) adds
+T_base_from_obj and the controller's quaternion + translation. An instance
+that cannot be solved is recorded with its failure reason; method parameters
+are --set <method>_<name>=value (see --print-params).
 
 Examples:
 

@@ -13,22 +13,28 @@ from binpick_cli.cli import common, console
 HELP = """Box, mask and keypoint metrics of COCO results (binpick infer's predictions.json) against a dataset,
 or 6D pose metrics of a poses.json (binpick estimate-pose) or a BOP'19 results CSV.
 
-pycocotools' COCOeval with maxDets [1, 10, max_dets] (default 300: a bin holds more than COCO's
-100), OKS sigmas from the categories (kpt_oks_sigmas, from the object models), symmetry-aware
-keypoint matching. Writes mAP50 and mAP50-95 per class and overall, P and R at the confidence
-where the mean F1 over classes peaks (as Ultralytics reports them), and COCO's summary stats.
-With --set max_dets=100 (20 for keypoints) the numbers are COCO's standard ones.
+pycocotools' COCOeval with maxDets [1, 10, max_dets] (default 300: a bin
+holds more than COCO's 100), OKS sigmas from the categories (kpt_oks_sigmas,
+from the object models), symmetry-aware keypoint matching. Writes mAP50 and
+mAP50-95 per class and overall, P and R at the confidence where the mean F1
+over classes peaks (as Ultralytics reports them), and COCO's summary stats.
+With --set max_dets=100 (20 for keypoints) the numbers are COCO's standard
+ones.
 
-Poses (second argument a poses.json with schema binpick.poses, or a .csv): writes binpick.pose_metrics
-per class, per object and overall: translation / symmetric rotation / surface-normal errors, ADD and
-ADD-S, the ADD(-S) AUC up to auc_max_m (paper 001), the fraction within add_fraction_of_diameter of
-the diameter, and BOP'19 AR_MSSD / AR_MSPD (mssd_thresholds x diameter, mspd_thresholds_px at 640 px
-width). Instances pair with ground truth by ann_id, or by box IoU >= iou_match; failed ones count as
-misses. A .csv is evaluated against a BOP folder (test/SCENE/, models_eval/, test_targets_bop19.json)
-as bop_toolkit's eval_bop19_pose does. --plots writes the ADD(-S) accuracy-threshold curves.
-Pose parameters: auc_max_m, add_fraction_of_diameter, iou_match, mssd_thresholds, mspd_thresholds_px,
-mspd_reference_width_px, model_surface_points, add_max_points, max_sym_disc_step_rad, ignore_crowd,
-curve_points (--print-params with a poses file shows them).
+Poses (second argument a poses.json with schema binpick.poses, or a .csv):
+writes binpick.pose_metrics per class, per object and overall: translation /
+symmetric rotation / surface-normal errors, ADD and ADD-S, the ADD(-S) AUC
+up to auc_max_m (paper 001), the fraction within add_fraction_of_diameter of
+the diameter, and BOP'19 AR_MSSD / AR_MSPD (mssd_thresholds x diameter,
+mspd_thresholds_px at 640 px width). Instances pair with ground truth by
+ann_id, or by box IoU >= iou_match; failed ones count as misses. A .csv is
+evaluated against a BOP folder (test/SCENE/, models_eval/,
+test_targets_bop19.json) as bop_toolkit's eval_bop19_pose does. --plots
+writes the ADD(-S) accuracy-threshold curves. Pose parameters: auc_max_m,
+add_fraction_of_diameter, iou_match, mssd_thresholds, mspd_thresholds_px,
+mspd_reference_width_px, model_surface_points, add_max_points,
+max_sym_disc_step_rad, ignore_crowd, curve_points (--print-params with a
+poses file shows them).
 
 Examples:
 

@@ -12,12 +12,14 @@ from binpick_cli.errors import InputError
 
 HELP = """Run the multi-task network: boxes, instance masks and keypoints from one forward pass.
 
-MODEL is a checkpoint (.pt, from `binpick train`) or an .onnx file written by `--export onnx`
-(runs with onnxruntime on the CPU). INPUT is an image, a folder of images (png, jpg, jpeg, bmp) or
-a dataset folder (its coco.json image ids, so `binpick evaluate` can score the output). OUT gets
-COCO results (bbox, RLE mask, keypoints with scores) and OUT.meta.json (images, categories,
-per-image read / pre / forward / post / encode times). The default --conf 0.25 is for looking at
-results; evaluation wants --conf 0.001.
+MODEL is a checkpoint (.pt, from `binpick train`) or an .onnx file written
+by `--export onnx` (runs with onnxruntime on the CPU). INPUT is an image, a
+folder of images (png, jpg, jpeg, bmp) or a dataset folder (its coco.json
+image ids, so `binpick evaluate` can score the output). OUT gets COCO
+results (bbox, RLE mask, keypoints with scores) and OUT.meta.json (images,
+categories, per-image read / pre / forward / post / encode times). The
+default --conf 0.25 is for looking at results; evaluation wants --conf
+0.001.
 
 Examples:
 

@@ -12,23 +12,27 @@ from binpick_cli.cli import common, console
 
 HELP = """Ranked, collision-checked grasps for every image of POSES (binpick estimate-pose).
 
-Candidate families (--families, default all three, one ranking): instance (paper 000: one
-top-down grasp per instance whose mask and keypoint scores S_mask, S_kpt and S pass 0.91 / 0.94 /
-0.92), valley (paper 003: ridges of the depth map narrower than the jaws, no detector needed;
-parallel jaws only), surface (paper 002: grasps sampled along the visible surface normals,
-antipodal contacts on the model at its pose or a sealing suction patch, scored
-S = 0.4 Q_wrench + 0.3 Q_align + 0.3 Q_clear). Every candidate is checked for collision of the
-gripper at the grasp and along the approach from the pre-grasp pose against the depth points and
-the bin walls (5 mm safety margin); rejected ones keep their reason in grasps.json.
+Candidate families (--families, default all three, one ranking): instance
+(paper 000: one top-down grasp per instance whose mask and keypoint scores
+S_mask, S_kpt and S pass 0.91 / 0.94 / 0.92), valley (paper 003: ridges of
+the depth map narrower than the jaws, no detector needed; parallel jaws
+only), surface (paper 002: grasps sampled along the visible surface normals,
+antipodal contacts on the model at its pose or a sealing suction patch,
+scored S = 0.4 Q_wrench + 0.3 Q_align + 0.3 Q_clear). Every candidate is
+checked for collision of the gripper at the grasp and along the approach
+from the pre-grasp pose against the depth points and the bin walls (5 mm
+safety margin); rejected ones keep their reason in grasps.json.
 
-DATASET is the dataset folder the poses were solved on (coco.json + frames/*.npz with depth).
-With poses from predictions pass the same --predictions. --gripper is a built-in
-(robotiq_2f85, franka_hand, suction_30mm) or a binpick.gripper YAML. The bin comes from the
-dataset's coco.json (render-dataset writes it) or --bin. --handeye (with --robot-poses for
-eye-in-hand) adds T_base_from_grasp, the pre-grasp and the controller's quaternion + position.
---strategy orders the feasible grasps: score, highest, least_occluded or nearest
-(--set reference_point_cam_m=\\[x,y,z]); under score, instance grasps (S >= 0.92 by Algorithm 2)
-come before the other families' S(g).
+DATASET is the dataset folder the poses were solved on (coco.json +
+frames/*.npz with depth). With poses from predictions pass the same
+--predictions. --gripper is a built-in (robotiq_2f85, franka_hand,
+suction_30mm) or a binpick.gripper YAML. The bin comes from the dataset's
+coco.json (render-dataset writes it) or --bin. --handeye (with --robot-poses
+for eye-in-hand) adds T_base_from_grasp, the pre-grasp and the controller's
+quaternion + position. --strategy orders the feasible grasps: score,
+highest, least_occluded or nearest (--set reference_point_cam_m=\\[x,y,z]);
+under score, instance grasps (S >= 0.92 by Algorithm 2) come before the
+other families' S(g).
 
 Examples:
 

@@ -12,9 +12,10 @@ from binpick_cli.errors import InputError
 
 HELP = """Render synthetic bin-picking scenes with exact ground truth into a dataset folder.
 
-Drops parts into a bin in pybullet, lets them settle, renders RGB, clean and sensor-like depth,
-instance masks, poses, boxes, classes and keypoints (COCO + npz frames), with domain randomisation.
-With no parameters: 8 images of 8-20 usb_packs seen by a RealSense-D435-like camera at 640x480.
+Drops parts into a bin in pybullet, lets them settle, renders RGB, clean and
+sensor-like depth, instance masks, poses, boxes, classes and keypoints (COCO
++ npz frames), with domain randomisation. With no parameters: 8 images of
+8-20 usb_packs seen by a RealSense-D435-like camera at 640x480.
 
 Examples:
 

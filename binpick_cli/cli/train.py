@@ -11,12 +11,14 @@ from binpick_cli.cli import common, console
 
 HELP = """Train the multi-task network (boxes + instance masks + keypoints in one pass) on a dataset.
 
-DATASET is a dataset folder (render-dataset or annotate-convert output), or a split folder with
-train/ and val/ (annotate-convert --split). Defaults follow paper 000: Adam, lr 0.002, input 640,
-no pretrained weights; stops at --epochs, below loss_threshold, or after `patience` epochs without
-a better validation fitness. RUN_DIR gets last.pt (with what --resume needs), best.pt, results.csv
-(every loss part and validation metric per epoch) and results.png. Until the run ends it lives in
-RUN_DIR.partial; `--resume` continues an interrupted run with identical results.
+DATASET is a dataset folder (render-dataset or annotate-convert output), or
+a split folder with train/ and val/ (annotate-convert --split). Defaults
+follow paper 000: Adam, lr 0.002, input 640, no pretrained weights; stops at
+--epochs, below loss_threshold, or after `patience` epochs without a better
+validation fitness. RUN_DIR gets last.pt (with what --resume needs),
+best.pt, results.csv (every loss part and validation metric per epoch) and
+results.png. Until the run ends it lives in RUN_DIR.partial; `--resume`
+continues an interrupted run with identical results.
 
 Several processes (GPUs or CPU workers) through PyTorch DDP:
 
