@@ -43,6 +43,7 @@ def _ratios(text: str) -> list[float]:
 
 def register(app: typer.Typer) -> None:
     @app.command("annotate-convert", help=HELP)
+    @common.stage_options
     def annotate_convert(
         sources: Annotated[list[Path], typer.Argument(help="Source dataset(s): a folder or a label file.")],
         out: common.Out,
@@ -54,17 +55,11 @@ def register(app: typer.Typer) -> None:
         merge: Annotated[bool, typer.Option("--merge", help="Merge several SRC datasets into one.")] = False,
         split: Annotated[Optional[str], typer.Option("--split", help="Split into train/val(/test) by ratios, e.g. 8:2.")] = None,
         augment: Annotated[Optional[int], typer.Option("--augment", help="Add N augmented copies of every training image.")] = None,
-        params_file: common.ParamsFile = None,
-        set_: common.Set = None,
-        print_params: common.PrintParams = False,
-        seed: common.Seed = 0,
-        device: common.Device = "cpu",
-        verbose: common.Verbose = 0,
-        quiet: common.Quiet = False,
+        *, opts: common.StageOptions,
     ) -> None:
         from binpick_cli.stages import annotate_convert as stage
 
-        sets = list(set_ or [])
+        sets: list[str] = []
         for key, value in (("from_format", from_format), ("to_format", to_format)):
             if value is not None:
                 sets.append(f"{key}={value}")
@@ -83,10 +78,10 @@ def register(app: typer.Typer) -> None:
         if split:
             sets.append("operation=split")
             sets.append(f"split_ratios=[{', '.join(str(r) for r in _ratios(split))}]")
-        p = common.resolve(stage.Params, params_file, sets, print_params, verbose, quiet, device)
+        p = opts.resolve(stage.Params, sets)
         if p is None:
             return
-        report = stage.run(sources, out, p, seed=seed)
+        report = stage.run(sources, out, p, seed=opts.seed)
         if report.problems:
             console.info(f"dropped {len(report.problems)} bad records (see {out / 'dropped.json'})")
         console.info(f"wrote {out}")

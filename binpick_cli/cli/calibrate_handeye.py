@@ -49,6 +49,7 @@ def _size(text: str) -> str:
 
 def register(app: typer.Typer) -> None:
     @app.command("calibrate-handeye", help=HELP)
+    @common.stage_options
     def calibrate_handeye(
         samples: Annotated[Path, typer.Argument(metavar="SAMPLES", help="Samples folder or pose-pairs JSON.")],
         out: common.Out,
@@ -64,17 +65,11 @@ def register(app: typer.Typer) -> None:
             "--format", help="auto, binpick, tabb, moveit or pairs (param format).")] = None,
         intrinsics: Annotated[Optional[Path], typer.Option(
             "--intrinsics", help="Known K and dist: handeye.json, binpick.intrinsics/camera, or an OpenCV YAML.")] = None,
-        params_file: common.ParamsFile = None,
-        set_: common.Set = None,
-        print_params: common.PrintParams = False,
-        seed: common.Seed = 0,
-        device: common.Device = "cpu",
-        verbose: common.Verbose = 0,
-        quiet: common.Quiet = False,
+        *, opts: common.StageOptions,
     ) -> None:
         from binpick_cli.stages import calibrate_handeye as stage
 
-        sets = list(set_ or [])
+        sets: list[str] = []
         if setup is not None:
             sets.append(f"setup={setup.replace('-', '_')}")
         if board is not None:
@@ -87,11 +82,11 @@ def register(app: typer.Typer) -> None:
             sets.append(f"format={fmt}")
         if intrinsics_only:
             sets.append("intrinsics_only=true")
-        p = common.resolve(stage.Params, params_file, sets, print_params, verbose, quiet, device)
+        p = opts.resolve(stage.Params, sets)
         if p is None:
             return
         with console.progress("detect board") as det, console.progress("hand-eye methods") as solve:
-            doc = stage.run(samples, out, p, seed=seed, board_file=board_file, intrinsics=intrinsics,
+            doc = stage.run(samples, out, p, seed=opts.seed, board_file=board_file, intrinsics=intrinsics,
                             progress=lambda phase, d, t: (det if phase == "detect" else solve)(d, t))
         if p.intrinsics_only:
             console.info(f"intrinsics: fx {doc['K'][0][0]:.2f} fy {doc['K'][1][1]:.2f} cx {doc['K'][0][2]:.2f} "

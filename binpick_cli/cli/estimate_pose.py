@@ -45,6 +45,7 @@ Examples:
 
 def register(app: typer.Typer) -> None:
     @app.command("estimate-pose", help=HELP)
+    @common.stage_options
     def estimate_pose(
         dataset: Annotated[Path, typer.Argument(metavar="DATASET", help="Dataset folder (coco.json + frames/*.npz).")],
         out: common.Out,
@@ -57,28 +58,22 @@ def register(app: typer.Typer) -> None:
         handeye: Annotated[Optional[Path], typer.Option("--handeye", help="handeye.json (binpick calibrate-handeye).")] = None,
         robot_poses: Annotated[Optional[Path], typer.Option(
             "--robot-poses", help="binpick.robot_poses JSON: T_base_from_flange per image (eye-in-hand).")] = None,
-        params_file: common.ParamsFile = None,
-        set_: common.Set = None,
-        print_params: common.PrintParams = False,
-        seed: common.Seed = 0,
-        device: common.Device = "cpu",
-        verbose: common.Verbose = 0,
-        quiet: common.Quiet = False,
+        *, opts: common.StageOptions,
     ) -> None:
         from binpick_cli.stages import estimate_pose as stage
 
-        sets = list(set_ or [])
+        sets: list[str] = []
         if method is not None:
             sets.append(f"method={method}")
         if cgp:
             sets.append("cgp=true")
-        p = common.resolve(stage.Params, params_file, sets, print_params, verbose, quiet, device)
+        p = opts.resolve(stage.Params, sets)
         if p is None:
             return
         if use_gt == (predictions is not None):
             raise InputError("give PREDICTIONS or --use-gt (exactly one)", field="PREDICTIONS")
         with console.progress(f"estimate-pose ({p.method})") as bar:
-            doc = stage.run(dataset, predictions, out, p, seed=seed, handeye=handeye, robot_poses=robot_poses,
+            doc = stage.run(dataset, predictions, out, p, seed=opts.seed, handeye=handeye, robot_poses=robot_poses,
                             progress=bar)
         insts = [i for im in doc["images"] for i in im["instances"]]
         ok = sum(i["ok"] for i in insts)

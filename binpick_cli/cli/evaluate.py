@@ -50,6 +50,7 @@ Examples:
 
 def register(app: typer.Typer) -> None:
     @app.command("evaluate", help=HELP)
+    @common.stage_options
     def evaluate(
         dataset: Annotated[Path, typer.Argument(help="Dataset folder (coco.json), or a COCO annotations file.")],
         predictions: Annotated[Path, typer.Argument(help="COCO results JSON (binpick infer -o predictions.json), a "
@@ -57,20 +58,14 @@ def register(app: typer.Typer) -> None:
         out: common.Out,
         plots: Annotated[Optional[Path], typer.Option("--plots", help="Folder of PR-curve PNGs, one per task (poses: "
                                                                       "ADD(-S) accuracy-threshold curves).")] = None,
-        params_file: common.ParamsFile = None,
-        set_: common.Set = None,
-        print_params: common.PrintParams = False,
-        seed: common.Seed = 0,
-        device: common.Device = "cpu",
-        verbose: common.Verbose = 0,
-        quiet: common.Quiet = False,
+        *, opts: common.StageOptions,
     ) -> None:
         from binpick_cli.stages import evaluate as stage
 
-        p = common.resolve(stage.params_class(predictions), params_file, set_, print_params, verbose, quiet, device)
+        p = opts.resolve(stage.params_class(predictions))
         if p is None:
             return
-        metrics = stage.run(dataset, predictions, out, p, plots=plots, seed=seed,
+        metrics = stage.run(dataset, predictions, out, p, plots=plots, seed=opts.seed,
                             warn=lambda msg: console.info(f"[yellow]warning:[/yellow] {escape(msg)}"))
         if metrics.get("schema") == "binpick.pose_metrics":
             _report_poses(metrics)

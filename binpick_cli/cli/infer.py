@@ -46,6 +46,7 @@ def _timing_table(summary: dict) -> None:
 
 def register(app: typer.Typer) -> None:
     @app.command("infer", help=HELP)
+    @common.stage_options
     def infer(
         model: Annotated[Path, typer.Argument(metavar="MODEL", help="Checkpoint (.pt) or ONNX model (.onnx).")],
         out: common.Out,
@@ -58,30 +59,24 @@ def register(app: typer.Typer) -> None:
         imgsz: Annotated[Optional[int], typer.Option("--imgsz", help="Square input size, a multiple of 32 (default: the model's).")] = None,
         overlays: Annotated[Optional[Path], typer.Option("--overlays", help="Folder for overlay PNGs (masks, boxes, keypoints).")] = None,
         export: Annotated[Optional[str], typer.Option("--export", help="'onnx': write MODEL as ONNX to --out instead of predicting.")] = None,
-        params_file: common.ParamsFile = None,
-        set_: common.Set = None,
-        print_params: common.PrintParams = False,
-        seed: common.Seed = 0,
-        device: common.Device = "cpu",
-        verbose: common.Verbose = 0,
-        quiet: common.Quiet = False,
+        *, opts: common.StageOptions,
     ) -> None:
         from binpick_cli.stages import infer as stage
 
-        sets = list(set_ or [])
+        sets: list[str] = []
         for key, value in (("conf_threshold", conf), ("iou_threshold", iou), ("max_det", max_det),
                            ("batch_size", batch_size), ("input_size", imgsz)):
             if value is not None:
                 sets.append(f"{key}={value}")
         if export is not None:
             sets.append(f"export={export}")
-        p = common.resolve(stage.Params, params_file, sets, print_params, verbose, quiet, device)
+        p = opts.resolve(stage.Params, sets)
         if p is None:
             return
         if p.export:
             if overlays is not None:
                 raise InputError("--overlays draws predictions; --export writes a model", field="--overlays")
-            stage.run(model, input_path, out, p, device=device, seed=seed)
+            stage.run(model, input_path, out, p, device=opts.device, seed=opts.seed)
             console.info(f"wrote {out}")
             return
 
@@ -90,8 +85,8 @@ def register(app: typer.Typer) -> None:
                 f"{k} {t[k]:.1f}" for k in (*stage.PHASES, "total")) + " ms")
 
         with console.progress("inferring") as bar:
-            report = stage.run(model, input_path, out, p, device=device, progress=bar, on_image=per_image,
-                               overlays=overlays, seed=seed)
+            report = stage.run(model, input_path, out, p, device=opts.device, progress=bar, on_image=per_image,
+                               overlays=overlays, seed=opts.seed)
         for w in report.warnings:
             console.info(f"[yellow]warning:[/yellow] {w}")
         if console.VERBOSITY["level"] >= 0:

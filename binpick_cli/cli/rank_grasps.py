@@ -46,6 +46,7 @@ Examples:
 
 def register(app: typer.Typer) -> None:
     @app.command("rank-grasps", help=HELP)
+    @common.stage_options
     def rank_grasps(
         dataset: Annotated[Path, typer.Argument(metavar="DATASET", help="Dataset folder (coco.json + frames/*.npz).")],
         poses: Annotated[Path, typer.Argument(metavar="POSES", help="poses.json (binpick estimate-pose).")],
@@ -65,28 +66,22 @@ def register(app: typer.Typer) -> None:
         overlay: Annotated[Optional[Path], typer.Option(
             "--overlay", help="Folder for one PNG per image with the top grasps drawn.")] = None,
         overlay_top: Annotated[int, typer.Option("--overlay-top", help="Grasps drawn per image.")] = 5,
-        params_file: common.ParamsFile = None,
-        set_: common.Set = None,
-        print_params: common.PrintParams = False,
-        seed: common.Seed = 0,
-        device: common.Device = "cpu",
-        verbose: common.Verbose = 0,
-        quiet: common.Quiet = False,
+        *, opts: common.StageOptions,
     ) -> None:
         from binpick_cli.stages import rank_grasps as stage
 
-        sets = list(set_ or [])
+        sets: list[str] = []
         if gripper is not None:
             sets.append(f"gripper={gripper}")
         if families is not None:
             sets.append("families=[" + ",".join(f.strip() for f in families.split(",") if f.strip()) + "]")
         if strategy is not None:
             sets.append(f"strategy={strategy}")
-        p = common.resolve(stage.Params, params_file, sets, print_params, verbose, quiet, device)
+        p = opts.resolve(stage.Params, sets)
         if p is None:
             return
         with console.progress("rank-grasps") as bar:
-            doc = stage.run(dataset, poses, out, p, seed=seed, predictions=predictions, bin_file=bin_file,
+            doc = stage.run(dataset, poses, out, p, seed=opts.seed, predictions=predictions, bin_file=bin_file,
                             handeye=handeye, robot_poses=robot_poses, overlay_dir=overlay, overlay_top=overlay_top,
                             progress=bar)
         for w in doc.get("warnings", []):

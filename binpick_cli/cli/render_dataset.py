@@ -39,23 +39,18 @@ def _parse_shard(text: str | None) -> tuple[int, int] | None:
 
 def register(app: typer.Typer) -> None:
     @app.command("render-dataset", help=HELP)
+    @common.stage_options
     def render_dataset(
         out: common.Out,
         shards: Annotated[Optional[list[Path]], typer.Argument(help="With --merge: shard folders to reunite.")] = None,
         merge: Annotated[bool, typer.Option("--merge", help="Reunite shard folders given as arguments into --out.")] = False,
         shard: Annotated[Optional[str], typer.Option("--shard", help="Render only shard I of N (1-based), e.g. 2/4.")] = None,
-        params_file: common.ParamsFile = None,
-        set_: common.Set = None,
-        print_params: common.PrintParams = False,
-        seed: common.Seed = 0,
-        device: common.Device = "cpu",
-        verbose: common.Verbose = 0,
-        quiet: common.Quiet = False,
+        *, opts: common.StageOptions,
     ) -> None:
         from binpick_cli.stages import render_dataset as stage
 
         if merge:
-            console.set_verbosity(verbose, quiet)
+            opts.set_verbosity()
             if not shards:
                 raise InputError("expected shard folders to merge", field="--merge")
             stage.merge(shards, out)
@@ -63,9 +58,9 @@ def register(app: typer.Typer) -> None:
             return
         if shards:
             raise InputError("render-dataset takes no input paths (did you mean --merge?)", field="arguments")
-        p = common.resolve(stage.Params, params_file, set_, print_params, verbose, quiet, device)
+        p = opts.resolve(stage.Params)
         if p is None:
             return
         with console.progress("rendering") as bar:
-            stage.run(out, p, seed=seed, shard=_parse_shard(shard), progress=bar)
+            stage.run(out, p, seed=opts.seed, shard=_parse_shard(shard), progress=bar)
         console.info(f"wrote {out}")

@@ -38,21 +38,16 @@ Examples:
 
 def register(app: typer.Typer) -> None:
     @app.command("report", help=HELP)
+    @common.stage_options
     def report(
         run_dir: Annotated[Path, typer.Argument(metavar="RUN_DIR", help="Folder of a pipeline run.")],
         out: common.Out,
-        params_file: common.ParamsFile = None,
-        set_: common.Set = None,
-        print_params: common.PrintParams = False,
-        seed: common.Seed = 0,
-        device: common.Device = "cpu",
-        verbose: common.Verbose = 0,
-        quiet: common.Quiet = False,
+        *, opts: common.StageOptions,
     ) -> None:
         from binpick_cli.formats import report as report_fmt
         from binpick_cli.stages import report as stage
 
-        p = common.resolve(stage.Params, params_file, set_, print_params, verbose, quiet, device)
+        p = opts.resolve(stage.Params)
         if p is None:
             return
         page = stage.run(run_dir, out, p, progress=lambda msg: console.info(escape(msg)))

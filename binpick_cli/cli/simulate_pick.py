@@ -51,6 +51,7 @@ Examples:
 
 def register(app: typer.Typer) -> None:
     @app.command("simulate-pick", help=HELP)
+    @common.stage_options
     def simulate_pick(
         out: common.Out,
         model: Annotated[Optional[Path], typer.Option(
@@ -61,24 +62,18 @@ def register(app: typer.Typer) -> None:
         handeye: Annotated[Optional[Path], typer.Option(
             "--handeye", help="handeye.json whose transform the planner believes (else the true one, off by "
                               "handeye_error_deg / handeye_error_m).")] = None,
-        params_file: common.ParamsFile = None,
-        set_: common.Set = None,
-        print_params: common.PrintParams = False,
-        seed: common.Seed = 0,
-        device: common.Device = "cpu",
-        verbose: common.Verbose = 0,
-        quiet: common.Quiet = False,
+        *, opts: common.StageOptions,
     ) -> None:
         from binpick_cli.stages import simulate_pick as stage
 
-        sets = list(set_ or [])
+        sets: list[str] = []
         if model is not None:
             sets.append("perception=model")
         if episodes is not None:
             sets.append(f"episodes={episodes}")
         if gripper is not None:
             sets.append(f"grasp_gripper={gripper}")
-        p = common.resolve(stage.Params, params_file, sets, print_params, verbose, quiet, device)
+        p = opts.resolve(stage.Params, sets)
         if p is None:
             return
 
@@ -88,8 +83,8 @@ def register(app: typer.Typer) -> None:
                           f"{a['parts_in_bin']} parts in the bin)")
 
         with console.progress("simulate-pick (episodes)") as bar:
-            rep = stage.run(out, p, seed=seed, model=model, handeye=handeye, progress=bar, on_attempt=on_attempt,
-                            device=device)
+            rep = stage.run(out, p, seed=opts.seed, model=model, handeye=handeye, progress=bar, on_attempt=on_attempt,
+                            device=opts.device)
         for w in rep.get("warnings", []):
             console.info(f"warning: {w}")
 

@@ -36,6 +36,7 @@ Examples:
 
 def register(app: typer.Typer) -> None:
     @app.command("train", help=HELP)
+    @common.stage_options
     def train(
         dataset: Annotated[Path, typer.Argument(help="Training dataset folder (or a split folder with train/ and val/).")],
         out: common.Out,
@@ -44,26 +45,20 @@ def register(app: typer.Typer) -> None:
         imgsz: Annotated[Optional[int], typer.Option("--imgsz", help="Square input size, a multiple of 32 (param input_size).")] = None,
         batch_size: Annotated[Optional[int], typer.Option("--batch-size", help="Images per step, all processes together.")] = None,
         resume: Annotated[bool, typer.Option("--resume", help="Continue the interrupted run in RUN_DIR.partial.")] = False,
-        params_file: common.ParamsFile = None,
-        set_: common.Set = None,
-        print_params: common.PrintParams = False,
-        seed: common.Seed = 0,
-        device: common.Device = "cpu",
-        verbose: common.Verbose = 0,
-        quiet: common.Quiet = False,
+        *, opts: common.StageOptions,
     ) -> None:
         from binpick_cli.stages import train as stage
 
-        sets = list(set_ or [])
+        sets: list[str] = []
         for key, value in (("epochs", epochs), ("input_size", imgsz), ("batch_size", batch_size)):
             if value is not None:
                 sets.append(f"{key}={value}")
-        p = common.resolve(stage.Params, params_file, sets, print_params, verbose, quiet, device)
+        p = opts.resolve(stage.Params, sets)
         if p is None:
             return
         rank0 = stage.world_size() == 1 or int(__import__("os").environ.get("RANK", "0")) == 0
         with console.progress("training") as bar:
-            result = stage.run(dataset, out, p, seed=seed, device=device, val=val, resume=resume,
+            result = stage.run(dataset, out, p, seed=opts.seed, device=opts.device, val=val, resume=resume,
                                progress=bar if rank0 else None, log=console.info if rank0 else None)
         if rank0:
             console.info(f"stopped after {result.epochs_done} epochs ({result.stop_reason}); best epoch "
