@@ -183,6 +183,40 @@ def test_cli_split_writes_one_dataset_per_split(rendered, tmp_path):
     train, val = dataset_fmt.load_coco(tmp_path / "s" / "train"), dataset_fmt.load_coco(tmp_path / "s" / "val")
     assert len(train["images"]) == 2 and len(val["images"]) == 1
     assert json.loads((tmp_path / "s" / "meta.json").read_text())["stage"] == "annotate-convert"
+    # what the folder holds beside its records comes along: the bin (rank-grasps checks against its
+    # walls) and the object models (symmetries for evaluate and train)
+    for split in ("train", "val"):
+        d = tmp_path / "s" / split
+        assert dataset_fmt.load_coco(d)["bin"] == dataset_fmt.load_coco(a)["bin"]
+        assert (d / "objects" / "usb_pack" / "object.yaml").read_bytes() == \
+            (a / "objects" / "usb_pack" / "object.yaml").read_bytes()
+        got, want = (dataset_fmt.keypoint_symmetries(x, dataset_fmt.load_coco(x)) for x in (d, a))
+        assert want and got.keys() == want.keys() and all(np.array_equal(got[k], want[k]) for k in want)
+
+
+def test_merge_and_split_keep_bin_objects_and_frame_compression(rendered, tmp_path):
+    import zipfile
+
+    a, b = rendered
+    z = tmp_path / "z"
+    render_dataset.run(z, render_dataset.Params(num_images=2, min_objects=2, max_objects=3, image_width_px=160,
+                                                image_height_px=120, workers=1, preview_images=0,
+                                                compress_frames=True), seed=3)
+    stage.run([a, b], tmp_path / "m", stage.Params(operation="merge"))
+    m = tmp_path / "m"
+    assert sorted(p.name for p in (m / "objects").iterdir()) == ["soap", "usb_pack"]
+    assert dataset_fmt.load_coco(m)["bin"] == dataset_fmt.load_coco(a)["bin"]  # both rendered in the default bin
+    stage.run([z], tmp_path / "zs", stage.Params(operation="split", split_ratios=(1, 1)))
+    for split in ("train", "val"):
+        for f in (tmp_path / "zs" / split / "frames").iterdir():
+            with zipfile.ZipFile(f) as zf:
+                assert {i.compress_type for i in zf.infolist()} == {zipfile.ZIP_DEFLATED}
+    # sources in different bins: no bin is made up for the merge
+    coco = json.loads((z / "coco.json").read_text())
+    coco["bin"]["inner_size"] = [x * 1.5 for x in coco["bin"]["inner_size"]]
+    (z / "coco.json").write_text(json.dumps(coco))
+    stage.run([a, z], tmp_path / "m2", stage.Params(operation="merge"))
+    assert "bin" not in dataset_fmt.load_coco(tmp_path / "m2")
 
 
 def bad_coco(tmp_path: Path, edit) -> Path:

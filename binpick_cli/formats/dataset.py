@@ -312,9 +312,11 @@ def read_labelset(src: str | Path, report, categories: list[dict] | None = None)
             frames[im["id"]] = root / im["frame_file"]
         images.append(im)
     info = dict(doc["info"]) if isinstance(doc.get("info"), dict) else {}
+    objects = root / "objects"
+    object_dirs = {d.name: d for d in sorted(objects.iterdir()) if (d / "object.yaml").is_file()} if objects.is_dir() else {}
     return LabelSet(categories=[dict(c) if isinstance(c, dict) else c for c in doc["categories"]], images=images,
                     annotations=[dict(a) if isinstance(a, dict) else a for a in doc["annotations"]], frames=frames,
-                    info=info)
+                    info=info, bin=doc.get("bin"), object_dirs=object_dirs)
 
 
 def write_labelset(ls, dst: Path) -> None:
@@ -322,7 +324,8 @@ def write_labelset(ls, dst: Path) -> None:
 
     Images keep their bytes and extension as rgb/NNNNNN.<ext> (NNNNNN = image id); frames are
     carried over with their `ann_ids` / `category_ids` rewritten from the annotations' `npz_row`,
-    so merged or renumbered datasets stay linked."""
+    so merged or renumbered datasets stay linked, and deflated again where the source frame was;
+    the bin and the object model folders (`objects/NAME`) come along."""
     (dst / "rgb").mkdir(exist_ok=True)
     cat_by_name = {c["name"]: c["id"] for c in ls.categories}
     by_image = ls.annotations_by_image()
@@ -346,13 +349,25 @@ def write_labelset(ls, dst: Path) -> None:
             frame.category_ids = np.array([cat_by_name.get(str(n), -1) for n in frame.class_names], np.int32)
             rec["frame_file"] = f"frames/{im['id']:06d}.npz"
             (dst / "frames").mkdir(exist_ok=True)
-            save_frame(dst / rec["frame_file"], frame)
+            save_frame(dst / rec["frame_file"], frame, compress=not isinstance(held, Frame) and _deflated(held))
         else:
             rec.pop("frame_file", None)
         images.append(rec)
+    for name, folder in ls.object_dirs.items():
+        shutil.copytree(folder, dst / "objects" / name)
     doc = empty_coco(ls.categories, ls.info)
     doc["images"], doc["annotations"] = images, ls.annotations
+    if ls.bin is not None:
+        doc["bin"] = ls.bin
     save_coco(dst / "coco.json", doc)
+
+
+def _deflated(npz: Path) -> bool:
+    """Whether an .npz file's arrays are stored deflated (np.savez_compressed)."""
+    import zipfile
+
+    with zipfile.ZipFile(npz) as z:
+        return any(i.compress_type != zipfile.ZIP_STORED for i in z.infolist())
 
 
 def image_dist(image: dict, source: str | Path, index: int) -> np.ndarray:

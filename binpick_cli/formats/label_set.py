@@ -81,6 +81,11 @@ class LabelSet:
     annotations: list[dict]
     frames: dict[int, Path] = dataclasses.field(default_factory=dict)
     info: dict = dataclasses.field(default_factory=dict)
+    # what a binpick dataset folder holds beside its records (other formats have neither): the
+    # scene's bin (coco.json `bin`; rank-grasps checks grasps against its walls) and the object
+    # model folders by name (`objects/NAME`: symmetries for evaluate and train, meshes for poses)
+    bin: dict | None = None
+    object_dirs: dict[str, Path] = dataclasses.field(default_factory=dict)
 
     def category_ids_by_name(self) -> dict[str, int]:
         return {c["name"]: c["id"] for c in self.categories}

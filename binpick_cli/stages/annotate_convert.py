@@ -123,7 +123,14 @@ def merge(sets: list[LabelSet], sources: list[Path]) -> LabelSet:
             elif known.get("keypoints", []) != c.get("keypoints", []):
                 raise InputError(f"category {c['name']!r} has keypoints {c.get('keypoints', [])}, but "
                                  f"{known.get('keypoints', [])} in an earlier source", file=src, field="categories")
-    out = LabelSet(categories=cats, images=[], annotations=[], info={"description": "merged by binpick"})
+    bins = [ls.bin for ls in sets if ls.bin is not None]
+    object_dirs: dict[str, Path] = {}
+    for ls in sets:
+        for name, folder in ls.object_dirs.items():
+            object_dirs.setdefault(name, folder)  # same name, same model: render-dataset copies it per dataset
+    out = LabelSet(categories=cats, images=[], annotations=[], info={"description": "merged by binpick"},
+                   # one bin only when every source that has one agrees: grasps are checked against it
+                   bin=bins[0] if bins and all(b == bins[0] for b in bins) else None, object_dirs=object_dirs)
     for ls, src in zip(sets, sources):
         cat_map = {c["id"]: by_name[c["name"]]["id"] for c in ls.categories}
         img_map = {}
@@ -174,9 +181,9 @@ def split(ls: LabelSet, ratios: tuple[float, ...], names: tuple[str, ...], seed:
     for name in names[: len(ratios)]:
         images = [dict(im, split=name) for im in ls.images if assign[im["id"]] == name]
         keep = {im["id"] for im in images}
-        out[name] = LabelSet(categories=ls.categories, images=images,
-                             annotations=[a for a in ls.annotations if a["image_id"] in keep],
-                             frames={k: v for k, v in ls.frames.items() if k in keep}, info=dict(ls.info))
+        out[name] = dataclasses.replace(ls, images=images,
+                                        annotations=[a for a in ls.annotations if a["image_id"] in keep],
+                                        frames={k: v for k, v in ls.frames.items() if k in keep}, info=dict(ls.info))
     return out
 
 
@@ -211,8 +218,8 @@ def augment(ls: LabelSet, params: Params, seed: int, work_dir: Path) -> LabelSet
 
     from binpick_cli.geometry.camera import scale_K
 
-    out = LabelSet(categories=ls.categories, images=[dict(im) for im in ls.images],
-                   annotations=[dict(a) for a in ls.annotations], frames=dict(ls.frames), info=dict(ls.info))
+    out = dataclasses.replace(ls, images=[dict(im) for im in ls.images], annotations=[dict(a) for a in ls.annotations],
+                              frames=dict(ls.frames), info=dict(ls.info))
     by_image = ls.annotations_by_image()
     next_image = max([im["id"] for im in ls.images], default=0) + 1
     next_ann = max([a["id"] for a in ls.annotations], default=0) + 1
@@ -305,8 +312,8 @@ def run(sources: list[str | Path], out: str | Path, params: Params, seed: int = 
         if params.operation == "split" and params.to_format.startswith("yolo"):
             # YOLO keeps splits itself (images/<split>/, data.yaml train/val/test): one dataset
             parts = list(outputs.values())
-            outputs = {"": LabelSet(categories=parts[0].categories, images=[im for p in parts for im in p.images],
-                                    annotations=[a for p in parts for a in p.annotations], info=parts[0].info)}
+            outputs = {"": dataclasses.replace(parts[0], images=[im for p in parts for im in p.images],
+                                               annotations=[a for p in parts for a in p.annotations], frames={})}
         for name, ls in outputs.items():
             dst = tmp / name if name else tmp
             dst.mkdir(exist_ok=True)
