@@ -12,11 +12,11 @@ PYTEST_ARGS ?=
 help:
 	@echo "make setup    create .venv and install binpick with everything it needs"
 	@echo "make test     run the test suite"
-	@echo "make demo     the whole chain on usb_packs, rendered data to report (demo_out/demo/report.html); TRAIN=1 trains"
-	@echo "              a model (default: 1 when a GPU is there, else the shipped one), DEVICE=cpu|cuda, DEMO_OUT=DIR"
-	@echo "make demo-cuboids   the same on soap, tissue and calcium tablets (pnp poses, Robotiq 2F-140)"
-	@echo "make demo-clean     remove the demo's outputs (DEMO=cuboids for the other pipeline)"
-	@echo "make shards   render in shards (-j), merge, split and train with torchrun (pipelines/shards.mk)"
+	@echo "make demo     the whole chain on usb_packs, rendered data to report (demo_out/demo/report.html);"
+	@echo "              TRAIN=1 trains the model (default: 1 with a GPU, else the shipped model), DEVICE=cpu|cuda,"
+	@echo "              DEMO_OUT=DIR; make demo-cuboids: soap, tissue, calcium tablets (pnp, Robotiq 2F-140)"
+	@echo "              make demo-clean: remove DEMO_OUT; pipelines/demo.mk and README's Pipelines section"
+	@echo "make shards   render in shards (make -j), merge, split, train with torchrun (pipelines/shards.mk)"
 	@echo "make bench    run every benchmark (make bench-render / bench-network / bench-pose / bench-handeye / bench-grasps / bench-sim: one stage)"
 
 setup: $(VENV)/.installed

@@ -89,11 +89,8 @@ $(O)/sim/report.json: $(MODEL) $(O)/.model $(P)/simulate-pick.yaml
 
 DETECTION_OUTPUTS := $(O)/predictions.json $(O)/metrics.json
 else
-# No model: poses from the ground-truth annotations, the simulation with oracle perception. The
-# detection outputs of an earlier model are removed so the report cannot show them as this run's.
+# No model: poses from the ground-truth annotations, the simulation with oracle perception.
 $(O)/poses.json: $(O)/splits/meta.json $(O)/.model $(P)/estimate-pose.yaml
-	rm -rf $(O)/predictions.json $(O)/predictions.json.meta.json $(O)/metrics.json $(O)/metrics.json.meta.json \
-	    $(O)/plots/detection
 	$(BINPICK) estimate-pose $(O)/splits/val --use-gt -o $@ --params $(P)/estimate-pose.yaml
 
 $(O)/grasps.json: $(O)/poses.json $(P)/rank-grasps.yaml
@@ -105,11 +102,16 @@ $(O)/sim/report.json: $(O)/.model $(P)/simulate-pick.yaml
 DETECTION_OUTPUTS :=
 endif
 
+# Outputs of another model that an earlier run left in RUN_DIR stay out of the report ("" leaves
+# an input out): a train/ run when TRAIN=0, the detections when there is no model.
+REPORT_SETS := $(if $(filter 1,$(TRAIN)),,--set train_run=) \
+               $(if $(MODEL),,--set predictions= --set metrics= --set detection_plots=)
+
 # The same evaluate command as metrics.json; a poses file has other parameters, hence its own YAML.
 $(O)/pose_metrics.json: $(O)/poses.json $(P)/evaluate-poses.yaml
 	$(BINPICK) evaluate $(O)/splits/val $< -o $@ --plots $(O)/plots/poses --params $(P)/evaluate-poses.yaml
 
 $(O)/report.html: $(DETECTION_OUTPUTS) $(O)/pose_metrics.json $(O)/grasps.json $(O)/sim/report.json \
                   $(if $(filter 1,$(TRAIN)),$(O)/train/best.pt) $(O)/.model $(P)/report.yaml
-	$(BINPICK) report $(O) -o $@ --params $(P)/report.yaml
+	$(BINPICK) report $(O) -o $@ --params $(P)/report.yaml $(strip $(REPORT_SETS))
 	@echo "report: $(abspath $@)"

@@ -66,8 +66,8 @@ table{border-collapse:collapse;margin:.6em 0 1em;font-size:.92em}
 th,td{border:1px solid #d0d7de;padding:.3em .6em;text-align:right}th{background:#f0f3f6}
 td:first-child,th:first-child{text-align:left}
 caption{caption-side:top;text-align:left;font-weight:600;padding:.3em 0}
-figure{display:inline-block;margin:.5em 1em .5em 0;vertical-align:top}
-figure img{max-width:100%;border:1px solid #d0d7de}figcaption{font-size:.85em;color:#57606a;max-width:640px}
+figure{display:inline-block;width:calc(50% - 1.5em);min-width:320px;max-width:640px;margin:.5em 1em .5em 0;vertical-align:top}
+figure img{width:100%;border:1px solid #d0d7de}figcaption{font-size:.85em;color:#57606a}
 p.note{color:#57606a;font-size:.9em}p.missing{color:#9a6700;background:#fff8c5;padding:.4em .6em;border-radius:4px}
 .tnote{color:#57606a;font-size:.85em;margin-top:-.6em}
 """

@@ -447,6 +447,8 @@ def _poses(inp: Inputs) -> Section:
     if cv:
         t_cm = [t * 100.0 for t in cv["thresholds_m"]]
         series = {k: v for k, v in cv.items() if k != "thresholds_m"}
+        if len(series) == 2:  # one object: its curve is the overall one
+            series = {"all": series["all"]}
         blocks.append(Figure("poses_add_curve.png", plots.curves(
             t_cm, series, "ADD(-S) threshold (cm)", "poses within threshold", "ADD(-S) accuracy-threshold curve",
             (0.0, 1.0)), "Fraction of targets whose pose is within the ADD (ADD-S for symmetric objects) "

@@ -1,0 +1,3 @@
+# infer parameters of the cuboids pipeline (keys: `binpick infer MODEL x -o y --print-params`).
+# evaluate needs nearly every candidate; estimate-pose and rank-grasps keep their own score floors.
+conf_threshold: 0.001

@@ -1,0 +1,6 @@
+# train parameters of the cuboids pipeline, used with TRAIN=1 (keys: `binpick train x -o y --print-params`).
+input_size: 320
+epochs: 100
+batch_size: 16
+patience: 20
+max_time_s: 1800         # a bound for a slow machine: half an hour
