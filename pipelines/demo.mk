@@ -28,6 +28,9 @@ endif
 
 # A pipeline's settings that are no stage parameter: DEMO_MODEL, the checkpoint used with TRAIN=0
 # (unset or empty: perception from the ground truth).
+ifeq ($(wildcard $(DEMO_PARAMS)/pipeline.mk),)
+$(warning $(DEMO_PARAMS)/pipeline.mk not found: no DEMO_MODEL, so with TRAIN=0 perception comes from the ground truth)
+endif
 -include $(DEMO_PARAMS)/pipeline.mk
 
 P := $(DEMO_PARAMS)
@@ -38,7 +41,8 @@ MODEL := $(if $(filter 1,$(TRAIN)),$(O)/train/best.pt,$(DEMO_MODEL))
 # change of TRAIN or DEMO_MODEL itself: when the file says another model, it is remade (FORCE),
 # which makes everything made with the old model older than it. Only read at parse time, so
 # `make -n` and `make -q` change nothing.
-MODEL_LINE := $(or $(MODEL),none)
+# absolute, so that DEMO_OUT=x and DEMO_OUT=./x name the same model
+MODEL_LINE := $(or $(abspath $(MODEL)),none)
 ifneq ($(shell cat '$(O)/.model' 2>/dev/null || echo '$(MODEL_LINE)'),$(MODEL_LINE))
 $(O)/.model: FORCE
 endif

@@ -100,6 +100,7 @@ def test_round_trip(tmp_path):
     (lambda d: d["overall"].update(te_std_m=-1.0), "overall.te_std_m"),
     (lambda d: d["curves"].update(all=[0.5]), "curves.all"),
     (lambda d: d["curves"].update(thresholds_m=[0.1, 0.0]), "curves.thresholds_m"),
+    (lambda d: d["curves"].pop("all"), "curves.all"),
 ])
 def test_rejections_name_the_field(tmp_path, mutate, field):
     doc = copy.deepcopy(_golden_case())

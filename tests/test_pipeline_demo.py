@@ -41,8 +41,9 @@ def make(*args: str, timeout: float = 60) -> subprocess.CompletedProcess:
     # GPUS=0: the same plan on a machine with a GPU; no settings of a make that runs this test
     env = {k: v for k, v in os.environ.items() if k not in ("MAKEFLAGS", "MFLAGS", "MAKELEVEL")}
     env["GPUS"] = "0"
-    return subprocess.run(["make", "--no-print-directory", "-C", str(REPO), *args], capture_output=True, text=True,
-                          timeout=timeout, env=env)
+    # -o: the installation counts as done (a pyproject.toml newer than the stamp must not start pip here)
+    return subprocess.run(["make", "--no-print-directory", "-C", str(REPO), "-o", ".venv/.installed", *args],
+                          capture_output=True, text=True, timeout=timeout, env=env)
 
 
 def planned(res: subprocess.CompletedProcess) -> list[list[str]]:
@@ -138,3 +139,23 @@ def test_cuboids_plan_without_model():
     sim = resolved(cmds["simulate-pick"])
     assert (sim["grasp_gripper"], sim["pose_method"], sim["perception"]) == ("robotiq_2f140", "pnp", "oracle")
     assert sim["objects"] == ["soap", "tissue", "calcium_tablet"]
+
+
+def test_shards_plan(tmp_path):
+    """`make -n shards`: every shard rendered by its own command, merged by render-dataset, the
+    extra dataset merged in by annotate-convert, split, and trained by torchrun."""
+    extra = tmp_path / "extra"
+    extra.mkdir()
+    (extra / "coco.json").write_text("{}")  # Make only needs the file; -n runs nothing
+    res = make("-n", "shards", "SHARDS=3", f"SHARDS_EXTRA={extra}", f"SHARDS_OUT={tmp_path / 'shards'}", "NPROC=2")
+    assert res.returncode == 0, res.stderr
+    cmds = planned(res)
+    renders = [c for c in cmds if c[0] == "render-dataset" and "--shard" in c]
+    assert sorted(c[c.index("--shard") + 1] for c in renders) == ["1/3", "2/3", "3/3"]
+    merge = next(c for c in cmds if c[0] == "render-dataset" and "--merge" in c)
+    assert [Path(x).name for x in merge[2:5]] == ["part-1-of-3", "part-2-of-3", "part-3-of-3"]
+    convert = [c for c in cmds if c[0] == "annotate-convert"]
+    assert "--merge" in convert[0] and str(extra) in convert[0]
+    assert convert[1][1] == str(tmp_path / "shards" / "merged")
+    train = [line for line in res.stdout.splitlines() if "torchrun" in line]
+    assert len(train) == 1 and "--nproc-per-node 2" in train[0] and "-m binpick_cli train" in train[0]

@@ -169,6 +169,12 @@ def test_missing_stages_keep_their_sections(tmp_path):
     assert "metrics.json (binpick evaluate" in _text(out)
 
 
+def _edit_json(path: Path, edit) -> None:
+    doc = json.loads(path.read_text())
+    edit(doc)
+    path.write_text(json.dumps(doc))
+
+
 def _no_outputs(tmp_path: Path, out: Path) -> None:
     md, files, meta = report_fmt.companions(out)
     assert not out.exists() and not md.exists() and not files.exists() and not meta.exists()
@@ -180,9 +186,17 @@ def _no_outputs(tmp_path: Path, out: Path) -> None:
      "metrics.json"),
     (lambda r: (r / "sim" / "report.json").write_text("{not json"), "report.json"),
     (lambda r: (r / "train" / "results.csv").write_text("epoch,train/total\n1,abc\n"), "results.csv"),
-    (lambda r: (r / "predictions.json.meta.json").write_text(json.dumps({
-        "schema": "binpick.meta", "schema_version": 1, "tool_version": "0", "stage": "infer", "params": {},
-        "inputs": [], "timing_ms": {"summary": {"forward": {"mean": "fast"}}}})), "timing_ms.summary.forward"),
+    (lambda r: _edit_json(r / "predictions.json.meta.json", lambda m: m["timing_ms"]["summary"].update(
+        forward={"mean": "fast"})), "timing_ms.summary.forward"),
+    (lambda r: _edit_json(r / "predictions.json.meta.json", lambda m: m["timing_ms"]["summary"].pop("post")),
+     "timing_ms.summary.post"),
+    (lambda r: _edit_json(r / "predictions.json.meta.json", lambda m: m["model"].update(config=[1])), "model"),
+    (lambda r: _edit_json(r / "predictions.json.meta.json", lambda m: m.update(categories=[{"id": 1}])),
+     "categories"),
+    (lambda r: _edit_json(r / "train" / "meta.json", lambda m: m.update(params=[])), "params"),
+    (lambda r: (r / "train" / "results.csv").write_text("epoch,train/total\n1,2.0,3.0\n"), "row 2"),
+    (lambda r: (r / "train" / "results.csv").write_bytes(b"epoch\n\xff\xfe\n"), "UTF-8"),
+    (lambda r: _edit_json(r / "pose_metrics.json", lambda m: m["curves"].pop("all")), "curves.all"),
 ])
 def test_bad_inputs_exit_2_and_write_nothing(run_dir, tmp_path, break_it, where):
     break_it(run_dir)

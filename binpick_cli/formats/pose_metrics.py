@@ -116,9 +116,12 @@ def _curves(curves: Any, source: str | Path) -> None:
     if not isinstance(curves, dict):
         raise InputError("expected a mapping", file=source, field="curves")
     t = curves.get("thresholds_m")
-    if not (isinstance(t, list) and len(t) >= 2 and all(is_number(x) for x in t)
+    if not (isinstance(t, list) and len(t) >= 2 and all(is_number(x) for x in t) and t[0] == 0
             and all(b > a for a, b in zip(t, t[1:]))):
-        raise InputError("expected an increasing list of at least 2 numbers", file=source, field="curves.thresholds_m")
+        raise InputError("expected an increasing list of at least 2 numbers from 0", file=source,
+                         field="curves.thresholds_m")
+    if "all" not in curves:
+        raise InputError("missing", file=source, field="curves.all")
     for name, v in curves.items():
         if name == "thresholds_m":
             continue

@@ -69,14 +69,15 @@ def meta_path(path: str | Path) -> Path:
 
 
 def save(path: str | Path, results: list[dict], meta: dict | None = None) -> None:
-    """Validate, then write the list (compact) and, if given, its sidecar, each atomically."""
+    """Validate, then write, each atomically, the sidecar (if given) and then the list (compact): the
+    predictions file is a Make target, so it must not appear before its sidecar."""
     validate(results, path)
-    write_json(path, results, compact=True)
     if meta is not None:
         meta = dict(meta)
         meta.setdefault("predictions_schema", SCHEMA)
         meta.setdefault("predictions_schema_version", SCHEMA_VERSION)
         write_json(meta_path(path), meta)
+    write_json(path, results, compact=True)
 
 
 def load_meta(path: str | Path) -> dict | None:

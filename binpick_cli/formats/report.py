@@ -98,6 +98,11 @@ def save(out: str | Path, page: Page, meta: dict) -> None:
     md_path, files_dir, meta_path = companions(out)
     text = to_html(page)
     validate_html(text, out)
+    names = [f.name for f in page.figures()]
+    if len(set(names)) != len(names):
+        raise ValueError(f"figure names repeat: {sorted(n for n in set(names) if names.count(n) > 1)}")
+    # the old page goes first: an interrupted run then leaves no HTML beside newer companions
+    out.unlink(missing_ok=True)
     with atomic_dir(files_dir) as tmp:
         for fig in page.figures():
             (tmp / fig.name).write_bytes(fig.png)

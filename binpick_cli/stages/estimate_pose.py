@@ -395,6 +395,7 @@ def run(dataset: str | Path, predictions: str | Path | None, out: str | Path, pa
     inputs += [Path(x) for x in (predictions, handeye, robot_poses) if x is not None]
     meta = make_meta(STAGE, params_mod.to_dict(params), seed, inputs)
     poses_fmt.validate(result, out)
+    poses_fmt.validate(result, out)
+    write_json(predictions_fmt.meta_path(out), meta)  # the sidecar first: poses.json is the Make target
     poses_fmt.save(out, result)
-    write_json(predictions_fmt.meta_path(out), meta)
     return result

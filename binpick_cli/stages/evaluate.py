@@ -561,6 +561,7 @@ def run(dataset: str | Path, predictions: str | Path, out: str | Path, params: P
         if tmp is not None:
             write_plots(ev.curves, tmp)
             write_json(tmp / "meta.json", meta)
+        metrics_fmt.validate(ev.metrics, out)
+        write_json(predictions_fmt.meta_path(out), meta)  # the sidecar first: the metrics file is the Make target
         metrics_fmt.save(out, ev.metrics)
-        write_json(predictions_fmt.meta_path(out), meta)
     return ev.metrics

@@ -678,6 +678,7 @@ def run(dataset: str | Path, predictions: str | Path, out: str | Path, params: P
         if tmp is not None:
             write_plots(ev, tmp)
             write_json(tmp / "meta.json", meta)
+        pm_fmt.validate(ev.metrics, out)
+        write_json(meta_path(out), meta)  # the sidecar first: the metrics file is the Make target
         pm_fmt.save(out, ev.metrics)
-        write_json(meta_path(out), meta)
     return ev.metrics

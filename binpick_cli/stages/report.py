@@ -98,8 +98,6 @@ def gather(run_dir: str | Path, p: Params) -> Inputs:
     from binpick_cli.formats import poses as poses_fmt
     from binpick_cli.formats import predictions as predictions_fmt
     from binpick_cli.formats import sim_report as sim_fmt
-    from binpick_cli.formats.document import read_document
-    from binpick_cli.formats.provenance import validate_meta
 
     run_dir = Path(run_dir)
     if not run_dir.is_dir():
@@ -125,7 +123,7 @@ def gather(run_dir: str | Path, p: Params) -> Inputs:
         if doc is not None:
             inp.splits[split] = doc
     inp.previews = pngs(at(p.dataset, "preview"), "*.png")[: p.preview_images]
-    inp.train_meta = load(at(p.train_run, "meta.json"), lambda f: validate_meta(read_document(f), f))
+    inp.train_meta = load(at(p.train_run, "meta.json"), _read_train_meta)
     inp.train_rows = load(at(p.train_run, "results.csv"), _read_results_csv)
     pred = at(p.predictions)
     if pred is not None and pred.is_file():
@@ -154,28 +152,65 @@ def gather(run_dir: str | Path, p: Params) -> Inputs:
 
 
 def _read_predictions_meta(path: Path) -> dict:
-    """infer's sidecar (binpick.meta) with its timing_ms.summary: phase -> {mean, p50, p90} in ms."""
+    """infer's sidecar (binpick.meta): `model` {file, format, input_size, config {scale, tasks},
+    device}, `categories` [{id, name}], `timing_ms.summary` phase -> {mean, p50, p90} in ms (pre,
+    forward and post at least)."""
     from binpick_cli.formats.document import is_number, read_document
     from binpick_cli.formats.provenance import validate_meta
 
     meta = validate_meta(read_document(path), path)
-    summ = meta.get("timing_ms", {}).get("summary", {}) if isinstance(meta.get("timing_ms"), dict) else None
+    timing = meta.get("timing_ms")
+    summ = timing.get("summary") if isinstance(timing, dict) else None
     if not isinstance(summ, dict):
         raise InputError("expected a mapping", file=path, field="timing_ms.summary")
+    for phase in ("pre", "forward", "post"):
+        if phase not in summ:
+            raise InputError("missing", file=path, field=f"timing_ms.summary.{phase}")
     for phase, v in summ.items():
         if not (isinstance(v, dict) and all(is_number(v.get(k)) for k in ("mean", "p50", "p90"))):
             raise InputError("expected {mean, p50, p90} in ms", file=path, field=f"timing_ms.summary.{phase}")
+    if not isinstance(timing.get("per_image", []), list):
+        raise InputError("expected a list", file=path, field="timing_ms.per_image")
+    model = meta.get("model", {})
+    if not isinstance(model, dict) or not isinstance(model.get("config", {}), dict):
+        raise InputError("expected a mapping with a mapping `config`", file=path, field="model")
+    _check_names(model.get("config", {}).get("tasks", []), path, "model.config.tasks")
+    cats = meta.get("categories", [])
+    if not (isinstance(cats, list) and all(isinstance(c, dict) and isinstance(c.get("name"), str) for c in cats)):
+        raise InputError("expected a list of {id, name}", file=path, field="categories")
     return meta
+
+
+def _read_train_meta(path: Path) -> dict:
+    """train's meta.json (binpick.meta with epochs_done, best_epoch, stop_reason)."""
+    from binpick_cli.formats.document import read_document
+    from binpick_cli.formats.provenance import validate_meta
+
+    meta = validate_meta(read_document(path), path)
+    if not isinstance(meta["params"], dict):
+        raise InputError("expected a mapping", file=path, field="params")
+    _check_names(meta["params"].get("tasks", []), path, "params.tasks")
+    return meta
+
+
+def _check_names(v: Any, path: Path, field: str) -> None:
+    if not (isinstance(v, list) and all(isinstance(x, str) for x in v)):
+        raise InputError("expected a list of strings", file=path, field=field)
 
 
 def _read_results_csv(path: Path) -> list[dict]:
     """train's results.csv: one row per epoch, numbers as floats ('' -> None)."""
-    with open(path, newline="", encoding="utf-8") as fh:
-        rows = list(csv.DictReader(fh))
+    try:
+        with open(path, newline="", encoding="utf-8") as fh:
+            rows = list(csv.DictReader(fh))
+    except (UnicodeDecodeError, csv.Error) as exc:
+        raise InputError(f"not a UTF-8 CSV file ({exc})", file=path) from None
     out = []
     for i, r in enumerate(rows):
+        if None in r or None in r.values():
+            raise InputError("expected as many cells as the header has columns", file=path, field=f"row {i + 2}")
         try:
-            out.append({k: (float(v) if v not in ("", None) else None) for k, v in r.items()})
+            out.append({k: (float(v) if v != "" else None) for k, v in r.items()})
         except ValueError as exc:
             raise InputError(f"expected numbers ({exc})", file=path, field=f"row {i + 2}") from None
     if out and "epoch" not in out[0]:
@@ -205,8 +240,22 @@ def ci(rate: Any, interval: Any) -> str:
     return f"{rate:.3f}" + ("" if lo is None else f" [{lo:.3f}, {hi:.3f}]")
 
 
-def _missing(what: str, how: str) -> Paragraph:
-    return Paragraph(f"This run has no {what}: {how}", kind="missing")
+def _success_rule(prm: dict) -> str:
+    lift, hold = prm.get("success_lift_m"), prm.get("hold_s")
+    if not (isinstance(lift, (int, float)) and isinstance(hold, (int, float))):
+        return ""
+    return f" Success: lifted >= {lift * 100:g} cm, held {hold:g} s, released at the place point."
+
+
+def _ci_label(sim: dict) -> str:
+    return f"{sim['bootstrap']['confidence'] * 100:g} % CI"
+
+
+def _missing(inp: Inputs, what: str, param: str, tail: str, made_by: str, note: str = "") -> Paragraph:
+    """The line of a section whose input (parameter `param`, file RUN_DIR/<value><tail>) is absent."""
+    rel = getattr(inp.params, param)
+    why = (f"left out (--set {param}=\"\")" if not rel else f"{rel}{tail} ({made_by}) is not there")
+    return Paragraph(f"This run has no {what}: {why}.{' ' + note if note else ''}", kind="missing")
 
 
 # -- sections -----------------------------------------------------------------------------------------
@@ -215,7 +264,8 @@ def _overview(inp: Inputs) -> Section:
     rows = [("render-dataset", p.dataset, "/coco.json", inp.dataset),
             ("annotate-convert --split", p.eval_dataset, "/coco.json", inp.splits.get("val")),
             ("train", p.train_run, "/meta.json", inp.train_meta),
-            ("infer", p.predictions, ".meta.json", inp.predictions_meta),
+            ("infer", p.predictions, "", inp.predictions_meta if inp.predictions_meta is not None else
+             (True if p.predictions and (inp.run_dir / p.predictions).is_file() else None)),
             ("evaluate", p.metrics, "", inp.metrics),
             ("estimate-pose", p.poses, "", inp.poses),
             ("evaluate (poses)", p.pose_metrics, "", inp.pose_metrics),
@@ -233,14 +283,14 @@ def _overview(inp: Inputs) -> Section:
     if inp.pose_metrics is not None:
         o = inp.pose_metrics["overall"]
         head += [("Pose translation error, median (mm)", scaled(o["te_median_m"], 1000.0)),
-                 ("Pose ADD(-S) AUC up to 0.1 m", f3(o["auc"]))]
+                 (f"Pose ADD(-S) AUC up to {inp.pose_metrics['params'].get('auc_max_m', '?')} m", f3(o["auc"]))]
     if inp.grasps is not None:
         ims = inp.grasps["images"]
         head.append(("Images with a feasible grasp", f"{sum(bool(i['grasps']) for i in ims)} of {len(ims)}"))
     if inp.sim is not None:
         s = inp.sim
-        head += [("Simulated picks: first-attempt success [95 % CI]", ci(s["success_rate_first_attempt"],
-                                                                         s["ci95_first_attempt"])),
+        head += [(f"Simulated picks: first-attempt success [{_ci_label(s)}]", ci(s["success_rate_first_attempt"],
+                                                                                   s["ci95_first_attempt"])),
                  ("Simulated picks: bins cleared", f"{s['counts']['bins_cleared']} of {s['counts']['episodes']}")]
     blocks: list[Block] = [Paragraph(f"Run folder: {inp.run_dir}. Every figure below is read from its files; "
                                      "rows marked 'paper 000' are the published numbers, for comparison."), stages]
@@ -252,8 +302,7 @@ def _overview(inp: Inputs) -> Section:
 def _dataset(inp: Inputs) -> Section:
     p = inp.params
     if inp.dataset is None:
-        return Section("dataset", "Dataset", (_missing("dataset", f"{p.dataset}/coco.json (render-dataset -o) "
-                                                     "is not there."),))
+        return Section("dataset", "Dataset", (_missing(inp, "dataset", "dataset", "/coco.json", "render-dataset -o"),))
     d = inp.dataset
     names = {c["id"]: c["name"] for c in d["categories"]}
     anns = d["annotations"]
@@ -267,7 +316,7 @@ def _dataset(inp: Inputs) -> Section:
              f"{sum(counts) / len(counts):.1f} / {min(counts)} / {max(counts)}" if counts else "–")]
     rows += [(f"class {names[cid]}", str(n)) for cid, n in
              sorted(Counter(a["category_id"] for a in anns if not a.get("iscrowd")).items())]
-    styles = Counter(im.get("style") for im in d["images"] if im.get("style"))
+    styles = Counter(im["style"] for im in d["images"] if isinstance(im.get("style"), str))
     rows += [(f"images in style {k}", str(v)) for k, v in sorted(styles.items())]
     blocks: list[Block] = [Table("Rendered dataset", ("quantity", "value"), tuple(rows))]
     if inp.splits:
@@ -324,16 +373,16 @@ def _model(inp: Inputs) -> Section:
             blocks.append(Paragraph("No training run in this folder: infer used a checkpoint made elsewhere "
                                     "(the shipped one, see data/models/README.md).", kind="note"))
     if not blocks:
-        blocks.append(_missing("model", "no training run and no predictions (perception came from the "
-                                        "dataset's ground truth)."))
+        blocks.append(Paragraph("This run has no model: no training run and no predictions (perception came "
+                                "from the dataset's ground truth).", kind="missing"))
     return Section("model", "Model", tuple(blocks))
 
 
 def _accuracy(inp: Inputs) -> Section:
     if inp.metrics is None:
         return Section("accuracy", "Detection accuracy (paper 000 Table 1)", (_missing(
-            "detection metrics", f"{inp.params.metrics} (binpick evaluate on infer's predictions) is not there; "
-            "with ground-truth perception no network ran."),))
+            inp, "detection metrics", "metrics", "", "binpick evaluate on infer's predictions",
+            "With ground-truth perception no network ran."),))
     tasks = inp.metrics["tasks"]
     header = ("class", "source") + tuple(f"{label} {k}" for _, label in TASKS for k in ("P", "R", "mAP50"))
     classes: list[str] = []
@@ -381,8 +430,8 @@ def _latency(inp: Inputs) -> Section:
     meta = inp.predictions_meta
     summ = (meta or {}).get("timing_ms", {}).get("summary")
     if not summ:
-        return Section("latency", title, (_missing("inference timings", f"{inp.params.predictions}.meta.json "
-                                                   "(written by binpick infer) is not there."),))
+        return Section("latency", title, (_missing(inp, "inference timings", "predictions", ".meta.json",
+                                                   "written by binpick infer"),))
     mo = meta.get("model", {})
     where = f"{mo.get('device', '?')}, {mo.get('input_size', '?')} px"
     n = len(meta["timing_ms"].get("per_image", []))
@@ -405,8 +454,8 @@ def _latency(inp: Inputs) -> Section:
 def _poses(inp: Inputs) -> Section:
     title = "Pose accuracy (paper 000 Table 4)"
     if inp.pose_metrics is None:
-        return Section("poses", title, (_missing("pose metrics", f"{inp.params.pose_metrics} (binpick evaluate on "
-                                                 "estimate-pose's poses.json) is not there."),))
+        return Section("poses", title, (_missing(inp, "pose metrics", "pose_metrics", "",
+                                                 "binpick evaluate on estimate-pose's poses.json"),))
     pmx = inp.pose_metrics
     rows = []
     for c in pmx["classes"]:
@@ -434,12 +483,17 @@ def _poses(inp: Inputs) -> Section:
     for g in [dict(o, name="all")] + list(pmx["objects"]):
         detail.append((g["name"], f"{g['counts']['matched']} / {g['counts']['targets']}",
                        str(g["counts"]["failed"]), scaled(g["te_median_m"], 1000.0), scaled(g["re_median_deg"], 1.0),
-                       scaled(g["add_mean_m"], 1000.0), f3(g["auc"]), f3(g["within_diameter_fraction"]), f3(g["AR"])))
+                       scaled(g["add_mean_m"], 1000.0), scaled(g["adds_mean_m"], 1000.0), f3(g["auc"]),
+                       f3(g["within_diameter_fraction"]), f3(g["AR"])))
+    frac = pmx["params"].get("add_fraction_of_diameter")
     blocks.append(Table("Per object", ("object", "matched / targets", "failed", "te median (mm)", "re median (°)",
-                                       "ADD mean (mm)", "ADD(-S) AUC", "within 10 % diameter", "BOP AR"),
-                        tuple(detail), "AUC of the pass rate against the ADD(-S) threshold over [0, "
-                        f"{pmx['params'].get('auc_max_m', 0.1)} m] (paper 001 Fig. 8); AR = mean of BOP'19 "
-                        "AR_MSSD and AR_MSPD."))
+                                       "ADD mean (mm)", "ADD-S mean (mm)", "ADD(-S) AUC",
+                                       f"within {frac:g} x diameter" if frac else "within the diameter fraction",
+                                       "BOP AR"),
+                        tuple(detail), "ADD over a symmetric object's twin poses is large though the pose is "
+                        "right; ADD(-S) takes ADD-S for symmetric objects. AUC of the pass rate against the "
+                        f"ADD(-S) threshold over [0, {pmx['params'].get('auc_max_m', '?')} m] (paper 001 Fig. 8); "
+                        "AR = mean of BOP'19 AR_MSSD and AR_MSPD."))
     if o["failures"]:
         blocks.append(Table("Instances estimate-pose could not solve", ("reason", "instances"),
                             tuple((k, str(v)) for k, v in sorted(o["failures"].items(), key=lambda kv: -kv[1]))))
@@ -463,8 +517,7 @@ def _grasps(inp: Inputs) -> Section:
     title = "Grasps (rank-grasps)"
     g = inp.grasps
     if g is None:
-        return Section("grasps", title, (_missing("grasps", f"{inp.params.grasps} (binpick rank-grasps) is not "
-                                                  "there."),))
+        return Section("grasps", title, (_missing(inp, "grasps", "grasps", "", "binpick rank-grasps"),))
     ims = g["images"]
     fam = Counter()
     rej = Counter()
@@ -493,6 +546,9 @@ def _grasps(inp: Inputs) -> Section:
         if rows:
             blocks.append(Table(f"Image {im['image_id']} ({name}): top {len(rows)} of {len(im['grasps'])} grasps",
                                 ("rank", "family", "score", "sub-scores", "width (mm)", "object"), rows))
+        elif im["grasps"]:
+            blocks.append(Paragraph(f"Image {im['image_id']} ({name}): {len(im['grasps'])} feasible grasps.",
+                                    kind="note"))
         else:
             blocks.append(Paragraph(f"Image {im['image_id']} ({name}): no feasible grasp "
                                     f"({len(im['rejected'])} candidates rejected).", kind="note"))
@@ -507,16 +563,20 @@ def _simulation(inp: Inputs) -> Section:
     title = "Simulated picking (paper 002 §4.3–4.4)"
     s = inp.sim
     if s is None:
-        return Section("simulation", title, (_missing("simulation", f"{inp.params.sim}/report.json (binpick "
-                                                      "simulate-pick -o) is not there."),))
+        return Section("simulation", title, (_missing(inp, "simulation", "sim", "/report.json",
+                                                      "binpick simulate-pick -o"),))
     c = s["counts"]
     prm = s.get("params", {})
     objs = prm.get("objects")
-    setup = (f"Gripper {prm.get('grasp_gripper', '?')}, perception {prm.get('perception', '?')}, "
-             f"pose method {prm.get('pose_method', '?')}, objects {', '.join(objs) if isinstance(objs, list) else objs}, "
-             f"{c['episodes']} bins.")
-    rows = (("first-attempt success [95 % CI]", ci(s["success_rate_first_attempt"], s["ci95_first_attempt"])),
-            ("success over all attempts [95 % CI]", ci(s["success_rate"], s["ci95"])),
+    known = [(label, prm.get(key)) for label, key in (("gripper", "grasp_gripper"), ("perception", "perception"),
+                                                       ("pose method", "pose_method"))]
+    setup = ", ".join([f"{label} {v}" for label, v in known if isinstance(v, str)]
+                      + ([f"objects {', '.join(map(str, objs))}"] if isinstance(objs, list) else [])
+                      + [f"{c['episodes']} bins"])
+    setup = setup[0].upper() + setup[1:] + "."
+    cl = _ci_label(s)
+    rows = ((f"first-attempt success [{cl}]", ci(s["success_rate_first_attempt"], s["ci95_first_attempt"])),
+            (f"success over all attempts [{cl}]", ci(s["success_rate"], s["ci95"])),
             ("success, mean over objects", f3(s["success_rate_macro"])),
             ("attempts", str(c["attempts"])), ("parts in the bins / picked", f"{c['parts_initial']} / {c['parts_picked']}"),
             ("bins cleared", f"{c['bins_cleared']} of {c['episodes']}"),
@@ -525,8 +585,8 @@ def _simulation(inp: Inputs) -> Section:
             ("picks that lifted another part than the target", str(c["picked_other_part"])))
     b = s["bootstrap"]
     blocks: list[Block] = [Paragraph(setup), Table("Outcome", ("quantity", "value"), rows,
-                                                   f"Intervals: {b['method']} bootstrap, {b['n_resamples']} resamples. "
-                                                   "Success: lifted >= 5 cm, held 2 s, released at the place point.")]
+                                                   f"Intervals: {b['method']} bootstrap, {b['n_resamples']} "
+                                                   "resamples." + _success_rule(prm))]
     fails = s["failures"]
     blocks.append(Table("Failure breakdown", ("category", "attempts"), tuple((k, str(v)) for k, v in fails.items())))
     if c["attempts"]:
@@ -545,7 +605,7 @@ def _simulation(inp: Inputs) -> Section:
     for key, label in (("by_object", "object"), ("by_clutter", "parts in the bin")):
         grp = s[key]
         if grp:
-            blocks.append(Table(f"Success by {label}", (label, "attempts", "successes", "success [95 % CI]"), tuple(
+            blocks.append(Table(f"Success by {label}", (label, "attempts", "successes", f"success [{cl}]"), tuple(
                 (k, str(v["attempts"]), str(v["successes"]), ci(v["success_rate"], v["ci95"])) for k, v in grp.items())))
     intr = s["intrusion"]
     if intr["stops"] or intr["min_distance_m"] is not None:
