@@ -265,3 +265,15 @@ def test_cli_bad_input_exit_2_and_nothing_written(tmp_path):
     r = run_cli(["simulate-pick", "-o", str(out), "--model", str(tmp_path / "none.pt")])
     assert r.returncode == 2 and "none.pt" in r.stderr
     assert not out.exists()
+
+
+def test_no_candidate_detail_counts_rank_grasps_reasons():
+    """A capture without a feasible grasp says why: rank-grasps' reasons, counted, most frequent first."""
+    from binpick_cli.stages.simulate_pick import _rejections
+
+    rej = ([{"reason": "fingers_blocked", "detail": {"with": "bin_wall"}}] * 3
+           + [{"reason": "collision", "detail": {"with": "bin_wall"}}] * 2
+           + [{"reason": "collision", "detail": {"with": "instance 4"}}, {"reason": "too_wide", "detail": {}}])
+    assert _rejections({"rejected": rej}) == ["fingers_blocked x3", "collision (bin_wall) x2", "collision (part) x1",
+                                              "too_wide x1"]
+    assert _rejections({"rejected": []}) == ["no candidates"]

@@ -681,6 +681,7 @@ class Episode:
                     rec["failure"] = "pose_rejected"
                 else:
                     rec["failure"] = "no_candidate"
+                    rec["detail"] = _rejections(plan.grasps_image)  # why rank-grasps found nothing
                 if p.recovery_push and self.world.bodies:
                     rec["recovery"] = self.push_highest(cap, plan)
             else:
@@ -833,6 +834,21 @@ class Episode:
         if self.intruder is not None and body_id == self.intruder.body_id:
             return "intruder"
         return self.names.get(body_id, f"body {body_id}")
+
+
+def _rejections(grasps_image: dict) -> list[str]:
+    """rank-grasps' rejection reasons of one image, most frequent first: 'fingers_blocked x12',
+    'collision (bin_wall) x30'."""
+    from collections import Counter
+
+    def what(r: dict) -> str:
+        hit = (r.get("detail") or {}).get("with") if r["reason"] == "collision" else None
+        kind = "bin_wall" if hit == "bin_wall" else ("part" if isinstance(hit, str) and hit.startswith("instance")
+                                                      else hit)
+        return f"{r['reason']} ({kind})" if kind else r["reason"]
+
+    counts = Counter(what(r) for r in grasps_image.get("rejected", []))
+    return [f"{k} x{v}" for k, v in sorted(counts.items(), key=lambda kv: (-kv[1], kv[0]))] or ["no candidates"]
 
 
 def compute(setup: Setup, seed: int = 0, progress: Callable[[int, int], None] | None = None,
