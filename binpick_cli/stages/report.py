@@ -627,7 +627,8 @@ SECTIONS = (_overview, _dataset, _model, _accuracy, _latency, _poses, _grasps, _
 
 
 def compute(inp: Inputs) -> Page:
-    """The page of a gathered run (pure: reads nothing but the already-loaded images' bytes)."""
+    """The page of a gathered run: no file is read but the images `gather` listed (scaled and
+    embedded), nothing is written."""
     return Page(title=inp.params.title,
                 subtitle=f"binpick {__version__} · run {inp.run_dir.name}",
                 sections=tuple(build(inp) for build in SECTIONS),
