@@ -98,6 +98,7 @@ def gather(run_dir: str | Path, p: Params) -> Inputs:
     from binpick_cli.formats import poses as poses_fmt
     from binpick_cli.formats import predictions as predictions_fmt
     from binpick_cli.formats import sim_report as sim_fmt
+    from binpick_cli.sim import stats as sim_stats
 
     run_dir = Path(run_dir)
     if not run_dir.is_dir():
@@ -140,7 +141,7 @@ def gather(run_dir: str | Path, p: Params) -> Inputs:
             inp.overlays[int(im["image_id"])] = f
     inp.sim = load(at(p.sim, "report.json"), sim_fmt.load)
     if inp.sim is not None:
-        for name in ("cycle_time_hist.png", "success_by_clutter.png", "success_by_object.png"):
+        for name in sim_stats.PLOT_FILES:
             if at(p.sim, name).is_file():
                 inp.sim_plots[name] = at(p.sim, name)
     inp.read += inp.previews + inp.pr_plots + list(inp.overlays.values()) + list(inp.sim_plots.values())
@@ -307,7 +308,7 @@ def _dataset(inp: Inputs) -> Section:
     names = {c["id"]: c["name"] for c in d["categories"]}
     anns = d["annotations"]
     per_image = Counter(a["image_id"] for a in anns if not a.get("iscrowd"))
-    counts = [len([a for a in anns if a["image_id"] == im["id"] and not a.get("iscrowd")]) for im in d["images"]]
+    counts = [per_image.get(im["id"], 0) for im in d["images"]]
     rows = [("images", str(len(d["images"]))),
             ("annotated instances (visible enough to count)", str(sum(per_image.values()))),
             ("instances flagged low visibility (crowd, ignored by evaluation)",
