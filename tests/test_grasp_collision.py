@@ -195,3 +195,33 @@ def test_suction_straddling_two_parts_is_rejected():
     assert not res.ok and res.detail["part"] == "cup_lip" and res.detail["with"] == "instance 1"
     res = collision.check_suction(sc, CUP, frame([0.0, 0.0, 0.77]), CUP.seal_tolerance_m, P, target=1)
     assert res.ok
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_in_box_equals_a_brute_force_crop(seed):
+    """The cell-indexed crop returns exactly the points a test of every point finds, in scene
+    order, in the box's frame, whatever the box's orientation and size against the cells."""
+    from binpick_cli.geometry import rotations
+
+    rng = np.random.default_rng(seed)
+    pts = rng.uniform([-0.2, -0.15, 0.5], [0.2, 0.15, 0.9], size=(20000, 3))
+    labels = rng.integers(-1, 5, size=len(pts)).astype(np.int32)
+    sc = GraspScene(pts, labels, np.array([0.0, 0.0, 1.0]), cell_m=[0.01, 0.02, 0.05][seed % 3])
+    for _ in range(20):
+        T = np.eye(4)
+        axis = rng.normal(size=3)
+        T[:3, :3] = rotations.matrix_from_axis_angle(axis / np.linalg.norm(axis), rng.uniform(0, np.pi))
+        T[:3, 3] = rng.uniform([-0.25, -0.2, 0.45], [0.25, 0.2, 0.95])
+        lo = -rng.uniform(0.0, 0.12, size=3)
+        hi = rng.uniform(0.0, 0.12, size=3)
+        local = (pts - T[:3, 3]) @ T[:3, :3]
+        want = np.flatnonzero(np.all((local >= lo) & (local <= hi), axis=1))
+        q, lab = sc.in_box(T, lo, hi)
+        np.testing.assert_allclose(q, local[want], atol=1e-12)
+        np.testing.assert_array_equal(lab, labels[want])
+
+
+def test_in_box_of_an_empty_scene():
+    sc = GraspScene(np.zeros((0, 3)), np.zeros(0, np.int32), np.array([0.0, 0.0, 1.0]))
+    q, lab = sc.in_box(np.eye(4), -np.ones(3), np.ones(3))
+    assert q.shape == (0, 3) and lab.shape == (0,)

@@ -85,20 +85,8 @@ def pregrasp(T_cam_from_grasp: np.ndarray, distance_m: float) -> np.ndarray:
 
 
 def _in_box(scene: GraspScene, T: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Scene points (in frame T) and labels inside the box [lo, hi] (3,) of frame T; only the points
-    whose pixel can be in it are transformed (GraspScene.candidates), one axis at a time so each
-    test runs on what the previous ones kept."""
-    corners = np.where(np.array([[i, j, k] for i in (0, 1) for j in (0, 1) for k in (0, 1)]) == 0, lo, hi)
-    idx = scene.candidates(T, corners)
-    if idx is None:
-        idx = np.arange(len(scene.points_cam))
-    R, t = T[:3, :3], T[:3, 3]
-    d = scene.points_cam[idx] - t
-    for axis in (2, 0, 1):  # z first: a crop's depth range drops the most
-        c = d @ R[:, axis]
-        keep = (c >= lo[axis]) & (c <= hi[axis])
-        d, idx = d[keep], idx[keep]
-    return d[:, 0:1] * R[0] + d[:, 1:2] * R[1] + d[:, 2:3] * R[2], scene.labels[idx]
+    """Scene points (in frame T) and labels inside the box [lo, hi] (3,) of frame T, in scene order."""
+    return scene.in_box(T, lo, hi)
 
 
 def _first_hit(prims: list[Primitive], pts: np.ndarray, labels: np.ndarray, scene: GraspScene,

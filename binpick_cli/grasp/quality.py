@@ -24,6 +24,8 @@ nearest obstacle.
 
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 
 
@@ -145,6 +147,7 @@ def q_wrench(G: np.ndarray, G_ref: np.ndarray | float) -> float:
     return float(np.clip(sigma_min(G) / ref, 0.0, 1.0))
 
 
+@functools.lru_cache(maxsize=64)  # one value per (μ, γ, edges): every candidate of an object asks for it
 def reference_antipodal(friction_mu: float, torsion_gamma: float, cone_edges: int) -> float:
     """σ_min of the ideal two-finger grasp of the `wrench_matrix` model: contacts at ±torque_scale_m
     along x through the centre, normals exactly along the closing line (torque_scale_m drops out).
@@ -154,6 +157,7 @@ def reference_antipodal(friction_mu: float, torsion_gamma: float, cone_edges: in
     return sigma_min(wrench_matrix(c, -c, np.zeros(3), friction_mu, torsion_gamma, cone_edges, 1.0))
 
 
+@functools.lru_cache(maxsize=64)
 def reference_suction(friction_mu: float, torsion_gamma: float, cup_radius_over_scale: float, cone_edges: int) -> float:
     """σ_min of the ideal suction grasp of the `suction_wrench_matrix` model: the cup sealed on the
     surface right above the centre, at torque_scale_m along the normal (as the antipodal reference's

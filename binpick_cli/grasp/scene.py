@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import dataclasses
 
+import numba
 import numpy as np
 
 from binpick_cli.geometry import camera, transforms
@@ -23,43 +24,36 @@ class GraspScene:
     points_cam: np.ndarray
     labels: np.ndarray
     vertical_cam: np.ndarray
-    K: np.ndarray | None = None  # set: points are indexed by their pinhole pixel for `candidates`
-    image_shape: tuple[int, int] | None = None  # (H, W): what the camera saw; `in_view` tests against it
-    block_px: int = 16
+    K: np.ndarray | None = None  # with image_shape: `in_view` tests against the camera
+    image_shape: tuple[int, int] | None = None  # (H, W): what the camera saw
+    cell_m: float = 0.02  # edge of the cubic cells `candidates` looks points up by
 
     def __post_init__(self) -> None:
-        if self.K is None or len(self.points_cam) == 0:
+        p = np.ascontiguousarray(self.points_cam, np.float64)
+        object.__setattr__(self, "points_cam", p)
+        if len(p) == 0:
             return
-        p = self.points_cam
-        u, v = camera.project(self.K, np.column_stack([p[:, :2], np.maximum(p[:, 2], 1e-6)])).T
-        nbx = int(np.ceil(2 * self.K[0, 2] / self.block_px)) + 2
-        nby = int(np.ceil(2 * self.K[1, 2] / self.block_px)) + 2
-        # points outside the image (bin walls) fall into the border blocks
-        bx = np.clip(np.floor(u / self.block_px).astype(np.int64) + 1, 0, nbx - 1)
-        by = np.clip(np.floor(v / self.block_px).astype(np.int64) + 1, 0, nby - 1)
-        block = by * nbx + bx
-        order = np.argsort(block, kind="stable")
-        starts = np.searchsorted(block[order], np.arange(nby * nbx + 1))
-        object.__setattr__(self, "_index", (order, starts, nbx, nby, bool(np.all(p[:, 2] > 1e-6))))
+        # a dense grid of cells over the points' bounding box, points listed cell by cell
+        lo = p.min(axis=0)
+        ijk = np.floor((p - lo) / self.cell_m).astype(np.int64)
+        dims = ijk.max(axis=0) + 1
+        flat = (ijk[:, 0] * dims[1] + ijk[:, 1]) * dims[2] + ijk[:, 2]
+        order = np.argsort(flat, kind="stable")
+        starts = np.searchsorted(flat[order], np.arange(int(np.prod(dims)) + 1))
+        object.__setattr__(self, "_grid", (lo, dims, order, starts))
 
-    def candidates(self, T_cam_from_x: np.ndarray, corners_x: np.ndarray) -> np.ndarray | None:
-        """Indices of the points that may lie in the convex hull of corners_x (M,3, frame x): those
-        whose pixel falls in the box around the corners' projections (a convex volume in front of
-        the camera projects inside its corners' hull). None: every point (no index, or a corner
-        at or behind the camera)."""
-        index = getattr(self, "_index", None)
-        if index is None:
-            return None
-        order, starts, nbx, nby, all_in_front = index
-        c = transforms.apply(T_cam_from_x, corners_x)
-        if not all_in_front or np.any(c[:, 2] <= 1e-3):
-            return None
-        u, v = camera.project(self.K, c).T
-        b = self.block_px
-        bx0, bx1 = (np.clip(np.floor(np.array([u.min(), u.max()]) / b).astype(int) + 1, 0, nbx - 1))
-        by0, by1 = (np.clip(np.floor(np.array([v.min(), v.max()]) / b).astype(int) + 1, 0, nby - 1))
-        parts = [order[starts[r * nbx + bx0]:starts[r * nbx + bx1 + 1]] for r in range(by0, by1 + 1)]
-        return np.concatenate(parts) if parts else np.zeros(0, np.int64)
+    def in_box(self, T_cam_from_x: np.ndarray, lo_x: np.ndarray, hi_x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The points inside the box [lo_x, hi_x] (3,) of frame x, in frame x (n,3), and their
+        labels (n,), in scene order. Only the cells the box can touch are visited (a cell spans
+        its half edge times sum|R[:, a]| along box axis a)."""
+        grid = getattr(self, "_grid", None)
+        if grid is None:
+            return np.zeros((0, 3)), np.zeros(0, np.int32)
+        g_lo, dims, order, starts = grid
+        T = np.ascontiguousarray(T_cam_from_x, np.float64)
+        idx, q = _crop(self.points_cam, order, starts, g_lo, dims, self.cell_m, T,
+                       np.asarray(lo_x, np.float64), np.asarray(hi_x, np.float64))
+        return q, self.labels[idx]
 
     def in_view(self, T_cam_from_x: np.ndarray, corners_x: np.ndarray) -> bool:
         """Whether every corner (M,3, frame x) projects inside the image in front of the camera:
@@ -80,6 +74,74 @@ class GraspScene:
         if label == BACKGROUND:
             return "scene"
         return f"instance {label - 1}"
+
+
+@numba.njit(cache=True)
+def _crop(points, order, starts, g_lo, dims, cell_m, T, lo, hi):  # pragma: no cover - compiled
+    """GraspScene.in_box's kernel: (indices ascending, points in frame x)."""
+    R = T[:3, :3]
+    c = np.empty(3)
+    h = np.empty(3)
+    reach = np.empty(3)
+    a = np.empty(3, np.int64)
+    b = np.empty(3, np.int64)
+    for ax in range(3):
+        c[ax] = 0.5 * (lo[ax] + hi[ax])
+        h[ax] = 0.5 * (hi[ax] - lo[ax])
+        reach[ax] = h[ax] + 0.5 * cell_m * (abs(R[0, ax]) + abs(R[1, ax]) + abs(R[2, ax]))
+    for r in range(3):
+        cc = R[r, 0] * c[0] + R[r, 1] * c[1] + R[r, 2] * c[2] + T[r, 3]
+        hc = abs(R[r, 0]) * h[0] + abs(R[r, 1]) * h[1] + abs(R[r, 2]) * h[2]
+        a[r] = max(int(np.floor((cc - hc - g_lo[r]) / cell_m)), 0)
+        b[r] = min(int(np.floor((cc + hc - g_lo[r]) / cell_m)), dims[r] - 1)
+    cap = 0
+    for i in range(a[0], b[0] + 1):
+        for j in range(a[1], b[1] + 1):
+            base = (i * dims[1] + j) * dims[2]
+            if b[2] >= a[2]:
+                cap += starts[base + b[2] + 1] - starts[base + a[2]]
+    idx = np.empty(cap, np.int64)
+    n = 0
+    for i in range(a[0], b[0] + 1):
+        for j in range(a[1], b[1] + 1):
+            for k in range(a[2], b[2] + 1):
+                cell = (i * dims[1] + j) * dims[2] + k
+                s0, s1 = starts[cell], starts[cell + 1]
+                if s0 == s1:
+                    continue
+                e0 = g_lo[0] + (i + 0.5) * cell_m - T[0, 3]
+                e1 = g_lo[1] + (j + 0.5) * cell_m - T[1, 3]
+                e2 = g_lo[2] + (k + 0.5) * cell_m - T[2, 3]
+                near = True
+                for ax in range(3):
+                    if abs(e0 * R[0, ax] + e1 * R[1, ax] + e2 * R[2, ax] - c[ax]) > reach[ax]:
+                        near = False
+                if not near:
+                    continue
+                for m in range(s0, s1):
+                    pi = order[m]
+                    d0 = points[pi, 0] - T[0, 3]
+                    d1 = points[pi, 1] - T[1, 3]
+                    d2 = points[pi, 2] - T[2, 3]
+                    inside = True
+                    for ax in (2, 0, 1):
+                        v = d0 * R[0, ax] + d1 * R[1, ax] + d2 * R[2, ax]
+                        if v < lo[ax] or v > hi[ax]:
+                            inside = False
+                            break
+                    if inside:
+                        idx[n] = pi
+                        n += 1
+    idx = np.sort(idx[:n])
+    q = np.empty((n, 3))
+    for m in range(n):
+        pi = idx[m]
+        d0 = points[pi, 0] - T[0, 3]
+        d1 = points[pi, 1] - T[1, 3]
+        d2 = points[pi, 2] - T[2, 3]
+        for ax in range(3):
+            q[m, ax] = d0 * R[0, ax] + d1 * R[1, ax] + d2 * R[2, ax]
+    return idx, q
 
 
 def label_image(masks: list[np.ndarray], shape: tuple[int, int]) -> np.ndarray:
