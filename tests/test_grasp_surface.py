@@ -257,3 +257,30 @@ def test_suction_seal_gap():
     few = disc[np.hypot(disc[:, 0], disc[:, 1]) < 0.0006]  # 5 points under the cup
     r = s.suction_seal(few, _down(), CUP_R, TOL, TILT)
     assert r.reason == "seal_gap" and r.num_points == 5
+
+
+def test_suction_seal_with_a_point_grid_is_the_same_seal():
+    """A PointGrid only skips the points far from the cup's axis: every figure is the same as
+    without it, for tilted approaches and a rough, stepped patch."""
+    from binpick_cli.grasp.scene import PointGrid
+
+    rng = np.random.default_rng(3)
+    pts = _patch(lambda x, y: np.where(x > 0.004, 0.0015, 0.0) + 0.0004 * np.sin(300 * y), half_m=0.04)
+    pts += rng.normal(scale=0.0003, size=pts.shape)
+    grid = PointGrid(pts)
+    for _ in range(30):
+        T = _down((rng.uniform(-0.03, 0.03), rng.uniform(-0.03, 0.03), 0.49))
+        axis = np.array([rng.normal(), rng.normal(), 0.0])
+        T[:3, :3] = matrix_from_axis_angle(axis / np.linalg.norm(axis), np.deg2rad(rng.uniform(0, 25)))
+        a, b = s.suction_seal(pts, T, CUP_R, TOL, TILT), s.suction_seal(pts, T, CUP_R, TOL, TILT, grid=grid)
+        assert (a.ok, a.reason, a.num_points, a.coverage) == (b.ok, b.reason, b.num_points, b.coverage)
+        np.testing.assert_array_equal([a.max_deviation_m, a.tilt_deg, *a.normal_cam, *a.contact_cam],
+                                      [b.max_deviation_m, b.tilt_deg, *b.normal_cam, *b.contact_cam])
+
+
+def test_quantile_is_numpys_linear_quantile():
+    rng = np.random.default_rng(0)
+    for _ in range(2000):
+        v = rng.normal(size=rng.integers(1, 20))
+        q = float(rng.choice([0.0, 0.1, 0.5, 0.9, 1.0, rng.uniform()]))
+        assert s._quantile(np.sort(v), q) == np.quantile(v, q)

@@ -15,6 +15,31 @@ BACKGROUND = 0  # depth pixels in no instance mask (bin floor, unlabelled parts)
 BIN_WALL = -1  # points sampled on the bin model
 
 
+class PointGrid:
+    """Points (N,3) of one frame listed by the cubic cell of edge cell_m they fall in, for
+    cropping by an oriented box without touching the points far from it."""
+
+    def __init__(self, points: np.ndarray, cell_m: float = 0.02):
+        self.points = np.ascontiguousarray(points, np.float64).reshape(-1, 3)
+        self.cell_m = float(cell_m)
+        self.lo = self.points.min(axis=0) if len(self.points) else np.zeros(3)
+        ijk = np.floor((self.points - self.lo) / self.cell_m).astype(np.int64)
+        self.dims = ijk.max(axis=0) + 1 if len(self.points) else np.ones(3, np.int64)
+        flat = (ijk[:, 0] * self.dims[1] + ijk[:, 1]) * self.dims[2] + ijk[:, 2]
+        self.order = np.argsort(flat, kind="stable")
+        self.starts = np.searchsorted(flat[self.order], np.arange(int(np.prod(self.dims)) + 1))
+
+    def crop(self, T_cam_from_x: np.ndarray, lo_x: np.ndarray, hi_x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Indices (n,) ascending of the points inside the box [lo_x, hi_x] (3,) of frame x, and
+        those points in frame x (n,3). Only the cells the box can touch are visited (a cell spans
+        its half edge times sum|R[:, a]| along box axis a)."""
+        if len(self.points) == 0:
+            return np.zeros(0, np.int64), np.zeros((0, 3))
+        return _crop(self.points, self.order, self.starts, self.lo, self.dims, self.cell_m,
+                     np.ascontiguousarray(T_cam_from_x, np.float64), np.asarray(lo_x, np.float64),
+                     np.asarray(hi_x, np.float64))
+
+
 @dataclasses.dataclass(frozen=True, eq=False)
 class GraspScene:
     """points_cam (N,3) float64 metres, camera frame; labels (N,) int32: BACKGROUND, BIN_WALL, or
@@ -26,33 +51,17 @@ class GraspScene:
     vertical_cam: np.ndarray
     K: np.ndarray | None = None  # with image_shape: `in_view` tests against the camera
     image_shape: tuple[int, int] | None = None  # (H, W): what the camera saw
-    cell_m: float = 0.02  # edge of the cubic cells `candidates` looks points up by
+    cell_m: float = 0.02  # edge of the cells `in_box` looks points up by
 
     def __post_init__(self) -> None:
-        p = np.ascontiguousarray(self.points_cam, np.float64)
-        object.__setattr__(self, "points_cam", p)
-        if len(p) == 0:
-            return
-        # a dense grid of cells over the points' bounding box, points listed cell by cell
-        lo = p.min(axis=0)
-        ijk = np.floor((p - lo) / self.cell_m).astype(np.int64)
-        dims = ijk.max(axis=0) + 1
-        flat = (ijk[:, 0] * dims[1] + ijk[:, 1]) * dims[2] + ijk[:, 2]
-        order = np.argsort(flat, kind="stable")
-        starts = np.searchsorted(flat[order], np.arange(int(np.prod(dims)) + 1))
-        object.__setattr__(self, "_grid", (lo, dims, order, starts))
+        grid = PointGrid(self.points_cam, self.cell_m)
+        object.__setattr__(self, "points_cam", grid.points)
+        object.__setattr__(self, "_grid", grid)
 
     def in_box(self, T_cam_from_x: np.ndarray, lo_x: np.ndarray, hi_x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """The points inside the box [lo_x, hi_x] (3,) of frame x, in frame x (n,3), and their
-        labels (n,), in scene order. Only the cells the box can touch are visited (a cell spans
-        its half edge times sum|R[:, a]| along box axis a)."""
-        grid = getattr(self, "_grid", None)
-        if grid is None:
-            return np.zeros((0, 3)), np.zeros(0, np.int32)
-        g_lo, dims, order, starts = grid
-        T = np.ascontiguousarray(T_cam_from_x, np.float64)
-        idx, q = _crop(self.points_cam, order, starts, g_lo, dims, self.cell_m, T,
-                       np.asarray(lo_x, np.float64), np.asarray(hi_x, np.float64))
+        labels (n,), in scene order."""
+        idx, q = self._grid.crop(T_cam_from_x, lo_x, hi_x)  # type: ignore[attr-defined]
         return q, self.labels[idx]
 
     def in_view(self, T_cam_from_x: np.ndarray, corners_x: np.ndarray) -> bool:

@@ -20,6 +20,7 @@ from typing import Any
 import numpy as np
 
 from binpick_cli.grasp.gripper import KINDS
+from binpick_cli.grasp.scene import PointGrid
 
 
 @dataclasses.dataclass(frozen=True)
@@ -294,6 +295,18 @@ def friction_cone_ok(normals_into: np.ndarray, closing_axis: np.ndarray, mu: flo
 # ---------------------------------------------------------------------------------------------
 # suction: seal on the patch under the cup
 
+def _quantile(sorted_values: np.ndarray, q: float) -> float:
+    """np.quantile(values, q) (its default 'linear' method, the same arithmetic) of values already
+    sorted: numpy's general routine costs ~50 us a call on the handful of cell means."""
+    n = len(sorted_values)
+    pos = q * (n - 1)
+    lo = int(np.floor(pos))
+    hi = min(lo + 1, n - 1)
+    g = pos - lo
+    a, b = float(sorted_values[lo]), float(sorted_values[hi])
+    return b - (b - a) * (1 - g) if g >= 0.5 else a + (b - a) * g
+
+
 @dataclasses.dataclass(frozen=True, eq=False)
 class SealResult:
     """ok, or reason "seal_gap" (too few points under the cup or its rim not covered: the patch is
@@ -316,14 +329,15 @@ class SealResult:
 
 
 def suction_seal(points_cam: np.ndarray, T_cam_from_grasp: np.ndarray, cup_radius_m: float, seal_tolerance_m: float,
-                 max_tilt_deg: float, p: SurfaceParams = SurfaceParams()) -> SealResult:
+                 max_tilt_deg: float, p: SurfaceParams = SurfaceParams(), grid: PointGrid | None = None) -> SealResult:
     """Can a cup of cup_radius_m seal at T_cam_from_grasp (4,4; z = approach, origin at the lip's
     centre) on the surface points (N,3) near it (camera frame)? The points within cup_radius_m of
     the approach axis (distance in the grasp xy plane, any z) get a least-squares plane. Checks, in
     this order: a gap (fewer than p.seal_min_points points, or fewer than p.seal_min_coverage of the
     p.seal_sectors angular sectors of the rim band [(1 − p.seal_rim_band)·r, r] hold a point),
     unevenness (spread of the distances to the plane, averaged per cell of the disk, >
-    seal_tolerance_m) and tilt (plane normal vs approach > max_tilt_deg)."""
+    seal_tolerance_m) and tilt (plane normal vs approach > max_tilt_deg). grid: a PointGrid of
+    the same (finite) points, so that only those near the axis are transformed."""
     if not (np.isfinite(cup_radius_m) and cup_radius_m > 0):
         raise ValueError("cup_radius_m: expected a radius > 0 in metres")
     if not (np.isfinite(seal_tolerance_m) and seal_tolerance_m >= 0):
@@ -332,7 +346,14 @@ def suction_seal(points_cam: np.ndarray, T_cam_from_grasp: np.ndarray, cup_radiu
         raise ValueError("max_tilt_deg: expected an angle in [0, 90] degrees")
     T = np.asarray(T_cam_from_grasp, dtype=np.float64)
     R, t = T[:3, :3], T[:3, 3]
-    q = (np.asarray(points_cam, dtype=np.float64).reshape(-1, 3) - t) @ R  # grasp frame
+    pts = np.asarray(points_cam, dtype=np.float64).reshape(-1, 3)
+    if grid is not None and len(pts):
+        # every point of the grid lies within `reach` of the origin: the box is the whole axis
+        corners = grid.lo + np.array([[i, j, k] for i in (0, 1) for j in (0, 1) for k in (0, 1)]) * grid.dims * grid.cell_m
+        reach = float(np.linalg.norm(corners - t, axis=1).max()) + grid.cell_m
+        idx, _ = grid.crop(T, np.array([-cup_radius_m, -cup_radius_m, -reach]), np.array([cup_radius_m, cup_radius_m, reach]))
+        pts = pts[idx]
+    q = (pts - t) @ R  # grasp frame
     q = q[np.all(np.isfinite(q), axis=1)]
     rad = np.hypot(q[:, 0], q[:, 1])
     inside = rad <= cup_radius_m
@@ -342,7 +363,8 @@ def suction_seal(points_cam: np.ndarray, T_cam_from_grasp: np.ndarray, cup_radiu
         return SealResult(False, "seal_gap", float("nan"), float("nan"), nan3, nan3, 0.0, int(len(q)))
     rim = rad >= (1 - p.seal_rim_band) * cup_radius_m
     sector = np.floor((np.arctan2(q[rim, 1], q[rim, 0]) + np.pi) / (2 * np.pi) * p.seal_sectors).astype(np.int64)
-    coverage = len(np.unique(np.clip(sector, 0, p.seal_sectors - 1))) / p.seal_sectors
+    coverage = int(np.count_nonzero(np.bincount(np.clip(sector, 0, p.seal_sectors - 1), minlength=p.seal_sectors))) \
+        / p.seal_sectors
     centroid = q.mean(axis=0)
     _, _, vt = np.linalg.svd(q - centroid, full_matrices=False)
     normal = vt[-1]
@@ -359,7 +381,8 @@ def suction_seal(points_cam: np.ndarray, T_cam_from_grasp: np.ndarray, cup_radiu
     if len(means) < 2:
         means = d
     f = p.seal_outlier_fraction
-    spread = float(np.quantile(means, 1 - f) - np.quantile(means, f)) if f > 0 else float(means.max() - means.min())
+    spread = float(_quantile(np.sort(means), 1 - f) - _quantile(np.sort(means), f)) if f > 0 \
+        else float(means.max() - means.min())
     tilt = float(np.degrees(np.arccos(np.clip(-normal[2], -1.0, 1.0))))
     # the approach axis (0, 0, s) meets the plane where (s·ẑ − centroid)·n = 0
     contact = np.array([0.0, 0.0, centroid @ normal / normal[2]]) if abs(normal[2]) > 1e-6 else centroid

@@ -242,13 +242,15 @@ def _instance_family(fr: FrameInput, sc: scene_mod.GraspScene, gripper, p: Any, 
 
 def _suction_at(fr: FrameInput, sc, gripper: Suction, T_contact: np.ndarray, inst: InstanceInput,
                 cp: collision.CheckParams, sp: surface.SurfaceParams,
-                points_cam: np.ndarray | None = None) -> collision.CheckResult:
+                points_cam: np.ndarray | None = None, grid: scene_mod.PointGrid | None = None
+                ) -> collision.CheckResult:
     """Seal (grasp/surface.py) then collision (grasp/collision.py) of the cup at a contact frame;
-    the contact moves onto the fitted patch and the approach onto its normal."""
+    the contact moves onto the fitted patch and the approach onto its normal. points_cam: the
+    instance's points (default: from its mask), grid: a PointGrid of them."""
     if points_cam is None:
         points_cam, _, _ = instance_points(fr.view, inst.mask)
     seal = surface.suction_seal(points_cam, T_contact, gripper.cup_diameter_m / 2, gripper.seal_tolerance_m,
-                                gripper.max_tilt_deg, sp)
+                                gripper.max_tilt_deg, sp, grid=grid)
     if not seal.ok:
         return collision.CheckResult(False, seal.reason, {"max_deviation_m": seal.max_deviation_m, "tilt_deg": seal.tilt_deg})
     # the lip lands where the approach axis meets the fitted patch and conforms to it (within the
@@ -378,11 +380,12 @@ def _surface_family(fr: FrameInput, sc, gripper, p: Any, scorer: _Scorer, rng: n
         centre, scale = _model_centre_cam(inst)
         mu = scorer.mu(inst.model)
         mesh = None
+        grid = scene_mod.PointGrid(pts_all) if kind == "suction" and np.all(np.isfinite(pts_all)) else None
         for T_surface, k in zip(Ts, src):
             c = Candidate("surface", gripper.name, T_surface, instance=inst.pose_index)
             out.append(c)
             if kind == "suction":
-                res = _suction_at(fr, sc, gripper, T_surface, inst, cp, sp, points_cam=pts_all)
+                res = _suction_at(fr, sc, gripper, T_surface, inst, cp, sp, points_cam=pts_all, grid=grid)
                 if not _apply_check(c, res):
                     continue
                 seal = res.seal  # type: ignore[attr-defined]
