@@ -104,19 +104,23 @@ def silhouette(model: ObjectModel, T_cam_from_obj: np.ndarray, K: np.ndarray, di
     tri = np.round(sub[model.faces] * 16).astype(np.int32)
     for t in tri:
         cv2.fillConvexPoly(canvas, t, 1, lineType=cv2.LINE_8, shift=4)
-    cover = canvas.reshape(h, f, w, f).mean(axis=(1, 3))
-    return cover >= 0.5, (int(lo[1]), int(lo[0]))
+    # covered sub-pixels per pixel, summed one axis at a time (a 4-D mean costs 3x as much)
+    count = canvas.reshape(h, f, w * f).sum(axis=1, dtype=np.uint16).reshape(h, w, f).sum(axis=2, dtype=np.uint16)
+    return 2 * count >= f * f, (int(lo[1]), int(lo[0]))
 
 
 def _compactness(mask: np.ndarray) -> float:
     import cv2
 
-    rows, cols = np.nonzero(mask)
-    if len(rows) < 3:
+    m = np.asarray(mask, np.uint8)
+    n = int(np.count_nonzero(m))
+    if n < 3:
         return 0.0
-    (_, _), (rw, rh), _ = cv2.minAreaRect(np.stack([cols, rows], axis=1).astype(np.float32))
+    # the outer contours hold the hull of all the mask's pixels, which is all minAreaRect uses
+    contours, _ = cv2.findContours(m, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
+    (_, _), (rw, rh), _ = cv2.minAreaRect(np.concatenate(contours).reshape(-1, 2).astype(np.float32))
     # pixel centres: the rectangle through them is one pixel short per side
-    return float(len(rows) / max((rw + 1.0) * (rh + 1.0), 1.0))
+    return float(n / max((rw + 1.0) * (rh + 1.0), 1.0))
 
 
 def scores(mask: np.ndarray, keypoints_px: np.ndarray, conf: np.ndarray, visible: np.ndarray,
