@@ -225,3 +225,152 @@ def test_in_box_of_an_empty_scene():
     sc = GraspScene(np.zeros((0, 3)), np.zeros(0, np.int32), np.array([0.0, 0.0, 1.0]))
     q, lab = sc.in_box(np.eye(4), -np.ones(3), np.ones(3))
     assert q.shape == (0, 3) and lab.shape == (0,)
+
+
+# -- the kernel against the numpy code it replaced ---------------------------------------------------
+def _brute_in_box(scene, T, lo, hi):
+    local = (scene.points_cam - T[:3, 3]) @ T[:3, :3]
+    keep = np.all((local >= lo) & (local <= hi), axis=1)
+    return local[keep], scene.labels[keep]
+
+
+def _reference_check_parallel(scene, gripper, T_cam_from_surface, target, p):
+    """check_parallel as numpy wrote it before the kernel, every point tested (the oracle)."""
+    L, t, m = gripper.finger_length_m, gripper.finger_thickness_m, p.safety_margin_m
+    half_w = gripper.finger_width_m / 2
+    # the part's points the closed jaws would squeeze: a labelled target wherever the re-centred
+    # jaws can reach it, else the top band between the open fingers; bin walls are never the part
+    span = gripper.max_opening_m / 2 if target is None else gripper.max_opening_m
+    pts, labels = _brute_in_box(scene, T_cam_from_surface, np.array([-span - t - m, -half_w - m, -L - m]),
+                          np.array([span + t + m, half_w + m, p.grasp_depth_m + p.tip_margin_m + m]))
+    region = (np.abs(pts[:, 1]) <= half_w) & (np.abs(pts[:, 0]) <= span) & (pts[:, 2] <= p.grasp_depth_m)
+    if target is None:
+        is_obj = region & (pts[:, 2] >= -p.top_band_m) & (pts[:, 2] <= p.top_band_m) & (labels != BIN_WALL)
+    else:
+        is_obj = region & (labels == target)
+    if not is_obj.any():
+        return collision.CheckResult(False, "empty_grasp", {"what": "no part points between the open fingers"})
+    x_lo, x_hi = float(pts[is_obj, 0].min()), float(pts[is_obj, 0].max())
+    width = x_hi - x_lo
+    opening = width + 2 * p.finger_clearance_m
+    if opening > gripper.max_opening_m:
+        return collision.CheckResult(False, "too_wide", {"width_m": width, "max_opening_m": gripper.max_opening_m}, width_m=width)
+    if width < gripper.min_opening_m:
+        return collision.CheckResult(False, "too_narrow", {"width_m": width, "min_opening_m": gripper.min_opening_m}, width_m=width)
+    centre_x = 0.5 * (x_lo + x_hi)
+
+    def own_of(q: np.ndarray, lab: np.ndarray, dz: float) -> np.ndarray:
+        """The part's own points among q (frame shifted by centre_x and lowered by dz)."""
+        if target is not None:
+            return lab == target
+        # no labels: everything between the measured extremes is the part (or lies under it)
+        return ((np.abs(q[:, 1]) <= half_w + m) & (q[:, 2] + dz <= p.grasp_depth_m)
+                & (q[:, 0] >= x_lo - centre_x - 1e-9) & (q[:, 0] <= x_hi - centre_x + 1e-9) & (lab != BIN_WALL))
+
+    pts = pts - np.array([centre_x, 0.0, 0.0])
+    # deepest free depth: the shallowest non-target point under either finger's footprint (inflated)
+    h = opening / 2
+    under = (np.abs(pts[:, 1]) <= half_w + m) & (np.abs(pts[:, 0]) >= h - m) & (np.abs(pts[:, 0]) <= h + t + m) & (pts[:, 2] > 0)
+    under &= ~own_of(pts, labels, 0.0)
+    depth = p.grasp_depth_m
+    if under.any():
+        idx = np.flatnonzero(under)
+        nth = min(p.min_collision_points, len(idx)) - 1
+        k = int(idx[np.argpartition(pts[idx, 2], nth)[nth]])
+        depth = min(depth, float(pts[k, 2]) - p.tip_margin_m - collision._EPS_M)
+        if depth < p.min_grasp_depth_m:
+            return collision.CheckResult(False, "fingers_blocked",
+                               {"with": scene.label_name(int(labels[k])), "free_depth_m": max(depth, 0.0),
+                                "min_grasp_depth_m": p.min_grasp_depth_m}, width_m=width)
+    T_grasp = collision._translated(T_cam_from_surface, np.array([centre_x, 0.0, depth]))
+    prims = list(gripper.primitives(opening))
+    grasp_z_lo = {pr.name: pr.lo[2] for pr in prims}
+    swept = [pr.swept(p.pre_grasp_distance_m) for pr in prims]
+    # second pass: every point the swept gripper, inflated, or Q_clear's reach can meet
+    corners = np.concatenate([s.corners() for s in swept])
+    grow = m + p.clearance_ref_m
+    pts, labels = _brute_in_box(scene, T_grasp, corners.min(axis=0) - grow,
+                          np.array([*(corners.max(axis=0)[:2] + grow), p.tip_margin_m + p.clearance_ref_m]))
+    own = own_of(pts, labels, depth)
+    others = ~own
+    hit = collision._first_hit([s.inflated(m, p.tip_margin_m) for s in swept], pts[others], labels[others], scene, grasp_z_lo,
+                     p.min_collision_points)
+    if hit is None and own.any():
+        hit = collision._first_hit(swept, pts[own], labels[own], scene, grasp_z_lo, p.min_collision_points)
+    if hit is None and target is not None:
+        # another part between the jaws would be squeezed too
+        between = gripper.closing_region(opening).contains(pts) & others
+        if between.sum() >= p.min_collision_points:
+            k = int(np.flatnonzero(between)[0])
+            hit = {"part": "closing_region", "with": scene.label_name(int(labels[k])), "phase": "grasp",
+                   "point_grasp_m": [float(v) for v in pts[k]]}
+    if hit is None:
+        hit = collision._out_of_view(scene, T_grasp, prims[:2])
+    res = collision.CheckResult(hit is None, None if hit is None else hit.pop("reason", "collision"), hit or {}, T_grasp,
+                      collision.pregrasp(T_grasp, p.pre_grasp_distance_m), width, opening)
+    res.surface_point_cam = T_grasp[:3, 3] - T_grasp[:3, 2] * depth
+    if hit is None:
+        # the surface under the fingertips is held off by tip_margin_m; Q_clear is about the
+        # neighbours and walls beside the jaws and along the approach
+        res.clearance_m = collision._clearance(swept, pts[others & (pts[:, 2] <= 0.0)])
+    closing = gripper.closing_region(opening).contains(pts)
+    if target is not None:
+        obj_now = closing & (labels == target)
+    else:
+        obj_now = closing & (np.abs(pts[:, 2] + depth) <= p.top_band_m) & (labels != BIN_WALL)
+    res.object_points_grasp = pts[obj_now]
+    if res.ok and not obj_now.any():
+        # the part seen between the open jaws is not between them once centred and lowered (a thin
+        # ridge at the band's edge): there is nothing to squeeze
+        return collision.CheckResult(False, "empty_grasp", {"what": "no part points between the fingers at the grasp"},
+                           T_grasp, res.T_cam_from_pregrasp, width, opening)
+    return res
+
+
+def _cluttered_scene(rng):
+    """The box, neighbours of other labels at random heights and offsets, sensor-like noise, and
+    a wall: every verdict of the check occurs over a few hundred random candidates."""
+    extra = []
+    for lab in (2, 3, 4):
+        cx, cy = rng.uniform(-0.08, 0.08, size=2)
+        hx, hy = rng.uniform(0.01, 0.04, size=2)
+        extra.append((grid(cx - hx, cx + hx, cy - hy, cy + hy, rng.uniform(0.74, 0.795)), lab))
+    wall = np.concatenate([grid(0.09, 0.095, -0.1, 0.1, z) for z in np.arange(0.70, 0.80, 0.004)])
+    extra.append((wall, BIN_WALL))
+    sc = box_scene(extra=extra)
+    pts = sc.points_cam + rng.normal(scale=0.0005, size=sc.points_cam.shape)
+    return GraspScene(pts, sc.labels, sc.vertical_cam)
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_check_parallel_matches_the_numpy_reference(seed):
+    from binpick_cli.geometry import rotations
+
+    rng = np.random.default_rng(seed)
+    sc = _cluttered_scene(rng)
+    params = [P, collision.CheckParams(min_collision_points=1, safety_margin_m=0.003),
+              collision.CheckParams(grasp_depth_m=0.03, top_band_m=0.02)]
+    reasons = set()
+    for _ in range(150):
+        T = frame([*rng.uniform(-0.06, 0.06, size=2), rng.uniform(0.765, 0.775)], (1.0, 0.0, 0.0))
+        tilt = rng.normal(size=3)
+        T[:3, :3] = rotations.matrix_from_axis_angle(tilt / np.linalg.norm(tilt), np.deg2rad(rng.uniform(0, 20))) \
+            @ rotations.matrix_from_axis_angle(np.array([0.0, 0.0, 1.0]), rng.uniform(0, np.pi))
+        target = None if rng.random() < 0.3 else 1
+        p = params[int(rng.integers(len(params)))]
+        a, b = collision.check_parallel(sc, JAW, T, target, p), _reference_check_parallel(sc, JAW, T, target, p)
+        reasons.add(a.reason)
+        assert (a.ok, a.reason, sorted(a.detail)) == (b.ok, b.reason, sorted(b.detail))
+        for key, va in a.detail.items():  # the oracle transforms by matmul: the last bits may differ
+            if isinstance(va, str):
+                assert va == b.detail[key], key
+            else:
+                np.testing.assert_allclose(va, b.detail[key], rtol=0, atol=1e-12, err_msg=key)
+        for f in ("T_cam_from_grasp", "T_cam_from_pregrasp", "width_m", "opening_m", "clearance_m",
+                  "object_points_grasp", "surface_point_cam"):
+            va, vb = getattr(a, f), getattr(b, f)
+            if va is None or vb is None:
+                assert va is None and vb is None, f
+            else:
+                np.testing.assert_allclose(va, vb, rtol=0, atol=1e-12, err_msg=f)
+    assert {None, "collision", "fingers_blocked", "empty_grasp"} <= reasons, reasons

@@ -20,10 +20,11 @@ from __future__ import annotations
 import dataclasses
 from typing import Any
 
+import numba
 import numpy as np
 
 from binpick_cli.grasp.gripper import ParallelJaw, Primitive, Suction
-from binpick_cli.grasp.scene import BIN_WALL, GraspScene
+from binpick_cli.grasp.scene import BIN_WALL, GraspScene, _crop
 
 
 @dataclasses.dataclass(frozen=True)
@@ -118,96 +119,222 @@ def _clearance(prims: list[Primitive], pts: np.ndarray) -> float:
     return float(min(prim.distance(pts).min() for prim in prims))
 
 
+_PARTS = ("finger_1", "finger_2", "palm", "closing_region")
+# kernel verdicts of check_parallel's two passes
+_OK, _EMPTY, _TOO_WIDE, _TOO_NARROW, _BLOCKED, _HIT = range(6)
+_NO_TARGET = np.iinfo(np.int32).min
+
+
+@numba.njit(cache=True)
+def _own(x, y, z, lab, dz, target, half_w, m, grasp_depth, x_lo_c, x_hi_c):  # pragma: no cover - compiled
+    """own_of in check_parallel: the target's label, or (no target) the points between the
+    measured extremes (x_lo_c, x_hi_c, already shifted by the centre) that are not bin wall."""
+    if target != _NO_TARGET:
+        return lab == target
+    return (abs(y) <= half_w + m and z + dz <= grasp_depth and x >= x_lo_c - 1e-9 and x <= x_hi_c + 1e-9
+            and lab != BIN_WALL)
+
+
+@numba.njit(cache=True)
+def _jaw_pass1(grid, labels, T, target, g, c):  # pragma: no cover - compiled
+    """Width, centring and free depth (check_parallel's first pass). g: (max_opening, min_opening,
+    finger_length, finger_width, finger_thickness, palm_width, palm_depth, palm_height); c:
+    (safety_margin, tip_margin, pre_grasp_distance, finger_clearance, grasp_depth,
+    min_grasp_depth, min_collision_points, top_band, clearance_ref). Returns (verdict, width,
+    opening, centre_x, depth, x_lo, x_hi, label of the blocking point)."""
+    L, t, m = g[2], g[4], c[0]
+    half_w = g[3] / 2
+    span = g[0] / 2 if target == _NO_TARGET else g[0]
+    lo = np.array([-span - t - m, -half_w - m, -L - m])
+    hi = np.array([span + t + m, half_w + m, c[4] + c[1] + m])
+    idx, q = _crop(grid, T, lo, hi)
+    n = len(idx)
+    x_lo, x_hi, found = np.inf, -np.inf, False
+    for i in range(n):
+        x, y, z = q[i, 0], q[i, 1], q[i, 2]
+        lab = labels[idx[i]]
+        if not (abs(y) <= half_w and abs(x) <= span and z <= c[4]):
+            continue
+        if target == _NO_TARGET:
+            ok = z >= -c[7] and z <= c[7] and lab != BIN_WALL
+        else:
+            ok = lab == target
+        if ok:
+            found = True
+            x_lo = min(x_lo, x)
+            x_hi = max(x_hi, x)
+    if not found:
+        return _EMPTY, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0
+    width = x_hi - x_lo
+    opening = width + 2 * c[3]
+    if opening > g[0]:
+        return _TOO_WIDE, width, opening, 0.0, 0.0, x_lo, x_hi, 0
+    if width < g[1]:
+        return _TOO_NARROW, width, opening, 0.0, 0.0, x_lo, x_hi, 0
+    centre_x = 0.5 * (x_lo + x_hi)
+    h = opening / 2
+    zs = np.empty(n)
+    ks = np.empty(n, np.int64)
+    nu = 0
+    for i in range(n):
+        x, y, z = q[i, 0] - centre_x, q[i, 1], q[i, 2]
+        lab = labels[idx[i]]
+        if (abs(y) <= half_w + m and abs(x) >= h - m and abs(x) <= h + t + m and z > 0
+                and not _own(x, y, z, lab, 0.0, target, half_w, m, c[4], x_lo - centre_x, x_hi - centre_x)):
+            zs[nu] = z
+            ks[nu] = idx[i]
+            nu += 1
+    depth = c[4]
+    blocker = 0
+    if nu > 0:
+        nth = min(int(c[6]), nu) - 1
+        sel = np.argsort(zs[:nu], kind="mergesort")[nth]
+        blocker = labels[ks[sel]]
+        depth = min(depth, zs[sel] - c[1] - _EPS_M)
+        if depth < c[5]:
+            return _BLOCKED, width, opening, centre_x, depth, x_lo, x_hi, blocker
+    return _OK, width, opening, centre_x, depth, x_lo, x_hi, blocker
+
+
+@numba.njit(cache=True)
+def _jaw_pass2(grid, labels, T, target, g, c, opening, depth, x_lo_c, x_hi_c):  # pragma: no cover - compiled
+    """check_parallel's second pass at the executed grasp T (its frame already centred and
+    lowered). Returns (verdict, part index into _PARTS, label, approach?, point (3,),
+    clearance, the part's points between the fingers (k,3))."""
+    L, t, m, tip, pre, ref = g[2], g[4], c[0], c[1], c[2], c[8]
+    half_w = g[3] / 2
+    w = g[3] / 2
+    h = opening / 2
+    # fingers and palm at the grasp (grasp_z_lo is each part's z low end there), swept back to
+    # the pre-grasp pose along -z
+    box = np.empty((3, 2, 3))
+    box[0, 0, 0], box[0, 0, 1], box[0, 0, 2] = -h - t, -w, -L
+    box[0, 1, 0], box[0, 1, 1], box[0, 1, 2] = -h, w, 0.0
+    box[1, 0, 0], box[1, 0, 1], box[1, 0, 2] = h, -w, -L
+    box[1, 1, 0], box[1, 1, 1], box[1, 1, 2] = h + t, w, 0.0
+    box[2, 0, 0], box[2, 0, 1], box[2, 0, 2] = -g[5] / 2, -g[6] / 2, -L - g[7]
+    box[2, 1, 0], box[2, 1, 1], box[2, 1, 2] = g[5] / 2, g[6] / 2, -L
+    z_lo = np.empty(3)
+    for b in range(3):
+        z_lo[b] = box[b, 0, 2]
+        box[b, 0, 2] = box[b, 0, 2] - pre
+    grow = m + ref
+    lo = np.empty(3)
+    hi = np.empty(3)
+    for a in range(3):
+        lo[a] = min(box[0, 0, a], box[1, 0, a], box[2, 0, a]) - grow
+    hi[0] = max(box[0, 1, 0], box[1, 1, 0], box[2, 1, 0]) + grow
+    hi[1] = max(box[0, 1, 1], box[1, 1, 1], box[2, 1, 1]) + grow
+    hi[2] = tip + ref
+    idx, q = _crop(grid, T, lo, hi)
+    n = len(idx)
+    own = np.empty(n, np.bool_)
+    lab = np.empty(n, np.int64)
+    for i in range(n):
+        lab[i] = labels[idx[i]]
+        own[i] = _own(q[i, 0], q[i, 1], q[i, 2], lab[i], depth, target, half_w, m, c[4], x_lo_c, x_hi_c)
+    # the part's points between the fingers (whatever the verdict: the caller may look at them)
+    closing = np.empty(n, np.bool_)
+    obj = np.empty((n, 3))
+    k = 0
+    for i in range(n):
+        closing[i] = (q[i, 2] >= -L and q[i, 2] <= 0.0 and q[i, 0] >= -h and q[i, 0] <= h
+                      and q[i, 1] >= -w and q[i, 1] <= w)
+        if closing[i] and ((target != _NO_TARGET and lab[i] == target)
+                           or (target == _NO_TARGET and abs(q[i, 2] + depth) <= c[7] and lab[i] != BIN_WALL)):
+            obj[k] = q[i]
+            k += 1
+    obj = obj[:k].copy()
+    min_pts = max(int(c[6]), 1)
+    # others against the inflated swept parts (tip_margin under the fingertips), then the
+    # target's own points against the bare ones; the first part with enough points inside
+    # reports its deepest-in-approach point
+    for pass_own in (False, True):
+        for b in range(3):
+            count, best = 0, -1
+            for i in range(n):
+                if own[i] != pass_own:
+                    continue
+                if pass_own:
+                    inside = (q[i, 2] >= box[b, 0, 2] and q[i, 2] <= box[b, 1, 2] and q[i, 0] >= box[b, 0, 0]
+                              and q[i, 0] <= box[b, 1, 0] and q[i, 1] >= box[b, 0, 1] and q[i, 1] <= box[b, 1, 1])
+                else:
+                    inside = (q[i, 2] >= box[b, 0, 2] - m and q[i, 2] <= box[b, 1, 2] + tip
+                              and q[i, 0] >= box[b, 0, 0] - m and q[i, 0] <= box[b, 1, 0] + m
+                              and q[i, 1] >= box[b, 0, 1] - m and q[i, 1] <= box[b, 1, 1] + m)
+                if inside:
+                    count += 1
+                    if best < 0 or q[i, 2] < q[best, 2]:
+                        best = i
+            if count >= min_pts:
+                return (_HIT, b, lab[best], q[best, 2] < z_lo[b], q[best].copy(), np.inf, obj)
+    if target != _NO_TARGET:
+        count, first = 0, -1
+        for i in range(n):
+            if closing[i] and not own[i]:
+                count += 1
+                if first < 0:
+                    first = i
+        if count >= int(c[6]):
+            return (_HIT, 3, lab[first], False, q[first].copy(), np.inf, obj)
+    # clearance: the others beside the jaws and along the approach (z <= 0) to the swept parts
+    clear = np.inf
+    for i in range(n):
+        if own[i] or q[i, 2] > 0.0:
+            continue
+        for b in range(3):
+            dx = max(max(box[b, 0, 0] - q[i, 0], q[i, 0] - box[b, 1, 0]), 0.0)
+            dy = max(max(box[b, 0, 1] - q[i, 1], q[i, 1] - box[b, 1, 1]), 0.0)
+            dz = max(max(box[b, 0, 2] - q[i, 2], q[i, 2] - box[b, 1, 2]), 0.0)
+            clear = min(clear, np.sqrt(dx * dx + dy * dy + dz * dz))
+    return (_OK, -1, 0, False, np.zeros(3), clear, obj)
+
+
 def check_parallel(scene: GraspScene, gripper: ParallelJaw, T_cam_from_surface: np.ndarray, target: int | None,
                    p: CheckParams) -> CheckResult:
     """Execute-and-check one parallel-jaw candidate (see the module docstring). target: the label of
     the part to grasp (None: the points within top_band_m below the surface point). Two passes:
     width and depth from the points around the jaws only (where most candidates end), then the
-    collision checks over the whole swept gripper."""
-    L, t, m = gripper.finger_length_m, gripper.finger_thickness_m, p.safety_margin_m
-    half_w = gripper.finger_width_m / 2
-    # the part's points the closed jaws would squeeze: a labelled target wherever the re-centred
-    # jaws can reach it, else the top band between the open fingers; bin walls are never the part
-    span = gripper.max_opening_m / 2 if target is None else gripper.max_opening_m
-    pts, labels = _in_box(scene, T_cam_from_surface, np.array([-span - t - m, -half_w - m, -L - m]),
-                          np.array([span + t + m, half_w + m, p.grasp_depth_m + p.tip_margin_m + m]))
-    region = (np.abs(pts[:, 1]) <= half_w) & (np.abs(pts[:, 0]) <= span) & (pts[:, 2] <= p.grasp_depth_m)
-    if target is None:
-        is_obj = region & (pts[:, 2] >= -p.top_band_m) & (pts[:, 2] <= p.top_band_m) & (labels != BIN_WALL)
-    else:
-        is_obj = region & (labels == target)
-    if not is_obj.any():
+    collision checks over the whole swept gripper (compiled: numpy's per-call cost dominated)."""
+    grid = scene._grid  # type: ignore[attr-defined]
+    g = np.array([gripper.max_opening_m, gripper.min_opening_m, gripper.finger_length_m, gripper.finger_width_m,
+                  gripper.finger_thickness_m, gripper.palm_width_m, gripper.palm_depth_m, gripper.palm_height_m])
+    c = np.array([p.safety_margin_m, p.tip_margin_m, p.pre_grasp_distance_m, p.finger_clearance_m, p.grasp_depth_m,
+                  p.min_grasp_depth_m, p.min_collision_points, p.top_band_m, p.clearance_ref_m])
+    tgt = _NO_TARGET if target is None else int(target)
+    labels = scene.labels
+    T_s = np.ascontiguousarray(T_cam_from_surface, np.float64)
+    if len(grid.points) == 0:
         return CheckResult(False, "empty_grasp", {"what": "no part points between the open fingers"})
-    x_lo, x_hi = float(pts[is_obj, 0].min()), float(pts[is_obj, 0].max())
-    width = x_hi - x_lo
-    opening = width + 2 * p.finger_clearance_m
-    if opening > gripper.max_opening_m:
+    verdict, width, opening, centre_x, depth, x_lo, x_hi, blocker = _jaw_pass1(grid.arrays, labels, T_s, tgt, g, c)
+    if verdict == _EMPTY:
+        return CheckResult(False, "empty_grasp", {"what": "no part points between the open fingers"})
+    if verdict == _TOO_WIDE:
         return CheckResult(False, "too_wide", {"width_m": width, "max_opening_m": gripper.max_opening_m}, width_m=width)
-    if width < gripper.min_opening_m:
+    if verdict == _TOO_NARROW:
         return CheckResult(False, "too_narrow", {"width_m": width, "min_opening_m": gripper.min_opening_m}, width_m=width)
-    centre_x = 0.5 * (x_lo + x_hi)
-
-    def own_of(q: np.ndarray, lab: np.ndarray, dz: float) -> np.ndarray:
-        """The part's own points among q (frame shifted by centre_x and lowered by dz)."""
-        if target is not None:
-            return lab == target
-        # no labels: everything between the measured extremes is the part (or lies under it)
-        return ((np.abs(q[:, 1]) <= half_w + m) & (q[:, 2] + dz <= p.grasp_depth_m)
-                & (q[:, 0] >= x_lo - centre_x - 1e-9) & (q[:, 0] <= x_hi - centre_x + 1e-9) & (lab != BIN_WALL))
-
-    pts = pts - np.array([centre_x, 0.0, 0.0])
-    # deepest free depth: the shallowest non-target point under either finger's footprint (inflated)
-    h = opening / 2
-    under = (np.abs(pts[:, 1]) <= half_w + m) & (np.abs(pts[:, 0]) >= h - m) & (np.abs(pts[:, 0]) <= h + t + m) & (pts[:, 2] > 0)
-    under &= ~own_of(pts, labels, 0.0)
-    depth = p.grasp_depth_m
-    if under.any():
-        idx = np.flatnonzero(under)
-        nth = min(p.min_collision_points, len(idx)) - 1
-        k = int(idx[np.argpartition(pts[idx, 2], nth)[nth]])
-        depth = min(depth, float(pts[k, 2]) - p.tip_margin_m - _EPS_M)
-        if depth < p.min_grasp_depth_m:
-            return CheckResult(False, "fingers_blocked",
-                               {"with": scene.label_name(int(labels[k])), "free_depth_m": max(depth, 0.0),
-                                "min_grasp_depth_m": p.min_grasp_depth_m}, width_m=width)
-    T_grasp = _translated(T_cam_from_surface, np.array([centre_x, 0.0, depth]))
-    prims = list(gripper.primitives(opening))
-    grasp_z_lo = {pr.name: pr.lo[2] for pr in prims}
-    swept = [pr.swept(p.pre_grasp_distance_m) for pr in prims]
-    # second pass: every point the swept gripper, inflated, or Q_clear's reach can meet
-    corners = np.concatenate([s.corners() for s in swept])
-    grow = m + p.clearance_ref_m
-    pts, labels = _in_box(scene, T_grasp, corners.min(axis=0) - grow,
-                          np.array([*(corners.max(axis=0)[:2] + grow), p.tip_margin_m + p.clearance_ref_m]))
-    own = own_of(pts, labels, depth)
-    others = ~own
-    hit = _first_hit([s.inflated(m, p.tip_margin_m) for s in swept], pts[others], labels[others], scene, grasp_z_lo,
-                     p.min_collision_points)
-    if hit is None and own.any():
-        hit = _first_hit(swept, pts[own], labels[own], scene, grasp_z_lo, p.min_collision_points)
-    if hit is None and target is not None:
-        # another part between the jaws would be squeezed too
-        between = gripper.closing_region(opening).contains(pts) & others
-        if between.sum() >= p.min_collision_points:
-            k = int(np.flatnonzero(between)[0])
-            hit = {"part": "closing_region", "with": scene.label_name(int(labels[k])), "phase": "grasp",
-                   "point_grasp_m": [float(v) for v in pts[k]]}
-    if hit is None:
-        hit = _out_of_view(scene, T_grasp, prims[:2])
+    if verdict == _BLOCKED:
+        return CheckResult(False, "fingers_blocked",
+                           {"with": scene.label_name(int(blocker)), "free_depth_m": max(depth, 0.0),
+                            "min_grasp_depth_m": p.min_grasp_depth_m}, width_m=width)
+    T_grasp = _translated(T_s, np.array([centre_x, 0.0, depth]))
+    verdict, part, label, approach, point, clearance, obj = _jaw_pass2(
+        grid.arrays, labels, np.ascontiguousarray(T_grasp), tgt, g, c, opening, depth, x_lo - centre_x, x_hi - centre_x)
+    hit: dict[str, Any] | None = None
+    if verdict == _HIT:
+        hit = {"part": _PARTS[part], "with": scene.label_name(int(label)), "phase": "approach" if approach else "grasp",
+               "point_grasp_m": [float(v) for v in point]}
+    else:
+        hit = _out_of_view(scene, T_grasp, list(gripper.primitives(opening))[:2])
     res = CheckResult(hit is None, None if hit is None else hit.pop("reason", "collision"), hit or {}, T_grasp,
                       pregrasp(T_grasp, p.pre_grasp_distance_m), width, opening)
     res.surface_point_cam = T_grasp[:3, 3] - T_grasp[:3, 2] * depth
     if hit is None:
         # the surface under the fingertips is held off by tip_margin_m; Q_clear is about the
         # neighbours and walls beside the jaws and along the approach
-        res.clearance_m = _clearance(swept, pts[others & (pts[:, 2] <= 0.0)])
-    closing = gripper.closing_region(opening).contains(pts)
-    if target is not None:
-        obj_now = closing & (labels == target)
-    else:
-        obj_now = closing & (np.abs(pts[:, 2] + depth) <= p.top_band_m) & (labels != BIN_WALL)
-    res.object_points_grasp = pts[obj_now]
-    if res.ok and not obj_now.any():
+        res.clearance_m = float(clearance)
+    res.object_points_grasp = obj
+    if res.ok and len(obj) == 0:
         # the part seen between the open jaws is not between them once centred and lowered (a thin
         # ridge at the band's edge): there is nothing to squeeze
         return CheckResult(False, "empty_grasp", {"what": "no part points between the fingers at the grasp"},

@@ -28,6 +28,9 @@ class PointGrid:
         flat = (ijk[:, 0] * self.dims[1] + ijk[:, 1]) * self.dims[2] + ijk[:, 2]
         self.order = np.argsort(flat, kind="stable")
         self.starts = np.searchsorted(flat[self.order], np.arange(int(np.prod(self.dims)) + 1))
+        # the kernels' view: the points also stored cell by cell, so a cell's points are read in a row
+        self.arrays = (self.points, np.ascontiguousarray(self.points[self.order]), self.order, self.starts,
+                       self.lo, self.dims, self.cell_m)
 
     def crop(self, T_cam_from_x: np.ndarray, lo_x: np.ndarray, hi_x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Indices (n,) ascending of the points inside the box [lo_x, hi_x] (3,) of frame x, and
@@ -35,8 +38,7 @@ class PointGrid:
         its half edge times sum|R[:, a]| along box axis a)."""
         if len(self.points) == 0:
             return np.zeros(0, np.int64), np.zeros((0, 3))
-        return _crop(self.points, self.order, self.starts, self.lo, self.dims, self.cell_m,
-                     np.ascontiguousarray(T_cam_from_x, np.float64), np.asarray(lo_x, np.float64),
+        return _crop(self.arrays, np.ascontiguousarray(T_cam_from_x, np.float64), np.asarray(lo_x, np.float64),
                      np.asarray(hi_x, np.float64))
 
 
@@ -86,8 +88,9 @@ class GraspScene:
 
 
 @numba.njit(cache=True)
-def _crop(points, order, starts, g_lo, dims, cell_m, T, lo, hi):  # pragma: no cover - compiled
-    """GraspScene.in_box's kernel: (indices ascending, points in frame x)."""
+def _crop(grid, T, lo, hi):  # pragma: no cover - compiled
+    """PointGrid.crop's kernel (grid: PointGrid.arrays): (indices ascending, points in frame x)."""
+    points, by_cell, order, starts, g_lo, dims, cell_m = grid
     R = T[:3, :3]
     c = np.empty(3)
     h = np.empty(3)
@@ -128,10 +131,9 @@ def _crop(points, order, starts, g_lo, dims, cell_m, T, lo, hi):  # pragma: no c
                 if not near:
                     continue
                 for m in range(s0, s1):
-                    pi = order[m]
-                    d0 = points[pi, 0] - T[0, 3]
-                    d1 = points[pi, 1] - T[1, 3]
-                    d2 = points[pi, 2] - T[2, 3]
+                    d0 = by_cell[m, 0] - T[0, 3]
+                    d1 = by_cell[m, 1] - T[1, 3]
+                    d2 = by_cell[m, 2] - T[2, 3]
                     inside = True
                     for ax in (2, 0, 1):
                         v = d0 * R[0, ax] + d1 * R[1, ax] + d2 * R[2, ax]
@@ -139,7 +141,7 @@ def _crop(points, order, starts, g_lo, dims, cell_m, T, lo, hi):  # pragma: no c
                             inside = False
                             break
                     if inside:
-                        idx[n] = pi
+                        idx[n] = order[m]
                         n += 1
     idx = np.sort(idx[:n])
     q = np.empty((n, 3))

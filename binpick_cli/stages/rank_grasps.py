@@ -351,8 +351,10 @@ def _surface_family(fr: FrameInput, sc, gripper, p: Any, scorer: _Scorer, rng: n
     cp, sp = group(p, "check_"), group(p, "surface_")
     posed = [inst for inst in fr.instances if inst.T_cam_from_obj is not None]
     per_inst = []
+    suction = isinstance(gripper, Suction)
     for inst in posed:
-        pts_all, _, _ = instance_points(fr.view, inst.mask)
+        # every pixel's point, for the seal fit under the cup (the jaws look at the scene's voxels)
+        pts_all = instance_points(fr.view, inst.mask)[0] if suction else None
         # samples from the scene's voxel points of the instance (uniform density), normals fitted
         # to the instance's own points: the neighbour behind an edge does not bend them
         pts = sc.points_cam[sc.labels == inst.pose_index + 1]
@@ -380,7 +382,7 @@ def _surface_family(fr: FrameInput, sc, gripper, p: Any, scorer: _Scorer, rng: n
         centre, scale = _model_centre_cam(inst)
         mu = scorer.mu(inst.model)
         mesh = None
-        grid = scene_mod.PointGrid(pts_all) if kind == "suction" and np.all(np.isfinite(pts_all)) else None
+        grid = scene_mod.PointGrid(pts_all) if suction and np.all(np.isfinite(pts_all)) else None
         for T_surface, k in zip(Ts, src):
             c = Candidate("surface", gripper.name, T_surface, instance=inst.pose_index)
             out.append(c)
