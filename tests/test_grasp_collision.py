@@ -3,6 +3,8 @@
 Camera looks straight down (z forward = down); the floor at z = 0.80 m; a box of 60 x 40 mm
 footprint and 30 mm height stands on it, its top at z = 0.77 m centred on the optical axis."""
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -293,10 +295,10 @@ def _reference_check_parallel(scene, gripper, T_cam_from_surface, target, p):
                           np.array([*(corners.max(axis=0)[:2] + grow), p.tip_margin_m + p.clearance_ref_m]))
     own = own_of(pts, labels, depth)
     others = ~own
-    hit = collision._first_hit([s.inflated(m, p.tip_margin_m) for s in swept], pts[others], labels[others], scene, grasp_z_lo,
+    hit = _first_hit([s.inflated(m, p.tip_margin_m) for s in swept], pts[others], labels[others], scene, grasp_z_lo,
                      p.min_collision_points)
     if hit is None and own.any():
-        hit = collision._first_hit(swept, pts[own], labels[own], scene, grasp_z_lo, p.min_collision_points)
+        hit = _first_hit(swept, pts[own], labels[own], scene, grasp_z_lo, p.min_collision_points)
     if hit is None and target is not None:
         # another part between the jaws would be squeezed too
         between = gripper.closing_region(opening).contains(pts) & others
@@ -312,7 +314,7 @@ def _reference_check_parallel(scene, gripper, T_cam_from_surface, target, p):
     if hit is None:
         # the surface under the fingertips is held off by tip_margin_m; Q_clear is about the
         # neighbours and walls beside the jaws and along the approach
-        res.clearance_m = collision._clearance(swept, pts[others & (pts[:, 2] <= 0.0)])
+        res.clearance_m = _clearance(swept, pts[others & (pts[:, 2] <= 0.0)])
     closing = gripper.closing_region(opening).contains(pts)
     if target is not None:
         obj_now = closing & (labels == target)
@@ -324,6 +326,63 @@ def _reference_check_parallel(scene, gripper, T_cam_from_surface, target, p):
         # ridge at the band's edge): there is nothing to squeeze
         return collision.CheckResult(False, "empty_grasp", {"what": "no part points between the fingers at the grasp"},
                            T_grasp, res.T_cam_from_pregrasp, width, opening)
+    return res
+
+
+def _first_hit(prims, pts, labels, scene,
+               grasp_z_lo, min_points=1):
+    """The first primitive with at least min_points points inside: which part, hit by which
+    label (the deepest-in-approach of them, i.e. the first met), and whether on the approach."""
+    for prim in prims:
+        inside = prim.contains(pts)
+        if inside.sum() >= max(min_points, 1):
+            k = int(np.flatnonzero(inside)[np.argmin(pts[inside, 2])])
+            phase = "approach" if pts[k, 2] < grasp_z_lo[prim.name] else "grasp"
+            return {"part": prim.name, "with": scene.label_name(int(labels[k])), "phase": phase,
+                    "point_grasp_m": [float(v) for v in pts[k]]}
+    return None
+
+
+def _clearance(prims, pts):
+    if len(pts) == 0:
+        return float("inf")
+    return float(min(prim.distance(pts).min() for prim in prims))
+
+
+def _reference_check_suction(scene, gripper, T_cam_from_contact, seal_tolerance_m, p, target=None):
+    """check_suction as numpy wrote it before the kernel (the oracle)."""
+    m = p.safety_margin_m
+    cup, body = gripper.primitives()
+    others_cup = dataclasses.replace(cup, hi=(cup.hi[0], cup.hi[1], -(seal_tolerance_m + m)))
+    own_cup = dataclasses.replace(cup, hi=(cup.hi[0], cup.hi[1], -max(2 * seal_tolerance_m, gripper.cup_height_m / 2)))
+    grasp_z_lo = {pr.name: pr.lo[2] for pr in (cup, body)}
+    reach = max(gripper.cup_diameter_m, gripper.body_diameter_m) / 2 + m + p.clearance_ref_m
+    behind = gripper.cup_height_m + gripper.body_length_m + p.pre_grasp_distance_m + m + p.clearance_ref_m
+    pts, labels = _brute_in_box(scene, T_cam_from_contact, np.array([-reach, -reach, -behind]),
+                          np.array([reach, reach, seal_tolerance_m + m + p.clearance_ref_m]))
+    own = labels == target if target is not None else np.zeros(len(pts), bool)
+    swept_others = [pr.swept(p.pre_grasp_distance_m) for pr in (others_cup, body)]
+    hit = _first_hit([s.inflated(m) for s in swept_others], pts[~own], labels[~own], scene, grasp_z_lo,
+                     p.min_collision_points)
+    if hit is None and own.any():
+        swept_own = [pr.swept(p.pre_grasp_distance_m) for pr in (own_cup, body)]
+        hit = _first_hit(swept_own, pts[own], labels[own], scene, grasp_z_lo, p.min_collision_points)
+    if hit is None and target is not None:
+        # another part (or a wall) under the lip: the cup would straddle it
+        under = (~own & (np.hypot(pts[:, 0], pts[:, 1]) <= cup.radius_m)
+                 & (np.abs(pts[:, 2]) <= seal_tolerance_m + m))
+        if under.sum() >= p.min_collision_points:
+            k = int(np.flatnonzero(under)[0])
+            hit = {"part": "cup_lip", "with": scene.label_name(int(labels[k])), "phase": "grasp",
+                   "point_grasp_m": [float(v) for v in pts[k]]}
+    if hit is None:
+        hit = collision._out_of_view(scene, T_cam_from_contact, [cup])
+    res = collision.CheckResult(hit is None, None if hit is None else hit.pop("reason", "collision"), hit or {},
+                      T_cam_from_contact.copy(), collision.pregrasp(T_cam_from_contact, p.pre_grasp_distance_m))
+    res.surface_point_cam = T_cam_from_contact[:3, 3].copy()
+    if hit is None:
+        above = (pts[:, 2] < -(seal_tolerance_m + m)) & ~own
+        res.clearance_m = _clearance(swept_others, pts[above])
     return res
 
 
@@ -374,3 +433,30 @@ def test_check_parallel_matches_the_numpy_reference(seed):
             else:
                 np.testing.assert_allclose(va, vb, rtol=0, atol=1e-12, err_msg=f)
     assert {None, "collision", "fingers_blocked", "empty_grasp"} <= reasons, reasons
+
+
+def test_check_suction_matches_the_numpy_reference():
+    from binpick_cli.geometry import rotations
+
+    rng = np.random.default_rng(0)
+    reasons = set()
+    for k in range(450):
+        if k % 150 == 0:
+            sc = _cluttered_scene(rng)
+        T = frame([*rng.uniform(-0.06, 0.06, size=2), rng.uniform(0.766, 0.774)])
+        tilt = rng.normal(size=3)
+        T[:3, :3] = rotations.matrix_from_axis_angle(tilt / np.linalg.norm(tilt), np.deg2rad(rng.uniform(0, 20)))
+        target = None if rng.random() < 0.3 else 1
+        p = [P, collision.CheckParams(min_collision_points=1)][int(rng.integers(2))]
+        a = collision.check_suction(sc, CUP, T, CUP.seal_tolerance_m, p, target)
+        b = _reference_check_suction(sc, CUP, T, CUP.seal_tolerance_m, p, target)
+        reasons.add((a.reason, a.detail.get("part")))
+        assert (a.ok, a.reason, sorted(a.detail)) == (b.ok, b.reason, sorted(b.detail))
+        for key, va in a.detail.items():
+            if isinstance(va, str):
+                assert va == b.detail[key], key
+            else:
+                np.testing.assert_allclose(va, b.detail[key], rtol=0, atol=1e-12, err_msg=key)
+        np.testing.assert_allclose(a.clearance_m, b.clearance_m, rtol=0, atol=1e-12)
+        np.testing.assert_array_equal(a.T_cam_from_pregrasp, b.T_cam_from_pregrasp)
+    assert {(None, None), ("collision", "cup"), ("collision", "cup_lip")} <= reasons, reasons

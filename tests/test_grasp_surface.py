@@ -259,23 +259,30 @@ def test_suction_seal_gap():
     assert r.reason == "seal_gap" and r.num_points == 5
 
 
-def test_suction_seal_with_a_point_grid_is_the_same_seal():
-    """A PointGrid only skips the points far from the cup's axis: every figure is the same as
-    without it, for tilted approaches and a rough, stepped patch."""
+def test_suction_seal_matches_the_numpy_reference():
+    """The compiled seal against the numpy code it replaced, for tilted approaches over a rough,
+    stepped patch with holes and edges in reach (every verdict occurs), with and without a grid."""
     from binpick_cli.grasp.scene import PointGrid
 
     rng = np.random.default_rng(3)
     pts = _patch(lambda x, y: np.where(x > 0.004, 0.0015, 0.0) + 0.0004 * np.sin(300 * y), half_m=0.04)
     pts += rng.normal(scale=0.0003, size=pts.shape)
+    pts = pts[(np.hypot(pts[:, 0] + 0.02, pts[:, 1] - 0.02) > 0.006) & (pts[:, 1] < 0.03)]  # a hole, an edge
     grid = PointGrid(pts)
-    for _ in range(30):
-        T = _down((rng.uniform(-0.03, 0.03), rng.uniform(-0.03, 0.03), 0.49))
+    reasons = set()
+    for k in range(200):
+        T = _down((rng.uniform(-0.04, 0.04), rng.uniform(-0.04, 0.04), 0.49))
         axis = np.array([rng.normal(), rng.normal(), 0.0])
         T[:3, :3] = matrix_from_axis_angle(axis / np.linalg.norm(axis), np.deg2rad(rng.uniform(0, 25)))
-        a, b = s.suction_seal(pts, T, CUP_R, TOL, TILT), s.suction_seal(pts, T, CUP_R, TOL, TILT, grid=grid)
-        assert (a.ok, a.reason, a.num_points, a.coverage) == (b.ok, b.reason, b.num_points, b.coverage)
-        np.testing.assert_array_equal([a.max_deviation_m, a.tilt_deg, *a.normal_cam, *a.contact_cam],
-                                      [b.max_deviation_m, b.tilt_deg, *b.normal_cam, *b.contact_cam])
+        tol = [TOL, 0.001, 0.004][k % 3]
+        a = s.suction_seal(pts, T, CUP_R, tol, TILT, grid=grid if k % 2 else None)
+        b = _reference_seal(pts, T, CUP_R, tol, TILT)
+        reasons.add(a.reason)
+        assert (a.ok, a.reason, a.num_points) == (b.ok, b.reason, b.num_points)
+        assert a.coverage == pytest.approx(b.coverage, abs=1e-12)
+        np.testing.assert_allclose([a.max_deviation_m, a.tilt_deg], [b.max_deviation_m, b.tilt_deg], rtol=1e-9, atol=1e-12)
+        np.testing.assert_allclose(np.r_[a.normal_cam, a.contact_cam], np.r_[b.normal_cam, b.contact_cam], atol=1e-9)
+    assert {None, "seal_gap", "seal_uneven", "seal_tilt"} <= reasons, reasons
 
 
 def test_quantile_is_numpys_linear_quantile():
@@ -284,3 +291,52 @@ def test_quantile_is_numpys_linear_quantile():
         v = rng.normal(size=rng.integers(1, 20))
         q = float(rng.choice([0.0, 0.1, 0.5, 0.9, 1.0, rng.uniform()]))
         assert s._quantile(np.sort(v), q) == np.quantile(v, q)
+
+
+def _reference_seal(points_cam, T_cam_from_grasp, cup_radius_m, seal_tolerance_m, max_tilt_deg, p=s.SurfaceParams()):
+    """suction_seal as numpy wrote it before the kernel (the oracle)."""
+    T = np.asarray(T_cam_from_grasp, dtype=np.float64)
+    R, t = T[:3, :3], T[:3, 3]
+    pts = np.asarray(points_cam, dtype=np.float64).reshape(-1, 3)
+    q = (pts - t) @ R  # grasp frame
+    q = q[np.all(np.isfinite(q), axis=1)]
+    rad = np.hypot(q[:, 0], q[:, 1])
+    inside = rad <= cup_radius_m
+    q, rad = q[inside], rad[inside]
+    nan3 = np.full(3, np.nan)
+    if len(q) < 3:
+        return s.SealResult(False, "seal_gap", float("nan"), float("nan"), nan3, nan3, 0.0, int(len(q)))
+    rim = rad >= (1 - p.seal_rim_band) * cup_radius_m
+    sector = np.floor((np.arctan2(q[rim, 1], q[rim, 0]) + np.pi) / (2 * np.pi) * p.seal_sectors).astype(np.int64)
+    coverage = int(np.count_nonzero(np.bincount(np.clip(sector, 0, p.seal_sectors - 1), minlength=p.seal_sectors))) \
+        / p.seal_sectors
+    centroid = q.mean(axis=0)
+    _, _, vt = np.linalg.svd(q - centroid, full_matrices=False)
+    normal = vt[-1]
+    if normal[2] > 0:  # out of the surface, towards the gripper: against the approach +z
+        normal = -normal
+    d = (q - centroid) @ normal
+    # the spread of the surface, not of the sensor's speckle: distances averaged per cell of the
+    # cup's disk (seal_sectors sectors x 2 rings), then trimmed; a step or an edge moves whole
+    # cells, millimetre noise on a flat patch averages out
+    ang = np.floor((np.arctan2(q[:, 1], q[:, 0]) + np.pi) / (2 * np.pi) * p.seal_sectors).astype(np.int64)
+    cell = np.clip(ang, 0, p.seal_sectors - 1) * 2 + (rad >= cup_radius_m / np.sqrt(2)).astype(np.int64)
+    counts = np.bincount(cell, minlength=2 * p.seal_sectors)
+    means = np.bincount(cell, weights=d, minlength=2 * p.seal_sectors)[counts >= 3] / counts[counts >= 3]
+    if len(means) < 2:
+        means = d
+    f = p.seal_outlier_fraction
+    spread = float(np.quantile(means, 1 - f) - np.quantile(means, f)) if f > 0 \
+        else float(means.max() - means.min())
+    tilt = float(np.degrees(np.arccos(np.clip(-normal[2], -1.0, 1.0))))
+    # the approach axis (0, 0, s) meets the plane where (s·ẑ − centroid)·n = 0
+    contact = np.array([0.0, 0.0, centroid @ normal / normal[2]]) if abs(normal[2]) > 1e-6 else centroid
+    if len(q) < p.seal_min_points or coverage < p.seal_min_coverage - 1e-12:
+        reason = "seal_gap"
+    elif spread > seal_tolerance_m:
+        reason = "seal_uneven"
+    elif tilt > max_tilt_deg:
+        reason = "seal_tilt"
+    else:
+        reason = None
+    return s.SealResult(reason is None, reason, spread, tilt, R @ normal, R @ contact + t, float(coverage), int(len(q)))

@@ -18,6 +18,7 @@ and the free depth under a finger is the `min_collision_points`-th shallowest po
 from __future__ import annotations
 
 import dataclasses
+import math
 from typing import Any
 
 import numba
@@ -85,25 +86,6 @@ def pregrasp(T_cam_from_grasp: np.ndarray, distance_m: float) -> np.ndarray:
     return _translated(T_cam_from_grasp, np.array([0.0, 0.0, -distance_m]))
 
 
-def _in_box(scene: GraspScene, T: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Scene points (in frame T) and labels inside the box [lo, hi] (3,) of frame T, in scene order."""
-    return scene.in_box(T, lo, hi)
-
-
-def _first_hit(prims: list[Primitive], pts: np.ndarray, labels: np.ndarray, scene: GraspScene,
-               grasp_z_lo: dict[str, float], min_points: int = 1) -> dict[str, Any] | None:
-    """The first primitive with at least min_points points inside: which part, hit by which
-    label (the deepest-in-approach of them, i.e. the first met), and whether on the approach."""
-    for prim in prims:
-        inside = prim.contains(pts)
-        if inside.sum() >= max(min_points, 1):
-            k = int(np.flatnonzero(inside)[np.argmin(pts[inside, 2])])
-            phase = "approach" if pts[k, 2] < grasp_z_lo[prim.name] else "grasp"
-            return {"part": prim.name, "with": scene.label_name(int(labels[k])), "phase": phase,
-                    "point_grasp_m": [float(v) for v in pts[k]]}
-    return None
-
-
 def _out_of_view(scene: GraspScene, T: np.ndarray, prims: list[Primitive]) -> dict[str, Any] | None:
     """An `out_of_view` rejection when a part that goes down to the part (fingers, cup) leaves the
     image: the space there is unknown, not free."""
@@ -111,12 +93,6 @@ def _out_of_view(scene: GraspScene, T: np.ndarray, prims: list[Primitive]) -> di
         if not scene.in_view(T, prim.corners()):
             return {"reason": "out_of_view", "part": prim.name}
     return None
-
-
-def _clearance(prims: list[Primitive], pts: np.ndarray) -> float:
-    if len(pts) == 0:
-        return float("inf")
-    return float(min(prim.distance(pts).min() for prim in prims))
 
 
 _PARTS = ("finger_1", "finger_2", "palm", "closing_region")
@@ -342,6 +318,68 @@ def check_parallel(scene: GraspScene, gripper: ParallelJaw, T_cam_from_surface: 
     return res
 
 
+@numba.njit(cache=True)
+def _cup_check(grid, labels, T, target, g, c):  # pragma: no cover - compiled
+    """check_suction's tests. g: (cup radius, cup height, body radius, body length, seal
+    tolerance); c as check_parallel's. Returns (verdict, part: 0 cup, 1 body, 2 cup_lip, label,
+    approach?, point (3,), clearance)."""
+    r, h, rb, bl, tol = g[0], g[1], g[2], g[3], g[4]
+    m, pre, ref = c[0], c[2], c[8]
+    reach = max(2 * r, 2 * rb) / 2 + m + ref
+    behind = h + bl + pre + m + ref
+    idx, q = _crop(grid, T, np.array([-reach, -reach, -behind]), np.array([reach, reach, tol + m + ref]))
+    n = len(idx)
+    lab = np.empty(n, np.int64)
+    own = np.empty(n, np.bool_)
+    for i in range(n):
+        lab[i] = labels[idx[i]]
+        own[i] = target != _NO_TARGET and lab[i] == target
+    # cylinders about z, swept back to the pre-grasp pose: (radius, z lo, z hi) for the others
+    # (the cup stops short of the sealed patch) and for the target's own points (further short:
+    # below that the seal fit judged the surface)
+    cyl = np.empty((2, 2, 3))
+    cyl[0, 0, 0], cyl[0, 0, 1], cyl[0, 0, 2] = r, -h - pre, -(tol + m)
+    cyl[1, 0, 0], cyl[1, 0, 1], cyl[1, 0, 2] = rb, -h - bl - pre, -h
+    cyl[0, 1, 0], cyl[0, 1, 1], cyl[0, 1, 2] = r, -h - pre, -max(2 * tol, h / 2)
+    cyl[1, 1, 0], cyl[1, 1, 1], cyl[1, 1, 2] = rb, -h - bl - pre, -h
+    z_lo = np.array([-h, -h - bl])
+    min_pts = max(int(c[6]), 1)
+    for pass_own in range(2):
+        for b in range(2):
+            rr, lo, hi = cyl[b, pass_own, 0], cyl[b, pass_own, 1], cyl[b, pass_own, 2]
+            if pass_own == 0:  # the others against the parts inflated by the margin
+                rr, lo, hi = rr + m, lo - m, hi + m
+            count, best = 0, -1
+            for i in range(n):
+                if own[i] != (pass_own == 1):
+                    continue
+                if q[i, 2] >= lo and q[i, 2] <= hi and q[i, 0] ** 2 + q[i, 1] ** 2 <= rr ** 2:
+                    count += 1
+                    if best < 0 or q[i, 2] < q[best, 2]:
+                        best = i
+            if count >= min_pts:
+                return 1, b, lab[best], q[best, 2] < z_lo[b], q[best].copy(), np.inf
+    if target != _NO_TARGET:
+        # another part (or a wall) under the lip: the cup would straddle it
+        count, first = 0, -1
+        for i in range(n):
+            if not own[i] and math.hypot(q[i, 0], q[i, 1]) <= r and abs(q[i, 2]) <= tol + m:
+                count += 1
+                if first < 0:
+                    first = i
+        if count >= int(c[6]):
+            return 1, 2, lab[first], False, q[first].copy(), np.inf
+    clear = np.inf
+    for i in range(n):
+        if own[i] or not q[i, 2] < -(tol + m):
+            continue
+        for b in range(2):
+            dr = max(math.hypot(q[i, 0], q[i, 1]) - cyl[b, 0, 0], 0.0)
+            dz = max(max(cyl[b, 0, 1] - q[i, 2], q[i, 2] - cyl[b, 0, 2]), 0.0)
+            clear = min(clear, np.sqrt(dr * dr + dz * dz))
+    return 0, -1, 0, False, np.zeros(3), clear
+
+
 def check_suction(scene: GraspScene, gripper: Suction, T_cam_from_contact: np.ndarray, seal_tolerance_m: float,
                   p: CheckParams, target: int | None = None) -> CheckResult:
     """Collision of the cup and body at the contact and along the approach. The cup's lip sits on
@@ -349,37 +387,23 @@ def check_suction(scene: GraspScene, gripper: Suction, T_cam_from_contact: np.nd
     the sealed patch, not obstacles; the target's own points (label `target`) are tested against
     the un-inflated body and the cup's part at least max(2 x seal_tolerance_m, half the cup's
     height) off the contact plane: below that the seal check judged the target's surface, depth
-    noise included."""
-    m = p.safety_margin_m
-    cup, body = gripper.primitives()
-    others_cup = dataclasses.replace(cup, hi=(cup.hi[0], cup.hi[1], -(seal_tolerance_m + m)))
-    own_cup = dataclasses.replace(cup, hi=(cup.hi[0], cup.hi[1], -max(2 * seal_tolerance_m, gripper.cup_height_m / 2)))
-    grasp_z_lo = {pr.name: pr.lo[2] for pr in (cup, body)}
-    reach = max(gripper.cup_diameter_m, gripper.body_diameter_m) / 2 + m + p.clearance_ref_m
-    behind = gripper.cup_height_m + gripper.body_length_m + p.pre_grasp_distance_m + m + p.clearance_ref_m
-    pts, labels = _in_box(scene, T_cam_from_contact, np.array([-reach, -reach, -behind]),
-                          np.array([reach, reach, seal_tolerance_m + m + p.clearance_ref_m]))
-    own = labels == target if target is not None else np.zeros(len(pts), bool)
-    swept_others = [pr.swept(p.pre_grasp_distance_m) for pr in (others_cup, body)]
-    hit = _first_hit([s.inflated(m) for s in swept_others], pts[~own], labels[~own], scene, grasp_z_lo,
-                     p.min_collision_points)
-    if hit is None and own.any():
-        swept_own = [pr.swept(p.pre_grasp_distance_m) for pr in (own_cup, body)]
-        hit = _first_hit(swept_own, pts[own], labels[own], scene, grasp_z_lo, p.min_collision_points)
-    if hit is None and target is not None:
-        # another part (or a wall) under the lip: the cup would straddle it
-        under = (~own & (np.hypot(pts[:, 0], pts[:, 1]) <= cup.radius_m)
-                 & (np.abs(pts[:, 2]) <= seal_tolerance_m + m))
-        if under.sum() >= p.min_collision_points:
-            k = int(np.flatnonzero(under)[0])
-            hit = {"part": "cup_lip", "with": scene.label_name(int(labels[k])), "phase": "grasp",
-                   "point_grasp_m": [float(v) for v in pts[k]]}
-    if hit is None:
-        hit = _out_of_view(scene, T_cam_from_contact, [cup])
+    noise included. Compiled, as check_parallel."""
+    g = np.array([gripper.cup_diameter_m / 2, gripper.cup_height_m, gripper.body_diameter_m / 2, gripper.body_length_m,
+                  seal_tolerance_m])
+    c = np.array([p.safety_margin_m, p.tip_margin_m, p.pre_grasp_distance_m, p.finger_clearance_m, p.grasp_depth_m,
+                  p.min_grasp_depth_m, p.min_collision_points, p.top_band_m, p.clearance_ref_m])
+    T = np.ascontiguousarray(T_cam_from_contact, np.float64)
+    verdict, part, label, approach, point, clearance = _cup_check(
+        scene._grid.arrays, scene.labels, T, _NO_TARGET if target is None else int(target), g, c)  # type: ignore[attr-defined]
+    hit: dict[str, Any] | None = None
+    if verdict:
+        hit = {"part": ("cup", "body", "cup_lip")[part], "with": scene.label_name(int(label)),
+               "phase": "approach" if approach else "grasp", "point_grasp_m": [float(v) for v in point]}
+    else:
+        hit = _out_of_view(scene, T, [gripper.primitives()[0]])
     res = CheckResult(hit is None, None if hit is None else hit.pop("reason", "collision"), hit or {},
-                      T_cam_from_contact.copy(), pregrasp(T_cam_from_contact, p.pre_grasp_distance_m))
-    res.surface_point_cam = T_cam_from_contact[:3, 3].copy()
+                      T.copy(), pregrasp(T, p.pre_grasp_distance_m))
+    res.surface_point_cam = T[:3, 3].copy()
     if hit is None:
-        above = (pts[:, 2] < -(seal_tolerance_m + m)) & ~own
-        res.clearance_m = _clearance(swept_others, pts[above])
+        res.clearance_m = float(clearance)
     return res

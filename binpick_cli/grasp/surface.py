@@ -15,12 +15,14 @@ parameter names that say so).
 from __future__ import annotations
 
 import dataclasses
+import math
 from typing import Any
 
+import numba
 import numpy as np
 
 from binpick_cli.grasp.gripper import KINDS
-from binpick_cli.grasp.scene import PointGrid
+from binpick_cli.grasp.scene import PointGrid, _crop
 
 
 @dataclasses.dataclass(frozen=True)
@@ -295,15 +297,16 @@ def friction_cone_ok(normals_into: np.ndarray, closing_axis: np.ndarray, mu: flo
 # ---------------------------------------------------------------------------------------------
 # suction: seal on the patch under the cup
 
-def _quantile(sorted_values: np.ndarray, q: float) -> float:
-    """np.quantile(values, q) (its default 'linear' method, the same arithmetic) of values already
-    sorted: numpy's general routine costs ~50 us a call on the handful of cell means."""
+@numba.njit(cache=True)
+def _quantile(sorted_values, q):  # pragma: no cover - compiled
+    """np.quantile(values, q) (its default 'linear' method, the same arithmetic) of values
+    already sorted."""
     n = len(sorted_values)
     pos = q * (n - 1)
     lo = int(np.floor(pos))
     hi = min(lo + 1, n - 1)
     g = pos - lo
-    a, b = float(sorted_values[lo]), float(sorted_values[hi])
+    a, b = sorted_values[lo], sorted_values[hi]
     return b - (b - a) * (1 - g) if g >= 0.5 else a + (b - a) * g
 
 
@@ -337,56 +340,29 @@ def suction_seal(points_cam: np.ndarray, T_cam_from_grasp: np.ndarray, cup_radiu
     p.seal_sectors angular sectors of the rim band [(1 − p.seal_rim_band)·r, r] hold a point),
     unevenness (spread of the distances to the plane, averaged per cell of the disk, >
     seal_tolerance_m) and tilt (plane normal vs approach > max_tilt_deg). grid: a PointGrid of
-    the same (finite) points, so that only those near the axis are transformed."""
+    the same points (made here without one; non-finite points are dropped), so that only those
+    near the axis are looked at."""
     if not (np.isfinite(cup_radius_m) and cup_radius_m > 0):
         raise ValueError("cup_radius_m: expected a radius > 0 in metres")
     if not (np.isfinite(seal_tolerance_m) and seal_tolerance_m >= 0):
         raise ValueError("seal_tolerance_m: expected a length >= 0 in metres")
     if not (np.isfinite(max_tilt_deg) and 0 <= max_tilt_deg <= 90):
         raise ValueError("max_tilt_deg: expected an angle in [0, 90] degrees")
-    T = np.asarray(T_cam_from_grasp, dtype=np.float64)
+    T = np.ascontiguousarray(T_cam_from_grasp, dtype=np.float64)
     R, t = T[:3, :3], T[:3, 3]
-    pts = np.asarray(points_cam, dtype=np.float64).reshape(-1, 3)
-    if grid is not None and len(pts):
-        # every point of the grid lies within `reach` of the origin: the box is the whole axis
-        corners = grid.lo + np.array([[i, j, k] for i in (0, 1) for j in (0, 1) for k in (0, 1)]) * grid.dims * grid.cell_m
-        reach = float(np.linalg.norm(corners - t, axis=1).max()) + grid.cell_m
-        idx, _ = grid.crop(T, np.array([-cup_radius_m, -cup_radius_m, -reach]), np.array([cup_radius_m, cup_radius_m, reach]))
-        pts = pts[idx]
-    q = (pts - t) @ R  # grasp frame
-    q = q[np.all(np.isfinite(q), axis=1)]
-    rad = np.hypot(q[:, 0], q[:, 1])
-    inside = rad <= cup_radius_m
-    q, rad = q[inside], rad[inside]
-    nan3 = np.full(3, np.nan)
-    if len(q) < 3:
-        return SealResult(False, "seal_gap", float("nan"), float("nan"), nan3, nan3, 0.0, int(len(q)))
-    rim = rad >= (1 - p.seal_rim_band) * cup_radius_m
-    sector = np.floor((np.arctan2(q[rim, 1], q[rim, 0]) + np.pi) / (2 * np.pi) * p.seal_sectors).astype(np.int64)
-    coverage = int(np.count_nonzero(np.bincount(np.clip(sector, 0, p.seal_sectors - 1), minlength=p.seal_sectors))) \
-        / p.seal_sectors
-    centroid = q.mean(axis=0)
-    _, _, vt = np.linalg.svd(q - centroid, full_matrices=False)
-    normal = vt[-1]
-    if normal[2] > 0:  # out of the surface, towards the gripper: against the approach +z
-        normal = -normal
-    d = (q - centroid) @ normal
-    # the spread of the surface, not of the sensor's speckle: distances averaged per cell of the
-    # cup's disk (seal_sectors sectors x 2 rings), then trimmed; a step or an edge moves whole
-    # cells, millimetre noise on a flat patch averages out
-    ang = np.floor((np.arctan2(q[:, 1], q[:, 0]) + np.pi) / (2 * np.pi) * p.seal_sectors).astype(np.int64)
-    cell = np.clip(ang, 0, p.seal_sectors - 1) * 2 + (rad >= cup_radius_m / np.sqrt(2)).astype(np.int64)
-    counts = np.bincount(cell, minlength=2 * p.seal_sectors)
-    means = np.bincount(cell, weights=d, minlength=2 * p.seal_sectors)[counts >= 3] / counts[counts >= 3]
-    if len(means) < 2:
-        means = d
-    f = p.seal_outlier_fraction
-    spread = float(_quantile(np.sort(means), 1 - f) - _quantile(np.sort(means), f)) if f > 0 \
-        else float(means.max() - means.min())
-    tilt = float(np.degrees(np.arccos(np.clip(-normal[2], -1.0, 1.0))))
-    # the approach axis (0, 0, s) meets the plane where (s·ẑ − centroid)·n = 0
-    contact = np.array([0.0, 0.0, centroid @ normal / normal[2]]) if abs(normal[2]) > 1e-6 else centroid
-    if len(q) < p.seal_min_points or coverage < p.seal_min_coverage - 1e-12:
+    if grid is None:
+        pts = np.asarray(points_cam, dtype=np.float64).reshape(-1, 3)
+        grid = PointGrid(pts[np.all(np.isfinite(pts), axis=1)])
+    # every point of the grid lies within `reach` of the origin: the box is the whole axis
+    corners = grid.lo + np.array([[i, j, k] for i in (0, 1) for j in (0, 1) for k in (0, 1)]) * grid.dims * grid.cell_m
+    reach = float(np.linalg.norm(corners - t, axis=1).max()) + grid.cell_m
+    n, coverage, spread, tilt, normal, contact = _seal(
+        grid.arrays, T, float(cup_radius_m), float(reach), float(p.seal_rim_band), int(p.seal_sectors),
+        float(p.seal_outlier_fraction))
+    if n < 3:
+        nan3 = np.full(3, np.nan)
+        return SealResult(False, "seal_gap", float("nan"), float("nan"), nan3, nan3, 0.0, int(n))
+    if n < p.seal_min_points or coverage < p.seal_min_coverage - 1e-12:
         reason = "seal_gap"
     elif spread > seal_tolerance_m:
         reason = "seal_uneven"
@@ -394,4 +370,72 @@ def suction_seal(points_cam: np.ndarray, T_cam_from_grasp: np.ndarray, cup_radiu
         reason = "seal_tilt"
     else:
         reason = None
-    return SealResult(reason is None, reason, spread, tilt, R @ normal, R @ contact + t, float(coverage), int(len(q)))
+    return SealResult(reason is None, reason, float(spread), float(tilt), R @ normal, R @ contact + t, float(coverage),
+                      int(n))
+
+
+@numba.njit(cache=True)
+def _seal(grid, T, r, reach, rim_band, sectors, f):  # pragma: no cover - compiled
+    """suction_seal's figures from the points within r of the approach axis (grasp frame):
+    (count, rim coverage, trimmed spread of the cell means, tilt in degrees, the plane's normal
+    and the axis' meeting point with it, both in the grasp frame)."""
+    _, q = _crop(grid, T, np.array([-r, -r, -reach]), np.array([r, r, reach]))
+    rad = np.empty(len(q))
+    keep = np.zeros(len(q), np.bool_)
+    for i in range(len(q)):
+        rad[i] = math.hypot(q[i, 0], q[i, 1])
+        keep[i] = rad[i] <= r
+    q, rad = q[keep], rad[keep]
+    n = len(q)
+    if n < 3:
+        return n, 0.0, np.nan, np.nan, np.zeros(3), np.zeros(3)
+    rim_hit = np.zeros(sectors, np.bool_)
+    cell = np.empty(n, np.int64)
+    for i in range(n):
+        s = int(np.floor((math.atan2(q[i, 1], q[i, 0]) + np.pi) / (2 * np.pi) * sectors))
+        s = min(max(s, 0), sectors - 1)
+        if rad[i] >= (1 - rim_band) * r:
+            rim_hit[s] = True
+        cell[i] = s * 2 + (1 if rad[i] >= r / np.sqrt(2.0) else 0)
+    coverage = rim_hit.sum() / sectors
+    centroid = np.zeros(3)
+    for i in range(n):
+        centroid += q[i]
+    centroid /= n
+    # the plane's normal: the scatter matrix's eigenvector of the smallest eigenvalue
+    S = np.zeros((3, 3))
+    for i in range(n):
+        d = q[i] - centroid
+        for a in range(3):
+            for b in range(3):
+                S[a, b] += d[a] * d[b]
+    _, vecs = np.linalg.eigh(S)
+    normal = vecs[:, 0].copy()
+    if normal[2] > 0:  # out of the surface, towards the gripper: against the approach +z
+        normal = -normal
+    # the spread of the surface, not of the sensor's speckle: distances averaged per cell of the
+    # cup's disk (sectors x 2 rings), then trimmed; a step or an edge moves whole cells,
+    # millimetre noise on a flat patch averages out
+    dist = np.empty(n)
+    sums = np.zeros(2 * sectors)
+    counts = np.zeros(2 * sectors, np.int64)
+    for i in range(n):
+        dist[i] = (q[i, 0] - centroid[0]) * normal[0] + (q[i, 1] - centroid[1]) * normal[1] \
+            + (q[i, 2] - centroid[2]) * normal[2]
+        sums[cell[i]] += dist[i]
+        counts[cell[i]] += 1
+    means = sums[counts >= 3] / counts[counts >= 3]
+    if len(means) < 2:
+        means = dist
+    means = np.sort(means)
+    if f > 0:
+        spread = _quantile(means, 1 - f) - _quantile(means, f)
+    else:
+        spread = means[-1] - means[0]
+    tilt = np.degrees(np.arccos(min(max(-normal[2], -1.0), 1.0)))
+    contact = centroid.copy()
+    if abs(normal[2]) > 1e-6:
+        # the approach axis (0, 0, s) meets the plane where (s·ẑ − centroid)·n = 0
+        contact = np.array([0.0, 0.0, (centroid[0] * normal[0] + centroid[1] * normal[1] + centroid[2] * normal[2])
+                            / normal[2]])
+    return n, coverage, spread, tilt, normal, contact
