@@ -106,6 +106,10 @@ def _crop(grid, T, lo, hi):  # pragma: no cover - compiled
         hc = abs(R[r, 0]) * h[0] + abs(R[r, 1]) * h[1] + abs(R[r, 2]) * h[2]
         a[r] = max(int(np.floor((cc - hc - g_lo[r]) / cell_m)), 0)
         b[r] = min(int(np.floor((cc + hc - g_lo[r]) / cell_m)), dims[r] - 1)
+    # scalars: the point loops below then hold them in registers
+    r00, r01, r02, r10, r11, r12, r20, r21, r22 = R[0, 0], R[0, 1], R[0, 2], R[1, 0], R[1, 1], R[1, 2], R[2, 0], R[2, 1], R[2, 2]
+    tx, ty, tz = T[0, 3], T[1, 3], T[2, 3]
+    lo0, lo1, lo2, hi0, hi1, hi2 = lo[0], lo[1], lo[2], hi[0], hi[1], hi[2]
     cap = 0
     for i in range(a[0], b[0] + 1):
         for j in range(a[1], b[1] + 1):
@@ -131,27 +135,26 @@ def _crop(grid, T, lo, hi):  # pragma: no cover - compiled
                 if not near:
                     continue
                 for m in range(s0, s1):
-                    d0 = by_cell[m, 0] - T[0, 3]
-                    d1 = by_cell[m, 1] - T[1, 3]
-                    d2 = by_cell[m, 2] - T[2, 3]
-                    inside = True
-                    for ax in (2, 0, 1):
-                        v = d0 * R[0, ax] + d1 * R[1, ax] + d2 * R[2, ax]
-                        if v < lo[ax] or v > hi[ax]:
-                            inside = False
-                            break
-                    if inside:
-                        idx[n] = order[m]
-                        n += 1
+                    d0, d1, d2 = by_cell[m, 0] - tx, by_cell[m, 1] - ty, by_cell[m, 2] - tz
+                    v = d0 * r02 + d1 * r12 + d2 * r22  # z first: a crop's depth range drops the most
+                    if v < lo2 or v > hi2:
+                        continue
+                    v = d0 * r00 + d1 * r10 + d2 * r20
+                    if v < lo0 or v > hi0:
+                        continue
+                    v = d0 * r01 + d1 * r11 + d2 * r21
+                    if v < lo1 or v > hi1:
+                        continue
+                    idx[n] = order[m]
+                    n += 1
     idx = np.sort(idx[:n])
     q = np.empty((n, 3))
     for m in range(n):
         pi = idx[m]
-        d0 = points[pi, 0] - T[0, 3]
-        d1 = points[pi, 1] - T[1, 3]
-        d2 = points[pi, 2] - T[2, 3]
-        for ax in range(3):
-            q[m, ax] = d0 * R[0, ax] + d1 * R[1, ax] + d2 * R[2, ax]
+        d0, d1, d2 = points[pi, 0] - tx, points[pi, 1] - ty, points[pi, 2] - tz
+        q[m, 0] = d0 * r00 + d1 * r10 + d2 * r20
+        q[m, 1] = d0 * r01 + d1 * r11 + d2 * r21
+        q[m, 2] = d0 * r02 + d1 * r12 + d2 * r22
     return idx, q
 
 

@@ -382,7 +382,8 @@ def _surface_family(fr: FrameInput, sc, gripper, p: Any, scorer: _Scorer, rng: n
         centre, scale = _model_centre_cam(inst)
         mu = scorer.mu(inst.model)
         mesh = None
-        grid = scene_mod.PointGrid(pts_all) if suction and np.all(np.isfinite(pts_all)) else None
+        # pixel-dense points: small cells, so a crop around the cup visits few beyond its disk
+        grid = scene_mod.PointGrid(pts_all, cell_m=0.005) if suction and np.all(np.isfinite(pts_all)) else None
         for T_surface, k in zip(Ts, src):
             c = Candidate("surface", gripper.name, T_surface, instance=inst.pose_index)
             out.append(c)
