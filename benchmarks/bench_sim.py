@@ -8,7 +8,7 @@ Runs (each the stage's compute() with its default Params but for the settings na
   Goals: first-attempt success >= 0.95, every bin cleared, <= 1.2 attempts per part picked.
 - jaw_cuboids: oracle perception, robotiq_2f140 (the tissue box is 100 mm wide lying flat, over
   the 2F-85's 85 mm stroke), the three cuboids (soap, tissue, calcium_tablet) mixed, 10 per bin,
-  pose_method pnp (their DOPE cuboid keypoints), 10 seeded bins. Goal: first-attempt success >= 0.90.
+  pose_method pnp (their DOPE cuboid keypoints), 20 seeded bins. Goal: first-attempt success >= 0.90.
 - suction_model: the shipped data/models/usb_pack.pt in the loop (perception model), suction, the
   usb_pack bins of the first run (same seeds). Goal: first-attempt success >= 0.90.
 - context runs without a goal (--context-bins, 5): suction_short_tube_oracle (suction_30mm) and
@@ -20,7 +20,7 @@ alone (a bin of 10 usb_packs and the arm moving between two joint configurations
 simulated seconds) and whole episodes (the simulated time of suction_oracle's episodes over their
 wall time, perception and planning included).
 
-Usage: .venv/bin/python benchmarks/bench_sim.py [--bins 20] [--cuboid-bins 10] [--model-bins 20]
+Usage: .venv/bin/python benchmarks/bench_sim.py [--bins 20] [--cuboid-bins 20] [--model-bins 20]
        [--skip-model] [--only RUN]
 """
 
@@ -115,7 +115,7 @@ def brief(rep: dict) -> dict:
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--bins", type=int, default=20)
-    ap.add_argument("--cuboid-bins", type=int, default=10)
+    ap.add_argument("--cuboid-bins", type=int, default=20)
     ap.add_argument("--model-bins", type=int, default=20)
     ap.add_argument("--context-bins", type=int, default=5)
     ap.add_argument("--skip-model", action="store_true")

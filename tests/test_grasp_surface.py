@@ -340,3 +340,33 @@ def _reference_seal(points_cam, T_cam_from_grasp, cup_radius_m, seal_tolerance_m
     else:
         reason = None
     return s.SealResult(reason is None, reason, spread, tilt, R @ normal, R @ contact + t, float(coverage), int(len(q)))
+
+
+def test_lean_from_walls_tilts_every_second_grasp_near_a_wall_towards_it():
+    """A camera looking straight down at a 0.4 x 0.3 m bin: of the approaches near a wall that
+    close along it, one in two leans towards the wall by the angle, turned about its closing axis
+    (the gripper's back away from the wall, both fingertips as deep); the others, those closing
+    across the wall and every grasp in the middle stay as sampled."""
+    T_cam_from_bin = np.eye(4)
+    T_cam_from_bin[:3, :3] = np.diag([1.0, -1.0, -1.0])  # bin z up = camera -z
+    T_cam_from_bin[:3, 3] = [0.0, 0.0, 0.8]
+    lo, hi = np.array([-0.2, -0.15, 0.01]), np.array([0.2, 0.15, np.inf])
+    along_y = np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])  # x = camera y, z = camera z
+    T = np.tile(np.eye(4), (8, 1, 1))
+    T[:, :3, :3] = along_y
+    T[:, :3, 3] = [[0.18, 0.0, 0.75], [0.17, 0.05, 0.75], [0.0, 0.0, 0.75], [0.19, -0.02, 0.75],
+                   [-0.185, 0.0, 0.75], [-0.19, 0.01, 0.75], [0.18, 0.0, 0.75], [0.185, 0.0, 0.75]]
+    T[6:, :3, :3] = np.eye(3)  # closing across the +x wall
+    out, leaned = s.lean_from_walls(T, T_cam_from_bin, lo, hi, within_m=0.05, lean_deg=15.0)
+    assert leaned.tolist() == [False, True, False, False, True, False, False, False]  # near: 0, 1, 3, 4, 5
+    np.testing.assert_array_equal(out[~leaned], T[~leaned])
+    np.testing.assert_array_equal(out[:, :3, 3], T[:, :3, 3])
+    np.testing.assert_array_equal(out[:, :3, 0], T[:, :3, 0])  # turned about the closing axis
+    for i, wall_x in ((1, 1.0), (4, -1.0)):
+        z = out[i, :3, 2]
+        assert z[2] == pytest.approx(np.cos(np.deg2rad(15))) and z[0] == pytest.approx(wall_x * np.sin(np.deg2rad(15)))
+        np.testing.assert_allclose(out[i, :3, :3] @ out[i, :3, :3].T, np.eye(3), atol=1e-12)
+        assert np.linalg.det(out[i, :3, :3]) == pytest.approx(1.0)
+    same, none = s.lean_from_walls(T, T_cam_from_bin, lo, hi, within_m=0.05, lean_deg=0.0)
+    np.testing.assert_array_equal(same, T)
+    assert not none.any()

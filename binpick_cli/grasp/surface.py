@@ -49,6 +49,11 @@ class SurfaceParams:
     seal_min_points: int = 10
     seal_outlier_fraction: float = 0.02
     normal_radius_m: float = 0.012
+    # parallel jaw: every second sample within wall_lean_within_m of a bin wall that closes along
+    # it leans its approach by wall_lean_deg, the gripper's back away from that wall (0: never;
+    # lean_from_walls)
+    wall_lean_deg: float = 15.0
+    wall_lean_within_m: float = 0.06
 
     def __post_init__(self) -> None:
         if not (np.isfinite(self.normal_radius_m) and self.normal_radius_m > 0):
@@ -68,6 +73,10 @@ class SurfaceParams:
             raise ValueError("seal_rim_band: expected a fraction of the cup radius in (0, 1]")
         if not 0 <= self.seal_outlier_fraction < 0.5:
             raise ValueError("seal_outlier_fraction: expected a fraction in [0, 0.5)")
+        if not (np.isfinite(self.wall_lean_deg) and 0 <= self.wall_lean_deg < 90):
+            raise ValueError("wall_lean_deg: expected an angle in [0, 90) degrees")
+        if not (np.isfinite(self.wall_lean_within_m) and self.wall_lean_within_m >= 0):
+            raise ValueError("wall_lean_within_m: expected a length >= 0 in metres")
 
 
 def _normalized(v: np.ndarray) -> np.ndarray:
@@ -172,6 +181,40 @@ def sample_grasps(points_cam: np.ndarray, normals_cam: np.ndarray, n: int, rng: 
     T[:, :3, 3] = origin
     T[:, 3, 3] = 1.0
     return T, idx.astype(np.int64)
+
+
+def lean_from_walls(T_cam_from_grasp: np.ndarray, T_cam_from_bin: np.ndarray, inner_lo: np.ndarray,
+                    inner_hi: np.ndarray, within_m: float, lean_deg: float) -> tuple[np.ndarray, np.ndarray]:
+    """Parallel-jaw grasp frames (n,4,4) near a bin wall and closing along it, every second of
+    them turned by lean_deg about its closing axis x (through its origin) so that the approach z
+    tilts towards the nearest wall: the gripper's back, and the arm's wrist behind it, move away
+    from that wall, which they otherwise meet above a part lying beside it. Turning about x keeps
+    both fingertips at the same depth. A frame counts as closing along the wall when x is within
+    60 degrees of it. The bin's inside is the box [inner_lo, inner_hi] (3,) of frame
+    T_cam_from_bin with walls at its x and y faces. Returns the frames and which of them lean
+    (n,) bool."""
+    T = np.array(T_cam_from_grasp, dtype=np.float64).reshape(-1, 4, 4)
+    leaned = np.zeros(len(T), bool)
+    if len(T) == 0 or lean_deg <= 0:
+        return T, leaned
+    R_cb, t_cb = T_cam_from_bin[:3, :3], T_cam_from_bin[:3, 3]
+    p = (T[:, :3, 3] - t_cb) @ R_cb  # origins in the bin frame
+    # distances to the walls at +x, -x, +y, -y and their outward normals
+    dist = np.stack([inner_hi[0] - p[:, 0], p[:, 0] - inner_lo[0], inner_hi[1] - p[:, 1], p[:, 1] - inner_lo[1]], axis=1)
+    out_bin = np.array([[1.0, 0.0, 0.0], [-1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, -1.0, 0.0]])
+    nearest = np.argmin(dist, axis=1)
+    n_cam = out_bin[nearest] @ R_cb.T
+    x, y = T[:, :3, 0], T[:, :3, 1]
+    along = np.abs(np.sum(x * n_cam, axis=1)) <= 0.5
+    near = np.flatnonzero((dist[np.arange(len(T)), nearest] <= within_m) & along)[1::2]
+    # about x by +a, z turns towards -y: the sign that turns it towards the wall's outward normal
+    a = np.deg2rad(lean_deg) * np.where(np.sum(y[near] * n_cam[near], axis=1) < 0, 1.0, -1.0)
+    c, s = np.cos(a)[:, None], np.sin(a)[:, None]
+    y0, z0 = T[near, :3, 1].copy(), T[near, :3, 2].copy()
+    T[near, :3, 1] = c * y0 + s * z0
+    T[near, :3, 2] = c * z0 - s * y0
+    leaned[near] = True
+    return T, leaned
 
 
 # ---------------------------------------------------------------------------------------------

@@ -379,6 +379,8 @@ def _surface_family(fr: FrameInput, sc, gripper, p: Any, scorer: _Scorer, rng: n
             continue
         ref = _closing_refs(inst, nrm, rng) if kind == "parallel_jaw" else None
         Ts, src = surface.sample_grasps(pts, nrm, n, rng, sp, kind, closing_ref_cam=ref)
+        if kind == "parallel_jaw" and sp.wall_lean_deg > 0 and fr.bin_inner is not None:
+            Ts, _ = surface.lean_from_walls(Ts, *fr.bin_inner, sp.wall_lean_within_m, sp.wall_lean_deg)
         centre, scale = _model_centre_cam(inst)
         mu = scorer.mu(inst.model)
         mesh = None
