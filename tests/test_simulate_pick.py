@@ -83,6 +83,55 @@ def test_push_topples_a_part_on_its_edge():
     assert second["success"] and episodes[0]["cleared"]
 
 
+def test_a_part_flat_in_a_corner_is_dragged_out_and_picked():
+    """A soap lying flat in the (+x, +y) corner leaves no room for a finger at its +x end or its
+    +y side: no candidate. The jaws, closed, press on its top and drag it diagonally out of the
+    corner; the next capture picks it. Without the drag (drag_wall_gap_m 0) the push cannot get
+    behind it and the bin is not cleared."""
+    rec, attempts = _soaps_placed(["corner"], "max_consecutive_failures=2")
+    first = attempts[0]
+    assert first["failure"] == "no_candidate" and first["recovery"]["kind"] == "drag" and first["recovery"]["done"]
+    assert first["recovery"]["direction"] == pytest.approx([-np.sqrt(0.5), -np.sqrt(0.5)])
+    assert attempts[1]["success"] and rec["cleared"]
+    rec, attempts = _soaps_placed(["corner"], "max_consecutive_failures=2", "drag_wall_gap_m=0")
+    assert all(a["failure"] == "no_candidate" for a in attempts) and not rec["cleared"]
+    assert all(a["recovery"]["kind"] == "push" for a in attempts)
+
+
+def test_a_stuck_part_is_singulated_while_another_can_be_picked():
+    """A soap in the corner and one in the middle: the first capture could pick the middle one,
+    and would then be left with the stuck one (no candidate). With one part graspable (at most
+    singulate_max_graspable, 1) the jaws first drag the stuck one out, and both are picked at the
+    first attempt; without (0), the corner soap costs a no_candidate first."""
+    rec, attempts = _soaps_placed(["corner", "middle"])
+    assert attempts[0]["recovery"]["kind"] == "singulate" and attempts[0]["recovery"]["done"]
+    assert [a["success"] for a in attempts] == [True, True] and rec["cleared"]
+    rec, attempts = _soaps_placed(["corner", "middle"], "singulate_max_graspable=0")
+    assert attempts[0]["success"] and attempts[1]["failure"] == "no_candidate" and attempts[1]["first_attempt"]
+
+
+def _soaps_placed(where: list[str], *sets: str):
+    """One episode with a soap at each of `where`: "corner" flat 1 mm from the +x and the +y wall,
+    its long side along x; "middle" flat left of the bin's centre. Returns (episode record, attempts)."""
+    import pybullet as pb
+
+    p = params("grasp_gripper=robotiq_2f140", "objects=[soap]", f"parts_per_bin=[{len(where)},{len(where)}]",
+               "pose_method=pnp", *sets)
+    ep = stage.Episode(stage.load(p), 0, 1, Path(tempfile.mkdtemp()))
+    try:
+        size = np.ptp(ep.models["soap"].vertices_m, axis=0)  # 94 x 58 x 32 mm, centred on its frame
+        z = ep.world.bin_floor_z + size[2] / 2 + 0.002
+        spots = {"corner": [p.bin_size_m[0] / 2 - size[0] / 2 - 0.001, p.bin_size_m[1] / 2 - size[1] / 2 - 0.001, z],
+                 "middle": [-0.05, -0.03, z]}
+        for body, w in zip(ep.world.bodies, where):
+            pb.resetBasePositionAndOrientation(body.body_id, spots[w], [0.0, 0.0, 0.0, 1.0],
+                                               physicsClientId=ep.world.client)
+        ep.step(1.0)
+        return ep.run(), ep.attempts
+    finally:
+        ep.close()
+
+
 def test_eye_in_hand_with_active_perception():
     p = params("grasp_gripper=suction_30mm_long", "parts_per_bin=[1,1]", "camera_mode=eye_in_hand",
                "active_perception=true")

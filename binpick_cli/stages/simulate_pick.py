@@ -17,7 +17,10 @@ default) carrying a tool built from a rank-grasps gripper YAML (sim/robot.py). E
      goes, and rank-grasps checked it against the depth: the planner uses no ground truth)
   -> execution: joint move to the pre-grasp, straight-line approach, grip, straight lift by
      lift_height_m, hold_s of holding still, out above the rim, transport to the place point,
-     release, back home. Nothing to pick: with recovery_push the tool pushes a part over.
+     release, back home. Nothing to pick: with recovery_push the tool pushes a part over, or a
+     parallel jaw drags a part off the wall it lies against (drag_off_wall); with singulate a jaw
+     drags such a part off its wall before a pick when only singulate_max_graspable others can
+     still be picked.
 
 Success (paper 002 §4.4): the part rose by >= success_lift_m and was still held after hold_s,
 and reached the place point. Failures (paper 002 §4.3) in sim/stats.py FAILURES: no_candidate
@@ -100,6 +103,14 @@ class _StageParams:
     recovery_push: bool = True  # nothing to pick: push the highest part over (push_highest)
     taboo_radius_m: float = 0.02  # candidates this close to a grasp that failed since the last success are skipped
     push_distance_m: float = 0.08
+    # recovery with a parallel jaw: a part within drag_wall_gap_m of a wall is dragged off it
+    # (drag_off_wall) instead of pushed over; 0: always push
+    drag_wall_gap_m: float = 0.02
+    drag_press_m: float = 0.003  # the closed fingertips this far below the part's top while dragging
+    # parallel jaw: when at most this many parts have a feasible grasp (but some do), first drag
+    # off its wall a part that has none: once the others are gone nothing could be picked
+    # ("singulate" in attempts.csv); 0: never
+    singulate_max_graspable: int = 1
     retry: str = "recapture"
     max_attempts: int = 0  # per episode; 0: 3 x the parts dropped
     max_consecutive_failures: int = 3
@@ -138,7 +149,8 @@ class _StageParams:
         if not 0 < self.success_lift_m <= self.lift_height_m:
             raise ValueError("success_lift_m: expected 0 < success_lift_m <= lift_height_m")
         for name in ("handeye_error_deg", "handeye_error_m", "part_friction", "post_pick_settle_s", "max_attempts",
-                     "taboo_radius_m", "gripper_max_force_n"):
+                     "taboo_radius_m", "gripper_max_force_n", "drag_wall_gap_m", "drag_press_m",
+                     "singulate_max_graspable"):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name}: expected a non-negative number")
         if self.max_candidates < 1 or self.max_consecutive_failures < 1 or self.max_candidates_per_part < 1:
@@ -626,19 +638,36 @@ class Episode:
             parts_in_bin = len(self.world.bodies)
             t_sim0 = self.clock.t  # the attempt's simulated time: camera moves, motions, pushes, return home
             reused = bool(pending)
+            singulated = None
             if pending:
                 cap, plan, grasps = pending.pop()
-                perception_s, capture_s = 0.0, 0.0
+                perception_s, capture_s, planning_before = 0.0, 0.0, 0.0
             else:
                 cap, plan, capture_s = self.perceive_and_plan()
-                perception_s = plan.perception_s
+                perception_s, planning_before = plan.perception_s, 0.0
                 grasps = list(plan.grasps_image["grasps"])
                 capture_index += 1
+                graspable = self._graspable(plan)
+                singulated = (self.drag_off_wall(cap, plan, skip=graspable)
+                              if isinstance(self.setup.gripper, ParallelJaw) and grasps
+                              and len(graspable) <= p.singulate_max_graspable else None)
+                if singulated is not None:
+                    # the scene changed: settle, look again and plan on what is there now
+                    self.step(p.post_pick_settle_s)
+                    self.world.remove_escaped()
+                    planning_before = plan.planning_s
+                    cap, plan, dt = self.perceive_and_plan()
+                    capture_s += dt
+                    perception_s += plan.perception_s
+                    grasps = list(plan.grasps_image["grasps"])
+                    capture_index += 1
             rec: dict[str, Any] = {"episode": self.index, "attempt": len(self.attempts), "capture": capture_index - 1,
                                    "first_attempt": first, "object_name": None, "parts_in_bin": parts_in_bin,
                                    "family": None, "gripper": self.setup.gripper.name, "candidate_rank": None,
                                    "score": None, "success": False, "failure": None, "lift_m": None, "hold_s": None,
                                    "stops": [], "capture_s": capture_s}
+            if singulated is not None:
+                rec["recovery"] = dict(singulated, kind="singulate")
             t0 = time.perf_counter()
             planned = chosen = None
             reasons: list[str] = []
@@ -663,7 +692,7 @@ class Episode:
                 if key is not None:
                     per_part[key] = per_part.get(key, 0) + 1
             # a reused capture's rank-grasps time was counted with its first attempt
-            planning_s = (0.0 if reused else plan.planning_s) + (time.perf_counter() - t0)
+            planning_s = planning_before + (0.0 if reused else plan.planning_s) + (time.perf_counter() - t0)
             predictions = plan.predictions
             if chosen is not None and p.active_perception:
                 cap, chosen, planned, dt_perc, dt_plan, predictions = self._look_closer(cap, chosen, planned,
@@ -683,7 +712,8 @@ class Episode:
                     rec["failure"] = "no_candidate"
                     rec["detail"] = _rejections(plan.grasps_image)  # why rank-grasps found nothing
                 if p.recovery_push and self.world.bodies:
-                    rec["recovery"] = self.push_highest(cap, plan)
+                    rec["recovery"] = (self.drag_off_wall(cap, plan) if isinstance(self.setup.gripper, ParallelJaw)
+                                       else None) or self.push_highest(cap, plan)
             else:
                 target = perception.body_of(cap, chosen.get("instance"), predictions)
                 rec.update(family=chosen["family"], candidate_rank=chosen["rank"], score=chosen["score"])
@@ -742,19 +772,9 @@ class Episode:
         horizontal extent towards the bin's centre, so it falls flat or away from the wall.
         Everything from perception: the instance masks and the depth through the believed camera
         pose. Returns what was done, or None."""
-        from binpick_cli.formats.label_set import mask_of
-        from binpick_cli.geometry import camera as cam_geom
-
         p, robot = self.p, self.robot
-        h, w = cap.frame.depth_m.shape
-        recs = plan.predictions if plan.predictions is not None else cap.annotations
-        T_world_from_cam = np.asarray(cap.image["T_world_from_cam"], np.float64)
         best = None
-        for r in recs:
-            pts, _ = cam_geom.depth_to_points(cap.frame.K, cap.frame.depth_m, mask_of(r["segmentation"], h, w))
-            if len(pts) < 10:
-                continue
-            pts = transforms.apply(T_world_from_cam, pts)
+        for _, pts in self._perceived_parts(cap, plan):
             top = pts[np.argsort(pts[:, 2])[-min(5, len(pts))]]  # the 5th highest: one noisy pixel is no top
             if best is None or top[2] > best[0][2]:
                 best = (top, pts)
@@ -792,6 +812,103 @@ class Episode:
         robot.move_joints(self.home_q, on_step=self.on_step, timeout_s=timeout)
         if isinstance(self.setup.gripper, ParallelJaw):
             robot.open_gripper()
+        return out
+
+    def _perceived_parts(self, cap, plan) -> list[tuple[tuple, np.ndarray]]:
+        """(key, world points (n,3)) of each perceived instance with at least 10 points (its mask
+        on the depth, through the believed camera pose); key ("ann_id", id) or ("det_index", i),
+        as grasps.json's instance records name them."""
+        from binpick_cli.formats.label_set import mask_of
+        from binpick_cli.geometry import camera as cam_geom
+
+        h, w = cap.frame.depth_m.shape
+        model = plan.predictions is not None
+        recs = plan.predictions if model else cap.annotations
+        T_world_from_cam = np.asarray(cap.image["T_world_from_cam"], np.float64)
+        out = []
+        for i, r in enumerate(recs):
+            pts, _ = cam_geom.depth_to_points(cap.frame.K, cap.frame.depth_m, mask_of(r["segmentation"], h, w))
+            if len(pts) >= 10:
+                key = ("det_index", i) if model else ("ann_id", int(r["id"]))
+                out.append((key, transforms.apply(T_world_from_cam, pts)))
+        return out
+
+    @staticmethod
+    def _graspable(plan) -> set[tuple]:
+        """Keys (as _perceived_parts') of the instances that have a feasible grasp in the plan."""
+        keys = set()
+        for g in plan.grasps_image["grasps"]:
+            inst = g.get("instance") or {}
+            for k in ("ann_id", "det_index"):
+                if inst.get(k) is not None:
+                    keys.add((k, int(inst[k])))
+        return keys
+
+    def drag_off_wall(self, cap, plan, skip: set[tuple] = frozenset()) -> dict | None:
+        """For a parallel jaw, a part that lies against a wall (within drag_wall_gap_m), where no
+        finger fits between them and a push from behind cannot get down either: the recovery when
+        a capture gives nothing to pick, and the singulation before a pick. The closed fingertips come down on the part's top, press
+        drag_press_m into it and drag it push_distance_m straight away from the wall(s) (from a
+        corner, diagonally). The fingers' friction (1.0) against the part beats the bin floor's
+        (0.6) once the press exceeds about 1.5 times the part's weight. Everything from
+        perception; the bin is centred at the world origin. skip: keys of parts to leave alone
+        (_perceived_parts). Returns what was done, or None when no part is against a wall or none
+        leaves the palm room above its top."""
+        p, robot = self.p, self.robot
+        if p.drag_wall_gap_m <= 0:
+            return None
+        lx, ly, _ = self.setup.bin.inner_size_m
+        g = self.setup.gripper
+        outward = np.array([[1.0, 0.0], [-1.0, 0.0], [0.0, 1.0], [0.0, -1.0]])
+        turned = R_DOWN @ rotations.matrix_from_axis_angle([0.0, 0.0, 1.0], np.pi / 2)
+        parts = []
+        for key, pts in self._perceived_parts(cap, plan):
+            if key in skip:
+                continue
+            gaps = np.array([lx / 2 - pts[:, 0].max(), pts[:, 0].min() + lx / 2, ly / 2 - pts[:, 1].max(),
+                             pts[:, 1].min() + ly / 2])
+            if gaps.min() <= p.drag_wall_gap_m:
+                parts.append((float(gaps.min()), gaps, pts))
+        plan_ = None
+        for _, gaps, pts in sorted(parts, key=lambda x: x[0]):  # the part closest to a wall first
+            d = -outward[gaps <= p.drag_wall_gap_m].sum(axis=0)
+            d = d / np.linalg.norm(d) if np.linalg.norm(d) > 1e-9 else -outward[int(np.argmin(gaps))]
+            # the top face: the median height of the points near the highest (sensor noise
+            # scatters single points by millimetres, and the press is only drag_press_m deep)
+            top = pts[pts[:, 2] >= float(np.percentile(pts[:, 2], 95)) - 0.008]
+            z_top = float(np.median(top[:, 2]))
+            top = top[np.abs(top[:, 2] - z_top) <= 0.004]
+            # the fingertips on the part's top where the palm above them clears every wall: the
+            # palm's narrow side towards the drag first, else turned a quarter
+            for R, (ex, ey) in sorted(((R_DOWN, (g.palm_width_m / 2, g.palm_depth_m / 2)),
+                                       (turned, (g.palm_depth_m / 2, g.palm_width_m / 2))),
+                                      key=lambda o: -abs(d[1]) if o[0] is R_DOWN else -abs(d[0])):
+                ok = (np.abs(top[:, 0]) <= lx / 2 - ex - 0.005) & (np.abs(top[:, 1]) <= ly / 2 - ey - 0.005)
+                if ok.sum() >= 5:
+                    plan_ = (R, d, np.array([*top[ok, :2].mean(axis=0), z_top - p.drag_press_m]))
+                    break
+            if plan_ is not None:
+                break
+        if plan_ is None:
+            return None
+        R, d, start = plan_
+        out = {"kind": "drag", "point_m": [float(v) for v in start], "direction": [float(d[0]), float(d[1])],
+               "done": False}
+        q = robot.ik(transforms.make_T(R, [start[0], start[1], self.transport_z]))
+        if q is None:
+            return out
+        timeout = p.attempt_timeout_s
+        robot.close_gripper()
+        if robot.move_joints(q, on_step=self.on_step, timeout_s=timeout)["reached"]:
+            robot.move_line(transforms.make_T(R, start + [0.0, 0.0, 0.01]), on_step=self.on_step, timeout_s=timeout)
+            press = robot.move_line(transforms.make_T(R, start), on_step=self.on_step, timeout_s=timeout)
+            end = start + np.array([*(p.push_distance_m * d), 0.0])
+            drag = robot.move_line(transforms.make_T(R, end), on_step=self.on_step, timeout_s=timeout)
+            out["done"] = not (press["ik_failed"] or drag["ik_failed"])
+            robot.move_line(transforms.make_T(R, [end[0], end[1], self.transport_z]), on_step=self.on_step,
+                            timeout_s=timeout)
+        robot.move_joints(self.home_q, on_step=self.on_step, timeout_s=timeout)
+        robot.open_gripper()
         return out
 
     def _look_closer(self, cap, g: dict, planned: dict, predictions: list[dict] | None):
