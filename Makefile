@@ -81,3 +81,5 @@ bench-sim: setup
 
 clean:
 	rm -rf demo_out $(DEMO_OUT) $(SHARDS_OUT) benchmarks/work .pytest_cache
+	@# numba's compiled kernels: its cache misses edits to a kernel another file's kernel calls
+	find binpick_cli -name '*.nbi' -delete -o -name '*.nbc' -delete

@@ -460,3 +460,22 @@ def test_check_suction_matches_the_numpy_reference():
         np.testing.assert_allclose(a.clearance_m, b.clearance_m, rtol=0, atol=1e-12)
         np.testing.assert_array_equal(a.T_cam_from_pregrasp, b.T_cam_from_pregrasp)
     assert {(None, None), ("collision", "cup"), ("collision", "cup_lip")} <= reasons, reasons
+
+
+def test_point_grid_of_far_flung_points_stays_small_and_exact():
+    """A depth without a bin to crop it to can hold points metres apart: the grid coarsens its
+    cells instead of allocating a cell array for the whole span, and its crops stay exact;
+    non-finite points are refused."""
+    from binpick_cli.grasp.scene import PointGrid
+
+    rng = np.random.default_rng(0)
+    pts = np.concatenate([rng.uniform(-0.1, 0.1, size=(2000, 3)) + [0, 0, 0.6], [[40.0, -30.0, 65.0]]])
+    grid = PointGrid(pts)
+    assert grid.cell_m > 0.02 and len(grid.starts) <= 8 * len(pts) + 4097
+    T = np.eye(4)
+    T[:3, 3] = [0.0, 0.0, 0.6]
+    idx, q = grid.crop(T, np.full(3, -0.05), np.full(3, 0.05))
+    want = np.flatnonzero(np.all(np.abs(pts - [0, 0, 0.6]) <= 0.05, axis=1))
+    np.testing.assert_array_equal(idx, want)
+    with pytest.raises(ValueError, match="finite"):
+        PointGrid(np.array([[0.0, 0.0, np.nan]]))

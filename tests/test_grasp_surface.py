@@ -370,3 +370,29 @@ def test_lean_from_walls_tilts_every_second_grasp_near_a_wall_towards_it():
     same, none = s.lean_from_walls(T, T_cam_from_bin, lo, hi, within_m=0.05, lean_deg=0.0)
     np.testing.assert_array_equal(same, T)
     assert not none.any()
+
+
+def test_lean_from_walls_in_a_turned_bin_leans_towards_each_wall():
+    """A bin turned 30 degrees about the camera axis: near each of its four walls, frames closing
+    along the wall lean towards it (z·n grows by sin of the angle from 0), whatever frame the bin's
+    axes are in."""
+    from binpick_cli.geometry.rotations import matrix_from_axis_angle as rot
+
+    T_cam_from_bin = np.eye(4)
+    T_cam_from_bin[:3, :3] = rot(np.array([0.0, 0.0, 1.0]), np.deg2rad(30)) @ np.diag([1.0, -1.0, -1.0])
+    T_cam_from_bin[:3, 3] = [0.01, -0.02, 0.8]
+    lo, hi = np.array([-0.2, -0.15, 0.01]), np.array([0.2, 0.15, np.inf])
+    R_cb = T_cam_from_bin[:3, :3]
+    for wall_bin, at_bin in (((1, 0, 0), (0.19, 0.0)), ((-1, 0, 0), (-0.19, 0.05)), ((0, 1, 0), (0.0, 0.14)),
+                             ((0, -1, 0), (0.03, -0.14))):
+        n_cam = R_cb @ np.array(wall_bin, float)
+        along_cam = R_cb @ np.array([wall_bin[1], -wall_bin[0], 0.0])  # in the floor plane, along the wall
+        z = R_cb @ np.array([0.0, 0.0, -1.0])  # straight down into the bin
+        T = np.tile(np.eye(4), (2, 1, 1))
+        T[:, :3, 0], T[:, :3, 1], T[:, :3, 2] = along_cam, np.cross(z, along_cam), z
+        T[:, :3, 3] = R_cb @ np.array([*at_bin, 0.05]) + T_cam_from_bin[:3, 3]
+        out, leaned = s.lean_from_walls(T, T_cam_from_bin, lo, hi, within_m=0.05, lean_deg=20.0)
+        assert leaned.tolist() == [False, True]
+        assert out[1, :3, 2] @ n_cam == pytest.approx(np.sin(np.deg2rad(20)))
+        np.testing.assert_allclose(out[1, :3, 0], along_cam, atol=1e-12)
+

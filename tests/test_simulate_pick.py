@@ -16,7 +16,7 @@ import yaml
 from binpick_cli import params as params_mod
 from binpick_cli.errors import InputError
 from binpick_cli.formats import sim_report
-from binpick_cli.sim.stats import FAILURES, summarize
+from binpick_cli.sim.stats import FAILURES, attempt_row, summarize
 from binpick_cli.stages import simulate_pick as stage
 
 
@@ -104,8 +104,12 @@ def test_a_stuck_part_is_singulated_while_another_can_be_picked():
     singulate_max_graspable, 1) the jaws first drag the stuck one out, and both are picked at the
     first attempt; without (0), the corner soap costs a no_candidate first."""
     rec, attempts = _soaps_placed(["corner", "middle"])
-    assert attempts[0]["recovery"]["kind"] == "singulate" and attempts[0]["recovery"]["done"]
+    first = attempts[0]
+    assert first["singulation"]["kind"] == "drag" and first["singulation"]["done"] and "recovery" not in first
     assert [a["success"] for a in attempts] == [True, True] and rec["cleared"]
+    assert attempt_row(first)["recovery"] == "singulate"
+    # the drag is the robot's time; the settle after it is not
+    assert first["timing_s"]["execution"] > attempts[1]["timing_s"]["execution"]
     rec, attempts = _soaps_placed(["corner", "middle"], "singulate_max_graspable=0")
     assert attempts[0]["success"] and attempts[1]["failure"] == "no_candidate" and attempts[1]["first_attempt"]
 

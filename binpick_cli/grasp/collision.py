@@ -325,7 +325,7 @@ def _cup_check(grid, labels, T, target, g, c):  # pragma: no cover - compiled
     approach?, point (3,), clearance)."""
     r, h, rb, bl, tol = g[0], g[1], g[2], g[3], g[4]
     m, pre, ref = c[0], c[2], c[8]
-    reach = max(2 * r, 2 * rb) / 2 + m + ref
+    reach = max(r, rb) + m + ref
     behind = h + bl + pre + m + ref
     idx, q = _crop(grid, T, np.array([-reach, -reach, -behind]), np.array([reach, reach, tol + m + ref]))
     n = len(idx)

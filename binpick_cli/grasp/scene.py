@@ -21,8 +21,17 @@ class PointGrid:
 
     def __init__(self, points: np.ndarray, cell_m: float = 0.02):
         self.points = np.ascontiguousarray(points, np.float64).reshape(-1, 3)
-        self.cell_m = float(cell_m)
+        if not np.all(np.isfinite(self.points)):
+            raise ValueError("points: expected finite coordinates")
+        if not cell_m > 0:
+            raise ValueError("cell_m: expected a length > 0 in metres")
         self.lo = self.points.min(axis=0) if len(self.points) else np.zeros(3)
+        span = self.points.max(axis=0) - self.lo if len(self.points) else np.zeros(3)
+        # a dense array of cell starts: far-flung points (a depth without a bin to crop it to)
+        # get coarser cells rather than a huge array; the crops stay exact whatever the cell size
+        while np.prod(np.floor(span / cell_m) + 1) > 8 * len(self.points) + 4096:
+            cell_m *= 2
+        self.cell_m = float(cell_m)
         ijk = np.floor((self.points - self.lo) / self.cell_m).astype(np.int64)
         self.dims = ijk.max(axis=0) + 1 if len(self.points) else np.ones(3, np.int64)
         flat = (ijk[:, 0] * self.dims[1] + ijk[:, 1]) * self.dims[2] + ijk[:, 2]
@@ -33,8 +42,8 @@ class PointGrid:
                        self.lo, self.dims, self.cell_m)
 
     def crop(self, T_cam_from_x: np.ndarray, lo_x: np.ndarray, hi_x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Indices (n,) ascending of the points inside the box [lo_x, hi_x] (3,) of frame x, and
-        those points in frame x (n,3). Only the cells the box can touch are visited (a cell spans
+        """Indices (n,) ascending of the points inside the box [lo_x, hi_x] (3,, finite) of frame
+        x, and those points in frame x (n,3). Only the cells the box can touch are visited (a cell spans
         its half edge times sum|R[:, a]| along box axis a)."""
         if len(self.points) == 0:
             return np.zeros(0, np.int64), np.zeros((0, 3))

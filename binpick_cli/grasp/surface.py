@@ -36,7 +36,8 @@ class SurfaceParams:
     sectors of the rim band (the outer seal_rim_band fraction of the cup radius), at least
     seal_min_coverage of them must hold a point; at least seal_min_points points under the cup;
     seal_outlier_fraction: share trimmed at each end of the cells' mean distances to the plane
-    before their spread is taken. normal_radius_m: `point_normals`' neighbourhood."""
+    before their spread is taken. normal_radius_m: `point_normals`' neighbourhood. wall_lean_*:
+    `lean_from_walls` (rank-grasps applies it to parallel-jaw samples)."""
 
     num_samples: int = 500
     sigma_position_m: float = 0.002
@@ -189,8 +190,8 @@ def lean_from_walls(T_cam_from_grasp: np.ndarray, T_cam_from_bin: np.ndarray, in
     them turned by lean_deg about its closing axis x (through its origin) so that the approach z
     tilts towards the nearest wall: the gripper's back, and the arm's wrist behind it, move away
     from that wall, which they otherwise meet above a part lying beside it. Turning about x keeps
-    both fingertips at the same depth. A frame counts as closing along the wall when x is within
-    60 degrees of it. The bin's inside is the box [inner_lo, inner_hi] (3,) of frame
+    both fingertips at the same depth. A frame counts as closing along the wall when x is at least
+    60 degrees off the wall's normal (within 30 degrees of the wall). The bin's inside is the box [inner_lo, inner_hi] (3,) of frame
     T_cam_from_bin with walls at its x and y faces. Returns the frames and which of them lean
     (n,) bool."""
     T = np.array(T_cam_from_grasp, dtype=np.float64).reshape(-1, 4, 4)

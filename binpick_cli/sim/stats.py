@@ -182,10 +182,13 @@ def _cell(v: Any) -> Any:
 def attempt_row(a: dict) -> dict[str, Any]:
     """One attempt record flattened to the CSV_COLUMNS (Python values, before the CSV text)."""
     row = {key: a.get(key) for key in _RECORD_COLUMNS}
-    rec = a.get("recovery")
+    # a singulation before the pick, then a recovery after a failure, in the order they happened
+    moves = [("singulate", a["singulation"])] if a.get("singulation") else []
+    if a.get("recovery"):
+        moves.append((a["recovery"]["kind"], a["recovery"]))
+    recovery = "; ".join(k + ("" if m.get("done") else " (not reached)") for k, m in moves) or None
     row.update(perception_s=a["timing_s"]["perception"], planning_s=a["timing_s"]["planning"],
-               execution_s=a["timing_s"]["execution"], cycle_s=_cycle(a), stops=len(a["stops"]),
-               recovery=None if not rec else rec["kind"] + ("" if rec.get("done") else " (not reached)"),
+               execution_s=a["timing_s"]["execution"], cycle_s=_cycle(a), stops=len(a["stops"]), recovery=recovery,
                detail="; ".join(a["detail"]) if a.get("detail") else None)
     return row
 

@@ -504,7 +504,7 @@ def _rejected_doc(c: Candidate, fr: FrameInput) -> dict:
         doc["score"] = float(c.score)
     if c.width_m is not None:
         doc["width_m"] = float(c.width_m)
-    if np.abs(c.T_cam_from_grasp - _EYE4).max() > 1e-8:  # np.eye(4): no frame was made
+    if not np.abs(c.T_cam_from_grasp - _EYE4).max() <= 1e-8:  # np.eye(4): no frame was made (NaN: write it)
         doc["T_cam_from_grasp"] = c.T_cam_from_grasp.tolist()
     return doc
 

@@ -18,9 +18,8 @@ default) carrying a tool built from a rank-grasps gripper YAML (sim/robot.py). E
   -> execution: joint move to the pre-grasp, straight-line approach, grip, straight lift by
      lift_height_m, hold_s of holding still, out above the rim, transport to the place point,
      release, back home. Nothing to pick: with recovery_push the tool pushes a part over, or a
-     parallel jaw drags a part off the wall it lies against (drag_off_wall); with singulate a jaw
-     drags such a part off its wall before a pick when only singulate_max_graspable others can
-     still be picked.
+     parallel jaw drags a part off the wall it lies against (drag_off_wall); and when at most
+     singulate_max_graspable parts can be picked, a jaw first drags such a part off its wall.
 
 Success (paper 002 §4.4): the part rose by >= success_lift_m and was still held after hold_s,
 and reached the place point. Failures (paper 002 §4.3) in sim/stats.py FAILURES: no_candidate
@@ -47,7 +46,7 @@ import dataclasses
 import tempfile
 import time
 from pathlib import Path
-from typing import Any, Callable
+from typing import AbstractSet, Any, Callable
 
 import numpy as np
 
@@ -109,7 +108,7 @@ class _StageParams:
     drag_press_m: float = 0.003  # the closed fingertips this far below the part's top while dragging
     # parallel jaw: when at most this many parts have a feasible grasp (but some do), first drag
     # off its wall a part that has none: once the others are gone nothing could be picked
-    # ("singulate" in attempts.csv); 0: never
+    # ("singulate" in attempts.csv); 0 (or drag_wall_gap_m 0): never
     singulate_max_graspable: int = 1
     retry: str = "recapture"
     max_attempts: int = 0  # per episode; 0: 3 x the parts dropped
@@ -638,7 +637,7 @@ class Episode:
             parts_in_bin = len(self.world.bodies)
             t_sim0 = self.clock.t  # the attempt's simulated time: camera moves, motions, pushes, return home
             reused = bool(pending)
-            singulated = None
+            singulated, settle_s = None, 0.0
             if pending:
                 cap, plan, grasps = pending.pop()
                 perception_s, capture_s, planning_before = 0.0, 0.0, 0.0
@@ -648,12 +647,14 @@ class Episode:
                 grasps = list(plan.grasps_image["grasps"])
                 capture_index += 1
                 graspable = self._graspable(plan)
-                singulated = (self.drag_off_wall(cap, plan, skip=graspable)
-                              if isinstance(self.setup.gripper, ParallelJaw) and grasps
-                              and len(graspable) <= p.singulate_max_graspable else None)
+                singulated = (self.drag_off_wall(cap, plan, skip=graspable, only=self._posed(plan))
+                              if isinstance(self.setup.gripper, ParallelJaw) and p.singulate_max_graspable > 0
+                              and 0 < len(graspable) <= p.singulate_max_graspable else None)
                 if singulated is not None:
-                    # the scene changed: settle, look again and plan on what is there now
+                    # the scene changed: settle (no robot time), look again and plan on what is there now
+                    t_settle = self.clock.t
                     self.step(p.post_pick_settle_s)
+                    settle_s = self.clock.t - t_settle
                     self.world.remove_escaped()
                     planning_before = plan.planning_s
                     cap, plan, dt = self.perceive_and_plan()
@@ -667,7 +668,7 @@ class Episode:
                                    "score": None, "success": False, "failure": None, "lift_m": None, "hold_s": None,
                                    "stops": [], "capture_s": capture_s}
             if singulated is not None:
-                rec["recovery"] = dict(singulated, kind="singulate")
+                rec["singulation"] = singulated
             t0 = time.perf_counter()
             planned = chosen = None
             reasons: list[str] = []
@@ -712,8 +713,10 @@ class Episode:
                     rec["failure"] = "no_candidate"
                     rec["detail"] = _rejections(plan.grasps_image)  # why rank-grasps found nothing
                 if p.recovery_push and self.world.bodies:
-                    rec["recovery"] = (self.drag_off_wall(cap, plan) if isinstance(self.setup.gripper, ParallelJaw)
-                                       else None) or self.push_highest(cap, plan)
+                    drag = self.drag_off_wall(cap, plan) if isinstance(self.setup.gripper, ParallelJaw) else None
+                    # a drag the arm could not do leaves the push to try
+                    rec["recovery"] = drag if drag is not None and drag["done"] else (self.push_highest(cap, plan)
+                                                                                       or drag)
             else:
                 target = perception.body_of(cap, chosen.get("instance"), predictions)
                 rec.update(family=chosen["family"], candidate_rank=chosen["rank"], score=chosen["score"])
@@ -734,7 +737,7 @@ class Episode:
                         and (res["phase"] == "to_pregrasp" or (res["phase"] == "approach" and not res["detail"]))):
                     # the arm never touched anything: the scene is as captured, its next candidate holds
                     pending.append((cap, plan, grasps))
-            exec_s = self.clock.t - t_sim0 - hold_test_s
+            exec_s = self.clock.t - t_sim0 - hold_test_s - settle_s
             if chosen is not None or rec.get("recovery"):
                 self.step(p.post_pick_settle_s)  # the parts come to rest; no robot time
                 self.world.remove_escaped()
@@ -834,6 +837,17 @@ class Episode:
         return out
 
     @staticmethod
+    def _posed(plan) -> set[tuple]:
+        """Keys (as _perceived_parts') of the instances estimate-pose took (not those it dropped:
+        crowd regions, low scores), so that a stray mask is never taken for a stuck part."""
+        keys = set()
+        for inst in plan.poses_image.get("instances", []):
+            for k in ("ann_id", "det_index"):
+                if inst.get(k) is not None:
+                    keys.add((k, int(inst[k])))
+        return keys
+
+    @staticmethod
     def _graspable(plan) -> set[tuple]:
         """Keys (as _perceived_parts') of the instances that have a feasible grasp in the plan."""
         keys = set()
@@ -844,16 +858,19 @@ class Episode:
                     keys.add((k, int(inst[k])))
         return keys
 
-    def drag_off_wall(self, cap, plan, skip: set[tuple] = frozenset()) -> dict | None:
+    def drag_off_wall(self, cap, plan, skip: AbstractSet[tuple] = frozenset(),
+                      only: AbstractSet[tuple] | None = None) -> dict | None:
         """For a parallel jaw, a part that lies against a wall (within drag_wall_gap_m), where no
         finger fits between them and a push from behind cannot get down either: the recovery when
-        a capture gives nothing to pick, and the singulation before a pick. The closed fingertips come down on the part's top, press
-        drag_press_m into it and drag it push_distance_m straight away from the wall(s) (from a
-        corner, diagonally). The fingers' friction (1.0) against the part beats the bin floor's
+        a capture gives nothing to pick, and the singulation before a pick. The closed fingertips
+        come down on the part's top, press drag_press_m into it and drag it push_distance_m
+        straight away from the wall(s) (from a corner, diagonally). The fingers' friction (1.0) against the part beats the bin floor's
         (0.6) once the press exceeds about 1.5 times the part's weight. Everything from
-        perception; the bin is centred at the world origin. skip: keys of parts to leave alone
-        (_perceived_parts). Returns what was done, or None when no part is against a wall or none
-        leaves the palm room above its top."""
+        perception; the bin is centred at the world origin. skip: keys of parts to leave alone,
+        only: the keys to choose from (None: every perceived part; keys as _perceived_parts').
+        Returns what was done ("done": the arm got there and through the drag), or None when
+        drag_wall_gap_m is 0, no part is against a wall or none leaves the palm room above its
+        top."""
         p, robot = self.p, self.robot
         if p.drag_wall_gap_m <= 0:
             return None
@@ -863,7 +880,7 @@ class Episode:
         turned = R_DOWN @ rotations.matrix_from_axis_angle([0.0, 0.0, 1.0], np.pi / 2)
         parts = []
         for key, pts in self._perceived_parts(cap, plan):
-            if key in skip:
+            if key in skip or (only is not None and key not in only):
                 continue
             gaps = np.array([lx / 2 - pts[:, 0].max(), pts[:, 0].min() + lx / 2, ly / 2 - pts[:, 1].max(),
                              pts[:, 1].min() + ly / 2])
