@@ -237,7 +237,7 @@ def _brute_in_box(scene, T, lo, hi):
 
 
 def _reference_check_parallel(scene, gripper, T_cam_from_surface, target, p):
-    """check_parallel as numpy wrote it before the kernel, every point tested (the oracle)."""
+    """The numpy check_parallel the kernel replaced, on a brute-force crop in scene order (the oracle)."""
     L, t, m = gripper.finger_length_m, gripper.finger_thickness_m, p.safety_margin_m
     half_w = gripper.finger_width_m / 2
     # the part's points the closed jaws would squeeze: a labelled target wherever the re-centred
@@ -350,7 +350,7 @@ def _clearance(prims, pts):
 
 
 def _reference_check_suction(scene, gripper, T_cam_from_contact, seal_tolerance_m, p, target=None):
-    """check_suction as numpy wrote it before the kernel (the oracle)."""
+    """The numpy check_suction the kernel replaced, on a brute-force crop in scene order (the oracle)."""
     m = p.safety_margin_m
     cup, body = gripper.primitives()
     others_cup = dataclasses.replace(cup, hi=(cup.hi[0], cup.hi[1], -(seal_tolerance_m + m)))

@@ -294,7 +294,7 @@ def test_quantile_is_numpys_linear_quantile():
 
 
 def _reference_seal(points_cam, T_cam_from_grasp, cup_radius_m, seal_tolerance_m, max_tilt_deg, p=s.SurfaceParams()):
-    """suction_seal as numpy wrote it before the kernel (the oracle)."""
+    """The numpy suction_seal the kernel replaced, over every point (the oracle)."""
     T = np.asarray(T_cam_from_grasp, dtype=np.float64)
     R, t = T[:3, :3], T[:3, 3]
     pts = np.asarray(points_cam, dtype=np.float64).reshape(-1, 3)

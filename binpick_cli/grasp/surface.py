@@ -184,24 +184,25 @@ def sample_grasps(points_cam: np.ndarray, normals_cam: np.ndarray, n: int, rng: 
     return T, idx.astype(np.int64)
 
 
-def lean_from_walls(T_cam_from_grasp: np.ndarray, T_cam_from_bin: np.ndarray, inner_lo: np.ndarray,
-                    inner_hi: np.ndarray, within_m: float, lean_deg: float) -> tuple[np.ndarray, np.ndarray]:
+def lean_from_walls(T_cam_from_grasp: np.ndarray, T_cam_from_bin: np.ndarray, inner_lo_bin: np.ndarray,
+                    inner_hi_bin: np.ndarray, within_m: float, lean_deg: float) -> tuple[np.ndarray, np.ndarray]:
     """Parallel-jaw grasp frames (n,4,4) near a bin wall and closing along it, every second of
     them turned by lean_deg about its closing axis x (through its origin) so that the approach z
     tilts towards the nearest wall: the gripper's back, and the arm's wrist behind it, move away
     from that wall, which they otherwise meet above a part lying beside it. Turning about x keeps
     both fingertips at the same depth. A frame counts as closing along the wall when x is at least
-    60 degrees off the wall's normal (within 30 degrees of the wall). The bin's inside is the box [inner_lo, inner_hi] (3,) of frame
-    T_cam_from_bin with walls at its x and y faces. Returns the frames and which of them lean
-    (n,) bool."""
+    60 degrees off the wall's normal (within 30 degrees of the wall). The bin's inside is the box
+    [inner_lo_bin, inner_hi_bin] (3,) of frame T_cam_from_bin with walls at its x and y faces.
+    Returns the frames and which of them lean (n,) bool."""
     T = np.array(T_cam_from_grasp, dtype=np.float64).reshape(-1, 4, 4)
     leaned = np.zeros(len(T), bool)
     if len(T) == 0 or lean_deg <= 0:
         return T, leaned
     R_cb, t_cb = T_cam_from_bin[:3, :3], T_cam_from_bin[:3, 3]
-    p = (T[:, :3, 3] - t_cb) @ R_cb  # origins in the bin frame
+    origin_bin = (T[:, :3, 3] - t_cb) @ R_cb
     # distances to the walls at +x, -x, +y, -y and their outward normals
-    dist = np.stack([inner_hi[0] - p[:, 0], p[:, 0] - inner_lo[0], inner_hi[1] - p[:, 1], p[:, 1] - inner_lo[1]], axis=1)
+    dist = np.stack([inner_hi_bin[0] - origin_bin[:, 0], origin_bin[:, 0] - inner_lo_bin[0],
+                     inner_hi_bin[1] - origin_bin[:, 1], origin_bin[:, 1] - inner_lo_bin[1]], axis=1)
     out_bin = np.array([[1.0, 0.0, 0.0], [-1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, -1.0, 0.0]])
     nearest = np.argmin(dist, axis=1)
     n_cam = out_bin[nearest] @ R_cb.T

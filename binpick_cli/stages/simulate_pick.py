@@ -864,8 +864,9 @@ class Episode:
         finger fits between them and a push from behind cannot get down either: the recovery when
         a capture gives nothing to pick, and the singulation before a pick. The closed fingertips
         come down on the part's top, press drag_press_m into it and drag it push_distance_m
-        straight away from the wall(s) (from a corner, diagonally). The fingers' friction (1.0) against the part beats the bin floor's
-        (0.6) once the press exceeds about 1.5 times the part's weight. Everything from
+        straight away from the wall(s) (from a corner, diagonally). The fingers' friction (1.0)
+        against the part beats the bin floor's (0.6) once the press exceeds about 1.5 times the
+        part's weight. Everything from
         perception; the bin is centred at the world origin. skip: keys of parts to leave alone,
         only: the keys to choose from (None: every perceived part; keys as _perceived_parts').
         Returns what was done ("done": the arm got there and through the drag), or None when
@@ -879,20 +880,20 @@ class Episode:
         outward = np.array([[1.0, 0.0], [-1.0, 0.0], [0.0, 1.0], [0.0, -1.0]])
         turned = R_DOWN @ rotations.matrix_from_axis_angle([0.0, 0.0, 1.0], np.pi / 2)
         parts = []
-        for key, pts in self._perceived_parts(cap, plan):
+        for key, pts_world in self._perceived_parts(cap, plan):
             if key in skip or (only is not None and key not in only):
                 continue
-            gaps = np.array([lx / 2 - pts[:, 0].max(), pts[:, 0].min() + lx / 2, ly / 2 - pts[:, 1].max(),
-                             pts[:, 1].min() + ly / 2])
+            gaps = np.array([lx / 2 - pts_world[:, 0].max(), pts_world[:, 0].min() + lx / 2,
+                             ly / 2 - pts_world[:, 1].max(), pts_world[:, 1].min() + ly / 2])
             if gaps.min() <= p.drag_wall_gap_m:
-                parts.append((float(gaps.min()), gaps, pts))
+                parts.append((float(gaps.min()), gaps, pts_world))
         plan_ = None
-        for _, gaps, pts in sorted(parts, key=lambda x: x[0]):  # the part closest to a wall first
+        for _, gaps, pts_world in sorted(parts, key=lambda x: x[0]):  # the part closest to a wall first
             d = -outward[gaps <= p.drag_wall_gap_m].sum(axis=0)
             d = d / np.linalg.norm(d) if np.linalg.norm(d) > 1e-9 else -outward[int(np.argmin(gaps))]
             # the top face: the median height of the points near the highest (sensor noise
             # scatters single points by millimetres, and the press is only drag_press_m deep)
-            top = pts[pts[:, 2] >= float(np.percentile(pts[:, 2], 95)) - 0.008]
+            top = pts_world[pts_world[:, 2] >= float(np.percentile(pts_world[:, 2], 95)) - 0.008]
             z_top = float(np.median(top[:, 2]))
             top = top[np.abs(top[:, 2] - z_top) <= 0.004]
             # the fingertips on the part's top where the palm above them clears every wall: the
@@ -908,22 +909,23 @@ class Episode:
                 break
         if plan_ is None:
             return None
-        R, d, start = plan_
-        out = {"kind": "drag", "point_m": [float(v) for v in start], "direction": [float(d[0]), float(d[1])],
-               "done": False}
-        q = robot.ik(transforms.make_T(R, [start[0], start[1], self.transport_z]))
+        R, d, start_world = plan_
+        out = {"kind": "drag", "point_m": [float(v) for v in start_world],
+               "direction": [float(d[0]), float(d[1])], "done": False}
+        q = robot.ik(transforms.make_T(R, [start_world[0], start_world[1], self.transport_z]))
         if q is None:
             return out
         timeout = p.attempt_timeout_s
         robot.close_gripper()
         if robot.move_joints(q, on_step=self.on_step, timeout_s=timeout)["reached"]:
-            robot.move_line(transforms.make_T(R, start + [0.0, 0.0, 0.01]), on_step=self.on_step, timeout_s=timeout)
-            press = robot.move_line(transforms.make_T(R, start), on_step=self.on_step, timeout_s=timeout)
-            end = start + np.array([*(p.push_distance_m * d), 0.0])
-            drag = robot.move_line(transforms.make_T(R, end), on_step=self.on_step, timeout_s=timeout)
+            above = start_world + [0.0, 0.0, 0.01]
+            robot.move_line(transforms.make_T(R, above), on_step=self.on_step, timeout_s=timeout)
+            press = robot.move_line(transforms.make_T(R, start_world), on_step=self.on_step, timeout_s=timeout)
+            end_world = start_world + np.array([*(p.push_distance_m * d), 0.0])
+            drag = robot.move_line(transforms.make_T(R, end_world), on_step=self.on_step, timeout_s=timeout)
             out["done"] = not (press["ik_failed"] or drag["ik_failed"])
-            robot.move_line(transforms.make_T(R, [end[0], end[1], self.transport_z]), on_step=self.on_step,
-                            timeout_s=timeout)
+            robot.move_line(transforms.make_T(R, [end_world[0], end_world[1], self.transport_z]),
+                            on_step=self.on_step, timeout_s=timeout)
         robot.move_joints(self.home_q, on_step=self.on_step, timeout_s=timeout)
         robot.open_gripper()
         return out
