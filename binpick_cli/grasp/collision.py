@@ -101,6 +101,13 @@ _OK, _EMPTY, _TOO_WIDE, _TOO_NARROW, _BLOCKED, _HIT = range(6)
 _NO_TARGET = np.iinfo(np.int32).min
 
 
+def _kernel_params(p: CheckParams) -> np.ndarray:
+    """The kernels' `c` array: (safety_margin, tip_margin, pre_grasp_distance, finger_clearance,
+    grasp_depth, min_grasp_depth, min_collision_points, top_band, clearance_ref), metres."""
+    return np.array([p.safety_margin_m, p.tip_margin_m, p.pre_grasp_distance_m, p.finger_clearance_m, p.grasp_depth_m,
+                     p.min_grasp_depth_m, p.min_collision_points, p.top_band_m, p.clearance_ref_m])
+
+
 @numba.njit(cache=True)
 def _own(x, y, z, lab, dz, target, half_w, m, grasp_depth, x_lo_c, x_hi_c):  # pragma: no cover - compiled
     """own_of in check_parallel: the target's label, or (no target) the points between the
@@ -115,8 +122,7 @@ def _own(x, y, z, lab, dz, target, half_w, m, grasp_depth, x_lo_c, x_hi_c):  # p
 def _jaw_pass1(grid, labels, T, target, g, c):  # pragma: no cover - compiled
     """Width, centring and free depth (check_parallel's first pass). g: (max_opening, min_opening,
     finger_length, finger_width, finger_thickness, palm_width, palm_depth, palm_height); c:
-    (safety_margin, tip_margin, pre_grasp_distance, finger_clearance, grasp_depth,
-    min_grasp_depth, min_collision_points, top_band, clearance_ref). Returns (verdict, width,
+    _kernel_params. Returns (verdict, width,
     opening, centre_x, depth, x_lo, x_hi, label of the blocking point)."""
     L, t, m = g[2], g[4], c[0]
     half_w = g[3] / 2
@@ -178,8 +184,7 @@ def _jaw_pass2(grid, labels, T, target, g, c, opening, depth, x_lo_c, x_hi_c):  
     lowered). Returns (verdict, part index into _PARTS, label, approach?, point (3,),
     clearance, the part's points between the fingers (k,3))."""
     L, t, m, tip, pre, ref = g[2], g[4], c[0], c[1], c[2], c[8]
-    half_w = g[3] / 2
-    w = g[3] / 2
+    half_w = w = g[3] / 2
     h = opening / 2
     # fingers and palm at the grasp (grasp_z_lo is each part's z low end there), swept back to
     # the pre-grasp pose along -z
@@ -275,8 +280,7 @@ def check_parallel(scene: GraspScene, gripper: ParallelJaw, T_cam_from_surface: 
     grid = scene._grid  # type: ignore[attr-defined]
     g = np.array([gripper.max_opening_m, gripper.min_opening_m, gripper.finger_length_m, gripper.finger_width_m,
                   gripper.finger_thickness_m, gripper.palm_width_m, gripper.palm_depth_m, gripper.palm_height_m])
-    c = np.array([p.safety_margin_m, p.tip_margin_m, p.pre_grasp_distance_m, p.finger_clearance_m, p.grasp_depth_m,
-                  p.min_grasp_depth_m, p.min_collision_points, p.top_band_m, p.clearance_ref_m])
+    c = _kernel_params(p)
     tgt = _NO_TARGET if target is None else int(target)
     labels = scene.labels
     T_s = np.ascontiguousarray(T_cam_from_surface, np.float64)
@@ -390,8 +394,7 @@ def check_suction(scene: GraspScene, gripper: Suction, T_cam_from_contact: np.nd
     noise included. Compiled, as check_parallel."""
     g = np.array([gripper.cup_diameter_m / 2, gripper.cup_height_m, gripper.body_diameter_m / 2, gripper.body_length_m,
                   seal_tolerance_m])
-    c = np.array([p.safety_margin_m, p.tip_margin_m, p.pre_grasp_distance_m, p.finger_clearance_m, p.grasp_depth_m,
-                  p.min_grasp_depth_m, p.min_collision_points, p.top_band_m, p.clearance_ref_m])
+    c = _kernel_params(p)
     T = np.ascontiguousarray(T_cam_from_contact, np.float64)
     verdict, part, label, approach, point, clearance = _cup_check(
         scene._grid.arrays, scene.labels, T, _NO_TARGET if target is None else int(target), g, c)  # type: ignore[attr-defined]

@@ -837,26 +837,18 @@ class Episode:
         return out
 
     @staticmethod
-    def _posed(plan) -> set[tuple]:
-        """Keys (as _perceived_parts') of the instances estimate-pose took (not those it dropped:
-        crowd regions, low scores), so that a stray mask is never taken for a stuck part."""
-        keys = set()
-        for inst in plan.poses_image.get("instances", []):
-            for k in ("ann_id", "det_index"):
-                if inst.get(k) is not None:
-                    keys.add((k, int(inst[k])))
-        return keys
+    def _keys(instances) -> set[tuple]:
+        """Keys (as _perceived_parts') of poses.json / grasps.json instance records."""
+        return {(k, int(inst[k])) for inst in instances for k in ("ann_id", "det_index") if inst.get(k) is not None}
 
-    @staticmethod
-    def _graspable(plan) -> set[tuple]:
-        """Keys (as _perceived_parts') of the instances that have a feasible grasp in the plan."""
-        keys = set()
-        for g in plan.grasps_image["grasps"]:
-            inst = g.get("instance") or {}
-            for k in ("ann_id", "det_index"):
-                if inst.get(k) is not None:
-                    keys.add((k, int(inst[k])))
-        return keys
+    def _posed(self, plan) -> set[tuple]:
+        """The instances estimate-pose took (not those it dropped: crowd regions, low scores), so
+        that a stray mask is never taken for a stuck part."""
+        return self._keys(plan.poses_image.get("instances", []))
+
+    def _graspable(self, plan) -> set[tuple]:
+        """The instances that have a feasible grasp in the plan."""
+        return self._keys(g.get("instance") or {} for g in plan.grasps_image["grasps"])
 
     def drag_off_wall(self, cap, plan, skip: AbstractSet[tuple] = frozenset(),
                       only: AbstractSet[tuple] | None = None) -> dict | None:
