@@ -26,7 +26,10 @@ perception (oracle: the renderer's masks and keypoints; --model: the
 network), estimate-pose, rank-grasps, IK and a collision-checked path to the
 pre-grasp, a straight approach, grip, lift, hold, transport and release.
 Success: the part rose >= 5 cm, was still held after 2 s and reached the
-place point. The planner's camera pose comes from --handeye (then
+place point. With nothing to pick the tool pushes the highest part over;
+a parallel jaw instead drags a part off the wall it lies against, and drags
+such a part off first when at most --set singulate_max_graspable=1 part is
+still pickable. The planner's camera pose comes from --handeye (then
 handeye_error_* are not used) or is the true one off by --set
 handeye_error_deg=... / handeye_error_m=.... --device runs the network
 (--model) on cpu, cuda or auto.
