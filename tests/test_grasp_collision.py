@@ -479,3 +479,72 @@ def test_point_grid_of_far_flung_points_stays_small_and_exact():
     np.testing.assert_array_equal(idx, want)
     with pytest.raises(ValueError, match="finite"):
         PointGrid(np.array([[0.0, 0.0, np.nan]]))
+
+
+def _reference_voxel_downsample(points, labels, voxel_size_m):
+    """The numpy voxel_downsample that scene._voxel_means replaced (np.unique on one key per
+    voxel and label, means by np.bincount)."""
+    ijk = np.floor(points / voxel_size_m).astype(np.int64)
+    ijk -= ijk.min(axis=0)
+    span = ijk.max(axis=0) + 1
+    lab = labels.astype(np.int64) - int(labels.min())
+    key = ((ijk[:, 0] * span[1] + ijk[:, 1]) * span[2] + ijk[:, 2]) * (int(lab.max()) + 1) + lab
+    uniq, first, inverse = np.unique(key, return_index=True, return_inverse=True)
+    inverse = inverse.reshape(-1)
+    counts = np.bincount(inverse, minlength=len(uniq)).astype(np.float64)
+    mean = np.stack([np.bincount(inverse, weights=points[:, k], minlength=len(uniq)) for k in range(3)], axis=1)
+    return mean / counts[:, None], labels[first].astype(np.int32)
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_voxel_downsample_and_cell_order_match_numpy(seed):
+    """The compiled voxel means (radix-sorted keys) and the grid's counting sort against the numpy
+    code they replaced: the same points, bit for bit, in the same order."""
+    from binpick_cli.grasp.scene import PointGrid
+
+    rng = np.random.default_rng(seed)
+    n = [50, 3000, 40000, 7][seed]
+    pts = rng.uniform([-0.3, -0.2, 0.4], [0.3, 0.2, 1.2], size=(n, 3))
+    if seed == 1:
+        pts = np.round(pts, 3)  # many points on voxel boundaries and in the same voxel
+    labels = rng.integers(-1, 30, size=n).astype(np.int32)
+    for voxel in (0.004, 0.0005, 0.05):
+        got, got_lab = voxel_downsample(pts, labels, voxel)
+        want, want_lab = _reference_voxel_downsample(pts, labels, voxel)
+        np.testing.assert_array_equal(got, want)
+        np.testing.assert_array_equal(got_lab, want_lab)
+    grid = PointGrid(pts, cell_m=0.02)
+    ijk = np.floor((pts - pts.min(axis=0)) / grid.cell_m).astype(np.int64)
+    flat = (ijk[:, 0] * grid.dims[1] + ijk[:, 1]) * grid.dims[2] + ijk[:, 2]
+    order = np.argsort(flat, kind="stable")
+    np.testing.assert_array_equal(grid.order, order)
+    np.testing.assert_array_equal(grid.starts, np.searchsorted(flat[order], np.arange(int(np.prod(grid.dims)) + 1)))
+    np.testing.assert_array_equal(grid.arrays[1], pts[order])
+
+
+def test_label_image_and_instance_points_on_the_mask_boxes():
+    """Masks' bounding boxes (observation.mask_box) change nothing but the pixels visited."""
+    from binpick_cli.grasp.scene import label_image
+    from binpick_cli.pose.observation import View, instance_points, mask_box
+
+    rng = np.random.default_rng(5)
+    shape = (60, 80)
+    masks = []
+    for _ in range(6):
+        m = np.zeros(shape, bool)
+        r, c = rng.integers(0, 50), rng.integers(0, 70)
+        m[r:r + rng.integers(1, 15), c:c + rng.integers(1, 15)] = True
+        m &= rng.random(shape) < 0.8
+        masks.append(m)
+    masks.append(np.zeros(shape, bool))
+    boxes = [mask_box(m) for m in masks]
+    for m, (r0, r1, c0, c1) in zip(masks, boxes):
+        rows, cols = np.nonzero(m)
+        assert (r0, r1, c0, c1) == ((rows.min(), rows.max() + 1, cols.min(), cols.max() + 1) if len(rows) else (0, 0, 0, 0))
+    np.testing.assert_array_equal(label_image(masks, shape, boxes), label_image(masks, shape))
+    depth = rng.uniform(0.5, 0.9, shape).astype(np.float32)
+    depth[rng.random(shape) < 0.1] = 0.0
+    view = View(np.array([[100.0, 0, 40], [0, 100.0, 30], [0, 0, 1]]), np.zeros(5), depth)
+    for m, b in zip(masks, boxes):
+        for a, w in zip(instance_points(view, m, b), instance_points(view, m)):
+            np.testing.assert_array_equal(a, w)

@@ -126,3 +126,26 @@ def test_top_face_frame(pack):
     F = instance.top_face_frames(pack, flip)[0]
     np.testing.assert_allclose(F[:3, 2], [0, 0, 1], atol=1e-12)
     np.testing.assert_allclose(F[:3, 3], [0, 0, 0.495], atol=1e-12)
+
+
+@pytest.mark.parametrize("f", [1, 2, 3, 4, 5, 8])
+def test_silhouette_equals_counting_covered_sub_pixels(pack, f):
+    """The 8-bit block average that thresholds the silhouette against the plain count it
+    replaced: a pixel is in when at least half of its f x f sub-pixels are covered."""
+    import cv2
+
+    rng = np.random.default_rng(f)
+    for _ in range(6):
+        T = np.eye(4)
+        T[:3, :3] = rotations.matrix_from_axis_angle(rng.normal(size=3), rng.uniform(0, np.pi))
+        T[:3, 3] = [rng.uniform(-0.1, 0.1), rng.uniform(-0.1, 0.1), rng.uniform(0.4, 0.9)]
+        E, (r0, c0) = instance.silhouette(pack, T, K, DIST, supersample=f)
+        uv = instance.project(K, DIST, T, pack.vertices_m)
+        h, w = E.shape
+        canvas = np.zeros((h * f, w * f), np.uint8)
+        sub = ((uv - [c0, r0]) + 0.5) * f - 0.5
+        for t in np.round(sub[pack.faces] * 16).astype(np.int32):
+            cv2.fillConvexPoly(canvas, t, 1, lineType=cv2.LINE_8, shift=4)
+        count = canvas.reshape(h, f, w, f).sum(axis=(1, 3))
+        assert np.array_equal(E, 2 * count >= f * f)
+        assert 0 < E.sum() < E.size

@@ -52,6 +52,37 @@ def test_point_normals_face_the_camera_and_stay_on_their_side_of_a_step():
     assert s.point_normals(np.zeros((2, 3)), 0.01).shape == (2, 3)
 
 
+def _open3d_normals(pts: np.ndarray, radius_m: float, max_nn: int) -> np.ndarray:
+    """The open3d call point_normals replaced (hybrid search, then turned to the camera)."""
+    import open3d as o3d
+
+    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts))
+    pcd.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=radius_m, max_nn=max_nn))
+    n = np.asarray(pcd.normals, dtype=np.float64)
+    n /= np.linalg.norm(n, axis=1, keepdims=True)
+    n[np.sum(n * pts, axis=1) > 0] *= -1
+    return n
+
+
+def test_point_normals_match_open3d():
+    """Curved, noisy, sparse and dense clouds (more than max_nn in the radius, and isolated points
+    with fewer than 3 neighbours) against open3d's estimate_normals, the oracle."""
+    rng = np.random.default_rng(3)
+    xy = rng.uniform(-0.04, 0.04, (1500, 2))
+    z = 0.5 + 2.0 * xy[:, 0] ** 2 - 1.5 * xy[:, 0] * xy[:, 1] + rng.normal(0, 2e-4, len(xy))
+    bumpy = np.c_[xy, z]
+    dense = np.c_[rng.uniform(-0.01, 0.01, (400, 2)), 0.6 + rng.normal(0, 1e-4, 400)]
+    lonely = np.array([[0.2, 0.2, 0.7], [0.3, -0.2, 0.8]])
+    line = np.c_[np.linspace(-0.02, 0.02, 30), np.zeros(30), np.full(30, 0.55)]  # a double eigenvalue
+    for pts, radius, max_nn in ((bumpy, 0.008, 80), (np.concatenate([dense, lonely]), 0.005, 30),
+                                (bumpy[:300], 0.02, 500)):
+        ours = s.point_normals(pts, radius, max_nn)
+        assert np.allclose(np.linalg.norm(ours, axis=1), 1.0)
+        assert np.all(_angle_deg(ours, _open3d_normals(pts, radius, max_nn)) < 1e-4)
+    n_line = s.point_normals(line, 0.01)
+    assert np.allclose(np.linalg.norm(n_line, axis=1), 1.0) and np.allclose(n_line[:, 0], 0.0, atol=1e-9)
+
+
 # ---------------------------------------------------------------------------------------------
 # sampling
 

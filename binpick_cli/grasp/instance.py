@@ -37,6 +37,7 @@ import dataclasses
 import numpy as np
 
 from binpick_cli.formats.object_model import ObjectModel
+from binpick_cli.pose.observation import mask_box
 
 
 @dataclasses.dataclass(frozen=True)
@@ -96,6 +97,8 @@ def silhouette(model: ObjectModel, T_cam_from_obj: np.ndarray, K: np.ndarray, di
     hi = np.ceil(uv.max(axis=0)).astype(int) + 1
     f = int(supersample)
     w, h = int(hi[0] - lo[0] + 1), int(hi[1] - lo[1] + 1)
+    if not 1 <= f <= 8:
+        raise ValueError("supersample: expected 1..8 (the 8-bit averaging below must tell counts apart)")
     canvas = np.zeros((h * f, w * f), np.uint8)
     # sub-pixel centres of pixel j lie at j - 0.5 + (k + 0.5) / f; the fixed-point shift keeps
     # sub-pixel vertices; one call per triangle, since fillPoly's even-odd rule would cancel
@@ -103,10 +106,13 @@ def silhouette(model: ObjectModel, T_cam_from_obj: np.ndarray, K: np.ndarray, di
     sub = ((uv - lo) + 0.5) * f - 0.5
     tri = np.round(sub[model.faces] * 16).astype(np.int32)
     for t in tri:
-        cv2.fillConvexPoly(canvas, t, 1, lineType=cv2.LINE_8, shift=4)
-    # covered sub-pixels per pixel, summed one axis at a time (a 4-D mean costs 3x as much)
-    count = canvas.reshape(h, f, w * f).sum(axis=1, dtype=np.uint16).reshape(h, w, f).sum(axis=2, dtype=np.uint16)
-    return 2 * count >= f * f, (int(lo[1]), int(lo[0]))
+        cv2.fillConvexPoly(canvas, t, 255, lineType=cv2.LINE_8, shift=4)
+    # INTER_AREA at an integer factor averages each f x f block: 255·count/f² rounded, so a
+    # threshold half a count below ceil(f²/2) covered sub-pixels is exactly 2·count >= f²
+    # (a third of the cost of summing the blocks in numpy)
+    mean = cv2.resize(canvas, (w, h), interpolation=cv2.INTER_AREA)
+    half = (f * f + 1) // 2
+    return mean >= 255.0 * (half - 0.5) / (f * f), (int(lo[1]), int(lo[0]))
 
 
 def _compactness(mask: np.ndarray) -> float:
@@ -125,19 +131,20 @@ def _compactness(mask: np.ndarray) -> float:
 
 def scores(mask: np.ndarray, keypoints_px: np.ndarray, conf: np.ndarray, visible: np.ndarray,
            model: ObjectModel, class_index: int, T_cam_from_obj: np.ndarray, K: np.ndarray, dist: np.ndarray,
-           p: InstanceParams) -> dict[str, float]:
+           p: InstanceParams, box: tuple[int, int, int, int] | None = None) -> dict[str, float]:
     """Every term of eqs. 2-4 (see the module docstring). mask (H,W) bool; keypoints_px (K,2)
-    OpenCV px; conf (K,) in [0, 1]; visible (K,) bool."""
+    OpenCV px; conf (K,) in [0, 1]; visible (K,) bool; box: the mask's tight bounding box
+    (r0, r1, c0, c1) (observation.mask_box), found here when not given."""
     import cv2
 
     mask = np.asarray(mask, bool)
     # everything below works on the mask's bounding box (keypoints shifted to it): the full
     # frame would cost a pass over every pixel per term and instance
     r = int(np.ceil(p.inside_tolerance_px))
-    rows_any, cols_any = np.flatnonzero(mask.any(axis=1)), np.flatnonzero(mask.any(axis=0))
-    if len(rows_any):
-        r0, r1 = max(rows_any[0] - r - 1, 0), rows_any[-1] + r + 2
-        c0, c1 = max(cols_any[0] - r - 1, 0), cols_any[-1] + r + 2
+    b0, b1, b2, b3 = box if box is not None else mask_box(mask)
+    if b1 > b0:
+        r0, r1 = max(b0 - r - 1, 0), b1 + r + 1
+        c0, c1 = max(b2 - r - 1, 0), b3 + r + 1
         mask = mask[r0:r1, c0:c1]
     else:
         r0 = c0 = 0

@@ -90,20 +90,159 @@ def _normalized(v: np.ndarray) -> np.ndarray:
 
 def point_normals(points_cam: np.ndarray, radius_m: float, max_nn: int = 80) -> np.ndarray:
     """Unit normals (N,3) of camera-frame points (N,3), oriented towards the camera (n·p < 0):
-    the smallest principal axis of the neighbours within radius_m (at most max_nn; open3d). Fitting
-    over a centimetre averages the depth noise that makes one-pixel differences of the depth map
+    the smallest principal axis of the covariance of the neighbours within radius_m (the point
+    itself included; at most the max_nn nearest), as open3d's hybrid-search `estimate_normals`
+    fits them; a point with fewer than 3 neighbours gets the optical axis. Fitting over a
+    centimetre averages the depth noise that makes one-pixel differences of the depth map
     scatter by tens of degrees on a real sensor."""
-    import open3d as o3d
-
-    pts = np.asarray(points_cam, dtype=np.float64).reshape(-1, 3)
+    pts = np.ascontiguousarray(points_cam, dtype=np.float64).reshape(-1, 3)
     if len(pts) < 3:
         return np.zeros_like(pts)
-    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts))
-    pcd.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=float(radius_m), max_nn=int(max_nn)))
-    n = _normalized(np.asarray(pcd.normals, dtype=np.float64))
-    flip = np.sum(n * pts, axis=1) > 0
-    n[flip] *= -1
-    return n
+    if not (np.isfinite(radius_m) and radius_m > 0) or max_nn < 3:
+        raise ValueError("radius_m: expected a length > 0 in metres (max_nn: at least 3)")
+    # cells of the radius: a point's neighbours lie in the 27 cells around its own
+    grid = PointGrid(pts, cell_m=float(radius_m) / 2)
+    return _pca_normals(grid.arrays, float(radius_m), int(max_nn))
+
+
+@numba.njit(cache=True)
+def _cross(a0, a1, a2, b0, b1, b2):  # pragma: no cover - compiled
+    return a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0
+
+
+@numba.njit(cache=True)
+def _smallest_eigenvector(a00, a01, a02, a11, a12, a22):  # pragma: no cover - compiled
+    """The unit eigenvector (3 floats) of the smallest eigenvalue of a symmetric 3x3 matrix, by
+    the closed-form eigenvalues and cross products of the rows of A - λI; the better separated
+    of the extreme eigenvalues is solved first (Eberly, "A Robust Eigensolver for 3x3 Symmetric
+    Matrices"), so a double eigenvalue does not leave a zero vector."""
+    scale = max(abs(a00), abs(a01), abs(a02), abs(a11), abs(a12), abs(a22))
+    if scale == 0.0:
+        return 0.0, 0.0, 1.0
+    a00, a01, a02, a11, a12, a22 = a00 / scale, a01 / scale, a02 / scale, a11 / scale, a12 / scale, a22 / scale
+    off = a01 * a01 + a02 * a02 + a12 * a12
+    if off == 0.0:  # diagonal: the axis of the smallest entry
+        if a00 <= a11 and a00 <= a22:
+            return 1.0, 0.0, 0.0
+        return (0.0, 1.0, 0.0) if a11 <= a22 else (0.0, 0.0, 1.0)
+    q = (a00 + a11 + a22) / 3.0
+    b00, b11, b22 = a00 - q, a11 - q, a22 - q
+    pp = math.sqrt((b00 * b00 + b11 * b11 + b22 * b22 + 2.0 * off) / 6.0)
+    det = (b00 * (b11 * b22 - a12 * a12) - a01 * (a01 * b22 - a12 * a02) + a02 * (a01 * a12 - b11 * a02)) / (pp ** 3)
+    half = min(max(0.5 * det, -1.0), 1.0)
+    phi = math.acos(half) / 3.0
+    lam_max = q + 2.0 * pp * math.cos(phi)
+    lam_min = q + 2.0 * pp * math.cos(phi + 2.0 * math.pi / 3.0)
+    lam_mid = 3.0 * q - lam_max - lam_min
+    # half >= 0: the largest eigenvalue is the isolated one (its vector is well defined)
+    lam = lam_max if half >= 0 else lam_min
+    # the eigenvector is orthogonal to every row of A - λI: the longest cross product of two rows
+    x0, x1, x2 = _cross(a00 - lam, a01, a02, a01, a11 - lam, a12)
+    y0, y1, y2 = _cross(a00 - lam, a01, a02, a02, a12, a22 - lam)
+    z0, z1, z2 = _cross(a01, a11 - lam, a12, a02, a12, a22 - lam)
+    dx, dy, dz = x0 * x0 + x1 * x1 + x2 * x2, y0 * y0 + y1 * y1 + y2 * y2, z0 * z0 + z1 * z1 + z2 * z2
+    if dx >= dy and dx >= dz:
+        e0, e1, e2, d = x0, x1, x2, dx
+    elif dy >= dz:
+        e0, e1, e2, d = y0, y1, y2, dy
+    else:
+        e0, e1, e2, d = z0, z1, z2, dz
+    d = math.sqrt(d)
+    e0, e1, e2 = e0 / d, e1 / d, e2 / d
+    if half < 0:
+        return e0, e1, e2
+    # the two smaller eigenvalues: lam_mid's vector in the plane orthogonal to e (a 2x2 problem);
+    # the smallest's vector is orthogonal to both
+    if abs(e0) > abs(e1):
+        inv = 1.0 / math.sqrt(e0 * e0 + e2 * e2)
+        u0, u1, u2 = -e2 * inv, 0.0, e0 * inv
+    else:
+        inv = 1.0 / math.sqrt(e1 * e1 + e2 * e2)
+        u0, u1, u2 = 0.0, e2 * inv, -e1 * inv
+    v0, v1, v2 = _cross(e0, e1, e2, u0, u1, u2)
+    au0, au1, au2 = a00 * u0 + a01 * u1 + a02 * u2, a01 * u0 + a11 * u1 + a12 * u2, a02 * u0 + a12 * u1 + a22 * u2
+    av0, av1, av2 = a00 * v0 + a01 * v1 + a02 * v2, a01 * v0 + a11 * v1 + a12 * v2, a02 * v0 + a12 * v1 + a22 * v2
+    m00 = u0 * au0 + u1 * au1 + u2 * au2 - lam_mid
+    m01 = u0 * av0 + u1 * av1 + u2 * av2
+    m11 = v0 * av0 + v1 * av1 + v2 * av2 - lam_mid
+    # the null vector (x, y) of [[m00, m01], [m01, m11]] from its larger row; w = x·u + y·v
+    if abs(m00) >= abs(m11):
+        x, y = (m01, -m00) if max(abs(m00), abs(m01)) > 0 else (1.0, 0.0)
+    else:
+        x, y = (m11, -m01) if max(abs(m11), abs(m01)) > 0 else (1.0, 0.0)
+    w0, w1, w2 = x * u0 + y * v0, x * u1 + y * v1, x * u2 + y * v2
+    d = math.sqrt(w0 * w0 + w1 * w1 + w2 * w2)
+    return _cross(e0, e1, e2, w0 / d, w1 / d, w2 / d)
+
+
+@numba.njit(cache=True)
+def _pca_normals(grid, radius_m, max_nn):  # pragma: no cover - compiled
+    """point_normals' kernel over a PointGrid's arrays with cells of at least radius_m."""
+    points, by_cell, order, starts, g_lo, dims, cell_m = grid
+    n = points.shape[0]
+    normals = np.zeros((n, 3))
+    r2 = radius_m * radius_m
+    reach = int(math.ceil(radius_m / cell_m))
+    near = np.empty((0, 3))  # the neighbours' offsets, only kept where more than max_nn lie in the radius
+    for m in range(n):
+        px, py, pz = points[m, 0], points[m, 1], points[m, 2]
+        ci = min(int(math.floor((px - g_lo[0]) / cell_m)), dims[0] - 1)
+        cj = min(int(math.floor((py - g_lo[1]) / cell_m)), dims[1] - 1)
+        ck = min(int(math.floor((pz - g_lo[2]) / cell_m)), dims[2] - 1)
+        k0, k1 = max(ck - reach, 0), min(ck + reach, dims[2] - 1)
+        # moments of the offsets d = q - p (small numbers: no cancellation in the covariance)
+        cnt = 0
+        sx = sy = sz = sxx = sxy = sxz = syy = syz = szz = 0.0
+        for keep in range(2):
+            if keep == 1:
+                if cnt <= max_nn:
+                    break
+                near = np.empty((cnt, 3))
+                cnt = 0
+            for i in range(max(ci - reach, 0), min(ci + reach, dims[0] - 1) + 1):
+                for j in range(max(cj - reach, 0), min(cj + reach, dims[1] - 1) + 1):
+                    base = (i * dims[1] + j) * dims[2]
+                    for t in range(starts[base + k0], starts[base + k1 + 1]):
+                        dx, dy, dz = by_cell[t, 0] - px, by_cell[t, 1] - py, by_cell[t, 2] - pz
+                        if dx * dx + dy * dy + dz * dz < r2:
+                            if keep == 1:
+                                near[cnt, 0], near[cnt, 1], near[cnt, 2] = dx, dy, dz
+                            else:
+                                sx += dx
+                                sy += dy
+                                sz += dz
+                                sxx += dx * dx
+                                sxy += dx * dy
+                                sxz += dx * dz
+                                syy += dy * dy
+                                syz += dy * dz
+                                szz += dz * dz
+                            cnt += 1
+        if cnt > max_nn:  # the max_nn nearest only
+            nearest = np.argsort(near[:, 0] ** 2 + near[:, 1] ** 2 + near[:, 2] ** 2)[:max_nn]
+            cnt = max_nn
+            sx = sy = sz = sxx = sxy = sxz = syy = syz = szz = 0.0
+            for t in nearest:
+                dx, dy, dz = near[t, 0], near[t, 1], near[t, 2]
+                sx += dx
+                sy += dy
+                sz += dz
+                sxx += dx * dx
+                sxy += dx * dy
+                sxz += dx * dz
+                syy += dy * dy
+                syz += dy * dz
+                szz += dz * dz
+        if cnt < 3:
+            normals[m, 2] = -1.0  # the optical axis, towards the camera
+            continue
+        mx, my, mz = sx / cnt, sy / cnt, sz / cnt
+        e0, e1, e2 = _smallest_eigenvector(sxx / cnt - mx * mx, sxy / cnt - mx * my, sxz / cnt - mx * mz,
+                                           syy / cnt - my * my, syz / cnt - my * mz, szz / cnt - mz * mz)
+        if e0 * px + e1 * py + e2 * pz > 0:
+            e0, e1, e2 = -e0, -e1, -e2
+        normals[m, 0], normals[m, 1], normals[m, 2] = e0, e1, e2
+    return normals
 
 
 # ---------------------------------------------------------------------------------------------

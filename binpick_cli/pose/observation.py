@@ -39,14 +39,28 @@ def pixel_rays(view: View, uv_px: np.ndarray) -> np.ndarray:
     return np.concatenate([xy, np.ones((len(xy), 1))], axis=1)
 
 
-def instance_points(view: View, mask: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def mask_box(mask: np.ndarray) -> tuple[int, int, int, int]:
+    """The tight bounding box (r0, r1, c0, c1), half-open, of a (H,W) bool mask's pixels; (0, 0, 0, 0)
+    for an empty mask."""
+    import cv2
+
+    c0, r0, w, h = cv2.boundingRect(np.asarray(mask, bool).view(np.uint8))
+    return (r0, r0 + h, c0, c0 + w) if w and h else (0, 0, 0, 0)
+
+
+def instance_points(view: View, mask: np.ndarray, box: tuple[int, int, int, int] | None = None
+                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Camera-frame points (N,3) of the mask's (H,W) pixels with a depth measurement, their pixel
-    indices (N,2) as (row, col), and their rays (N,3) (see `pixel_rays`)."""
+    indices (N,2) as (row, col), and their rays (N,3) (see `pixel_rays`). box: the mask's
+    `mask_box`, when known (only its pixels are then visited)."""
     depth = np.asarray(view.depth_m)
     mask = np.asarray(mask, dtype=bool)
     if mask.shape != depth.shape:
         raise ValueError(f"mask shape {mask.shape} does not match depth shape {depth.shape}")
-    rows, cols = np.nonzero(mask & np.isfinite(depth) & (depth > 0))
+    r0, r1, c0, c1 = box if box is not None else (0, mask.shape[0], 0, mask.shape[1])
+    d = depth[r0:r1, c0:c1]
+    rows, cols = np.nonzero(mask[r0:r1, c0:c1] & np.isfinite(d) & (d > 0))
+    rows, cols = rows + r0, cols + c0
     rays = pixel_rays(view, np.stack([cols, rows], axis=1))
     pts = rays * depth[rows, cols].astype(np.float64)[:, None]
     return pts, np.stack([rows, cols], axis=1), rays

@@ -47,6 +47,7 @@ from binpick_cli.grasp import collision, instance, quality, surface, valley
 from binpick_cli.grasp import scene as scene_mod
 from binpick_cli.grasp.candidate import FAMILIES, Candidate
 from binpick_cli.grasp.gripper import ParallelJaw, Suction
+from binpick_cli.pose import observation
 from binpick_cli.pose.observation import View, instance_points
 
 STAGE = "rank-grasps"
@@ -126,6 +127,11 @@ class InstanceInput:
     visible: np.ndarray
     T_cam_from_obj: np.ndarray | None
     failure: str | None = None
+    mask_box: tuple[int, int, int, int] = dataclasses.field(init=False)  # (r0, r1, c0, c1) of `mask`
+
+    def __post_init__(self) -> None:
+        # with the mask's decoding, once: every later step then works on the box alone
+        self.mask_box = observation.mask_box(self.mask)
 
 
 @dataclasses.dataclass(eq=False)
@@ -214,7 +220,7 @@ def _instance_family(fr: FrameInput, sc: scene_mod.GraspScene, gripper, p: Any, 
             c.reject("no_pose", failure=inst.failure)
             continue
         s = instance.scores(inst.mask, inst.keypoints_px, inst.conf, inst.visible, inst.model, inst.class_index,
-                            inst.T_cam_from_obj, fr.view.K, fr.view.dist, ip)
+                            inst.T_cam_from_obj, fr.view.K, fr.view.dist, ip, box=inst.mask_box)
         c.sub_scores = {k: float(v) for k, v in s.items() if k.startswith("S_")}
         c.score = float(s["S"])
         c.extra.update(expected_area_px=s["expected_area_px"], mask_area_px=s["mask_area_px"])
@@ -248,7 +254,7 @@ def _suction_at(fr: FrameInput, sc, gripper: Suction, T_contact: np.ndarray, ins
     the contact moves onto the fitted patch and the approach onto its normal. points_cam: the
     instance's points (default: from its mask), grid: a PointGrid of them."""
     if points_cam is None:
-        points_cam, _, _ = instance_points(fr.view, inst.mask)
+        points_cam, _, _ = instance_points(fr.view, inst.mask, inst.mask_box)
     seal = surface.suction_seal(points_cam, T_contact, gripper.cup_diameter_m / 2, gripper.seal_tolerance_m,
                                 gripper.max_tilt_deg, sp, grid=grid)
     if not seal.ok:
@@ -354,7 +360,7 @@ def _surface_family(fr: FrameInput, sc, gripper, p: Any, scorer: _Scorer, rng: n
     suction = isinstance(gripper, Suction)
     for inst in posed:
         # every pixel's point, for the seal fit under the cup (the jaws look at the scene's voxels)
-        pts_all = instance_points(fr.view, inst.mask)[0] if suction else None
+        pts_all = instance_points(fr.view, inst.mask, inst.mask_box)[0] if suction else None
         # samples from the scene's voxel points of the instance (uniform density), normals fitted
         # to the instance's own points: the neighbour behind an edge does not bend them
         pts = sc.points_cam[sc.labels == inst.pose_index + 1]
@@ -511,7 +517,8 @@ def _rejected_doc(c: Candidate, fr: FrameInput) -> dict:
 
 def compute_frame(fr: FrameInput, gripper, p: Any, seed: int = 0) -> tuple[dict, list[Candidate]]:
     """The grasps.json image record of one frame, and its ranked candidates."""
-    labels_hw = scene_mod.label_image([inst.mask for inst in fr.instances], fr.view.shape)
+    labels_hw = scene_mod.label_image([inst.mask for inst in fr.instances], fr.view.shape,
+                                     [inst.mask_box for inst in fr.instances])
     sc = scene_mod.build(fr.view, labels_hw, p.voxel_size_m, fr.vertical_cam, fr.wall_points_cam, fr.roi)
     scorer = _Scorer(gripper, p)
     rng = np.random.default_rng([seed, int(fr.image["id"])])
