@@ -89,8 +89,9 @@ def pregrasp(T_cam_from_grasp: np.ndarray, distance_m: float) -> np.ndarray:
 def _out_of_view(scene: GraspScene, T: np.ndarray, prims: list[Primitive]) -> dict[str, Any] | None:
     """An `out_of_view` rejection when a part that goes down to the part (fingers, cup) leaves the
     image: the space there is unknown, not free."""
-    for prim in prims:
-        if not scene.in_view(T, prim.corners()):
+    seen = scene.in_view_each(T, np.stack([prim.corners() for prim in prims]))
+    for prim, ok in zip(prims, seen):
+        if not ok:
             return {"reason": "out_of_view", "part": prim.name}
     return None
 

@@ -25,6 +25,9 @@ import numpy as np
 KINDS = ("parallel_jaw", "suction")
 
 
+_CORNER_BITS = np.array([[i, j, k] for i in (0, 1) for j in (0, 1) for k in (0, 1)])  # (8,3): lo (0) or hi (1) per axis
+
+
 @dataclasses.dataclass(frozen=True)
 class Primitive:
     """A box (lo, hi: (3,) corners in the grasp frame) or a cylinder about the grasp z axis
@@ -73,9 +76,7 @@ class Primitive:
 
     def corners(self) -> np.ndarray:
         """(8,3) corners of the primitive's box (a cylinder's bounding box) in the grasp frame."""
-        lo, hi = np.asarray(self.lo), np.asarray(self.hi)
-        idx = np.array([[i, j, k] for i in (0, 1) for j in (0, 1) for k in (0, 1)])
-        return np.where(idx == 0, lo, hi)
+        return np.where(_CORNER_BITS == 0, np.asarray(self.lo, np.float64), np.asarray(self.hi, np.float64))
 
 
 @dataclasses.dataclass(frozen=True)

@@ -37,6 +37,7 @@ import dataclasses
 import numpy as np
 
 from binpick_cli.formats.object_model import ObjectModel
+from binpick_cli.geometry import transforms
 from binpick_cli.pose.observation import mask_box
 
 
@@ -224,7 +225,7 @@ def top_face_frames(model: ObjectModel, T_cam_from_obj: np.ndarray, offsets: tup
         x = T[:3, a].copy()
         if x @ np.array([1.0, 0.0, 0.0]) < 0:
             x = -x
-        y = np.cross(z, x)
+        y = transforms.cross(z, x)
         for f in offsets:
             shift = np.zeros(3)
             shift[along] = f * half[along]

@@ -25,16 +25,30 @@ nearest obstacle.
 from __future__ import annotations
 
 import functools
+import math
 
 import numpy as np
+
+from binpick_cli.geometry import transforms
 
 
 def _unit(v: np.ndarray, name: str) -> np.ndarray:
     v = np.asarray(v, dtype=np.float64)
+    if v.shape == (3,):  # the common case, at a tenth of the cost
+        return np.array(_unit3(v, name))
     n = np.linalg.norm(v, axis=-1, keepdims=True)
     if np.any(~np.isfinite(n)) or np.any(n <= 0):
         raise ValueError(f"{name}: expected non-zero finite vectors")
     return v / n
+
+
+def _unit3(v: np.ndarray, name: str) -> tuple[float, float, float]:
+    """_unit of one vector (3,) as floats (np.linalg.norm's arithmetic: sqrt of the sum of squares in order)."""
+    a, b, c = (float(x) for x in v)
+    n = math.sqrt(a * a + b * b + c * c)
+    if not (math.isfinite(n) and n > 0):
+        raise ValueError(f"{name}: expected non-zero finite vectors")
+    return a / n, b / n, c / n
 
 
 def tangent_basis(normal: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -42,8 +56,8 @@ def tangent_basis(normal: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     n = _unit(normal, "normal")
     a = np.array([1.0, 0.0, 0.0]) if abs(n[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
     t1 = a - (a @ n) * n
-    t1 /= np.linalg.norm(t1)
-    return t1, np.cross(n, t1)
+    t1 /= math.sqrt(t1.dot(t1))  # np.linalg.norm of a vector, without its dispatch
+    return t1, transforms.cross(n, t1)
 
 
 def _check_model(friction_mu: float, torsion_gamma: float, cone_edges: int, torque_scale_m: float | None = None) -> None:
@@ -57,11 +71,21 @@ def _check_model(friction_mu: float, torsion_gamma: float, cone_edges: int, torq
         raise ValueError("torque_scale_m: expected a length > 0 in metres")
 
 
-def _cone_dirs(normal: np.ndarray, cone_edges: int) -> np.ndarray:
-    """(cone_edges, 3) unit tangent directions evenly spaced around the normal."""
-    t1, t2 = tangent_basis(normal)
+@functools.lru_cache(maxsize=16)
+def _cos_sin(cone_edges: int) -> tuple[np.ndarray, np.ndarray]:
+    """cos θ_k, sin θ_k (cone_edges, 1) of θ_k = 2πk / cone_edges (read-only)."""
     a = 2 * np.pi * np.arange(cone_edges) / cone_edges
-    return np.cos(a)[:, None] * t1 + np.sin(a)[:, None] * t2
+    c, s = np.cos(a)[:, None], np.sin(a)[:, None]
+    c.flags.writeable = s.flags.writeable = False
+    return c, s
+
+
+def _cone_dirs(normal: np.ndarray, cone_edges: int, basis: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
+    """(cone_edges, 3) unit tangent directions evenly spaced around the normal; basis: its
+    tangent_basis, when already known."""
+    t1, t2 = basis if basis is not None else tangent_basis(normal)
+    c, s = _cos_sin(int(cone_edges))
+    return c * t1 + s * t2
 
 
 def wrench_matrix(contacts_m: np.ndarray, normals: np.ndarray, centre_m: np.ndarray, friction_mu: float,
@@ -89,7 +113,7 @@ def wrench_matrix(contacts_m: np.ndarray, normals: np.ndarray, centre_m: np.ndar
     cols = []
     for ci, ni in zip(c, n):
         f = ni + friction_mu * _cone_dirs(ni, cone_edges)  # (m, 3)
-        tau = np.cross(ci - centre, f) / torque_scale_m
+        tau = transforms.cross(ci - centre, f) / torque_scale_m
         cols.append(np.concatenate([f, tau], axis=1))
         cols.append(np.concatenate([np.zeros((2, 3)), np.stack([ni, -ni]) * torsion_gamma], axis=1))
     if not cols:
@@ -120,11 +144,14 @@ def suction_wrench_matrix(contact_m: np.ndarray, normal_into: np.ndarray, centre
     n = _unit(np.asarray(normal_into, dtype=np.float64).reshape(3), "normal_into")
     r = np.asarray(contact_m, dtype=np.float64).reshape(3) - np.asarray(centre_m, dtype=np.float64).reshape(3)
     t1, t2 = tangent_basis(n)
-    f = np.concatenate([-n[None], friction_mu * _cone_dirs(n, cone_edges)], axis=0)
-    forces = np.concatenate([f, np.cross(r, f) / torque_scale_m], axis=1)
+    m = int(cone_edges)
+    W = np.zeros((m + 7, 6))  # one wrench a row: the vacuum pull, the friction edges, the six moments
+    W[0, :3] = -n
+    W[1:m + 1, :3] = friction_mu * _cone_dirs(n, m, (t1, t2))
+    W[:m + 1, 3:] = transforms.cross(r, W[:m + 1, :3]) / torque_scale_m
     b = cup_radius_m / torque_scale_m
-    moments = np.stack([torsion_gamma * n, -torsion_gamma * n, b * t1, -b * t1, b * t2, -b * t2])
-    return np.concatenate([forces, np.concatenate([np.zeros((6, 3)), moments], axis=1)], axis=0).T
+    W[m + 1:, 3:] = (torsion_gamma * n, -torsion_gamma * n, b * t1, -b * t1, b * t2, -b * t2)
+    return W.T
 
 
 def sigma_min(G: np.ndarray) -> float:
@@ -178,6 +205,13 @@ def q_align(z_approach_cam: np.ndarray, normal_cam: np.ndarray, vertical_cam: np
     the normal at most 1 − w. A float for (3,) inputs, else an array (k,)."""
     if not (np.isfinite(w_normal) and 0 <= w_normal <= 1):
         raise ValueError("w_normal: expected a weight in [0, 1]")
+    if all(np.shape(a) == (3,) for a in (z_approach_cam, normal_cam, vertical_cam)):
+        # one grasp (every candidate asks once): plain floats, the same arithmetic as below
+        z, n, v = (_unit3(a, name) for a, name in ((z_approach_cam, "z_approach_cam"), (normal_cam, "normal_cam"),
+                                                    (vertical_cam, "vertical_cam")))
+        zn = z[0] * n[0] + z[1] * n[1] + z[2] * n[2]
+        zv = z[0] * v[0] + z[1] * v[1] + z[2] * v[2]
+        return min(max(w_normal * max(0.0, -zn) + (1 - w_normal) * max(0.0, zv), 0.0), 1.0)
     z = _unit(z_approach_cam, "z_approach_cam")
     n = _unit(normal_cam, "normal_cam")
     v = _unit(vertical_cam, "vertical_cam")
@@ -191,6 +225,9 @@ def q_clear(min_distance_m: float | np.ndarray, clear_ref_m: float) -> float | n
     obstacle (inf: none near -> 1) against the distance from which clearance counts as full."""
     if not (np.isfinite(clear_ref_m) and clear_ref_m > 0):
         raise ValueError("clear_ref_m: expected a length > 0 in metres")
+    if isinstance(min_distance_m, float):
+        r = min_distance_m / clear_ref_m
+        return 0.0 if math.isnan(r) else min(max(r, 0.0), 1.0)
     d = np.asarray(min_distance_m, dtype=np.float64)
     q = np.clip(np.nan_to_num(d / clear_ref_m, nan=0.0, posinf=1.0), 0.0, 1.0)
     return float(q) if q.ndim == 0 else q

@@ -77,14 +77,19 @@ class GraspScene:
         """Whether every corner (M,3, frame x) projects inside the image in front of the camera:
         beyond the image the depth says nothing, so a gripper part there is checked against
         nothing. True without K / image_shape."""
+        return bool(self.in_view_each(T_cam_from_x, np.asarray(corners_x, np.float64)[None])[0])
+
+    def in_view_each(self, T_cam_from_x: np.ndarray, corners_x: np.ndarray) -> np.ndarray:
+        """`in_view` of each of P sets of corners (P,M,3) in one go: (P,) bool."""
+        corners_x = np.asarray(corners_x, np.float64)
         if self.K is None or self.image_shape is None:
-            return True
-        c = transforms.apply(T_cam_from_x, corners_x)
-        if np.any(c[:, 2] <= 1e-3):
-            return False
-        u, v = camera.project(self.K, c).T
+            return np.ones(len(corners_x), bool)
+        c = transforms.apply(T_cam_from_x, corners_x.reshape(-1, 3)).reshape(corners_x.shape)
+        front = c[..., 2] > 1e-3
+        c[..., 2] = np.where(front, c[..., 2], 1.0)  # behind the camera: out of view whatever it projects to
+        u, v = np.moveaxis(camera.project(self.K, c), -1, 0)
         h, w = self.image_shape
-        return bool(np.all((u >= -0.5) & (u <= w - 0.5) & (v >= -0.5) & (v <= h - 0.5)))
+        return np.all(front & (u >= -0.5) & (u <= w - 0.5) & (v >= -0.5) & (v <= h - 0.5), axis=1)
 
     def label_name(self, label: int) -> str:
         if label == BIN_WALL:

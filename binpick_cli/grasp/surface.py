@@ -21,7 +21,8 @@ from typing import Any
 import numba
 import numpy as np
 
-from binpick_cli.grasp.gripper import KINDS
+from binpick_cli.geometry import transforms
+from binpick_cli.grasp.gripper import _CORNER_BITS, KINDS
 from binpick_cli.grasp.scene import PointGrid, _crop
 
 
@@ -253,10 +254,10 @@ def _frames_from_z(z: np.ndarray, roll_rad: np.ndarray) -> np.ndarray:
     fixed reference x (Align(z, ·) followed by Rot_z)."""
     a = np.where(np.abs(z[:, :1]) < 0.9, np.array([[1.0, 0.0, 0.0]]), np.array([[0.0, 1.0, 0.0]]))
     x0 = _normalized(a - np.sum(a * z, axis=1, keepdims=True) * z)
-    y0 = np.cross(z, x0)
+    y0 = transforms.cross(z, x0)
     c, s = np.cos(roll_rad)[:, None], np.sin(roll_rad)[:, None]
     x = c * x0 + s * y0
-    return np.stack([x, np.cross(z, x), z], axis=2)
+    return np.stack([x, transforms.cross(z, x), z], axis=2)
 
 
 def sample_grasps(points_cam: np.ndarray, normals_cam: np.ndarray, n: int, rng: np.random.Generator,
@@ -299,12 +300,12 @@ def sample_grasps(points_cam: np.ndarray, normals_cam: np.ndarray, n: int, rng: 
     # tilt: rotation vector ω ⟂ z0 with Gaussian components in a tangent basis of z0
     a = np.where(np.abs(z0[:, :1]) < 0.9, np.array([[1.0, 0.0, 0.0]]), np.array([[0.0, 1.0, 0.0]]))
     t1 = _normalized(a - np.sum(a * z0, axis=1, keepdims=True) * z0)
-    t2 = np.cross(z0, t1)
+    t2 = transforms.cross(z0, t1)
     d = rng.normal(0.0, np.deg2rad(p.sigma_rotation_deg), size=(n, 2))
     w = d[:, :1] * t1 + d[:, 1:] * t2
     ang = np.linalg.norm(w, axis=1, keepdims=True)
     # Rodrigues for ω ⟂ z0: z = z0 cos|ω| + (ω̂ × z0) sin|ω|
-    z = z0 * np.cos(ang) + np.cross(_normalized(w), z0) * np.sin(ang)
+    z = z0 * np.cos(ang) + transforms.cross(_normalized(w), z0) * np.sin(ang)
     z = _normalized(z)
     roll = rng.uniform(0.0, np.pi if kind == "parallel_jaw" else 2 * np.pi, size=n)
     if closing_ref_cam is not None:
@@ -312,7 +313,7 @@ def sample_grasps(points_cam: np.ndarray, normals_cam: np.ndarray, n: int, rng: 
         # the reference's angle in the basis _frames_from_z starts from
         a = np.where(np.abs(z[:, :1]) < 0.9, np.array([[1.0, 0.0, 0.0]]), np.array([[0.0, 1.0, 0.0]]))
         x0 = _normalized(a - np.sum(a * z, axis=1, keepdims=True) * z)
-        y0 = np.cross(z, x0)
+        y0 = transforms.cross(z, x0)
         base = np.arctan2(np.sum(ref * y0, axis=1), np.sum(ref * x0, axis=1))
         roll = base + rng.normal(0.0, np.deg2rad(p.sigma_roll_deg), size=n)
     origin = pts[idx] + rng.normal(0.0, p.sigma_position_m, size=(n, 3))
@@ -438,7 +439,7 @@ def antipodal_contacts(mesh_scene: ObjectScene, T_cam_from_grasp: np.ndarray, ma
     normals = np.zeros((len(rays), 3))
     if np.any(ok):
         tri = v[f[prim[ok]]]  # (m,3,3)
-        nf = _normalized(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]))
+        nf = _normalized(transforms.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]))
         den = np.sum(nf * dirs[ok], axis=1)
         exact = np.abs(den) > 1e-9
         t64 = np.where(exact, np.sum(nf * (tri[:, 0] - origins[ok]), axis=1) / np.where(exact, den, 1.0), t_hit[ok])
@@ -526,36 +527,66 @@ def suction_seal(points_cam: np.ndarray, T_cam_from_grasp: np.ndarray, cup_radiu
     seal_tolerance_m) and tilt (plane normal vs approach > max_tilt_deg). grid: a PointGrid of
     the same points (made here without one; non-finite points are dropped), so that only those
     near the axis are looked at."""
-    if not (np.isfinite(cup_radius_m) and cup_radius_m > 0):
+    return suction_seals(points_cam, np.asarray(T_cam_from_grasp, dtype=np.float64)[None], cup_radius_m,
+                         seal_tolerance_m, max_tilt_deg, p, grid)[0]
+
+
+def suction_seals(points_cam: np.ndarray, T_cam_from_grasp: np.ndarray, cup_radius_m: float, seal_tolerance_m: float,
+                  max_tilt_deg: float, p: SurfaceParams = SurfaceParams(), grid: PointGrid | None = None
+                  ) -> list[SealResult]:
+    """`suction_seal` at each of n grasps T_cam_from_grasp (n,4,4) on the same points, in one
+    compiled pass (a call per grasp costs more than the fit)."""
+    if not (math.isfinite(cup_radius_m) and cup_radius_m > 0):
         raise ValueError("cup_radius_m: expected a radius > 0 in metres")
-    if not (np.isfinite(seal_tolerance_m) and seal_tolerance_m >= 0):
+    if not (math.isfinite(seal_tolerance_m) and seal_tolerance_m >= 0):
         raise ValueError("seal_tolerance_m: expected a length >= 0 in metres")
-    if not (np.isfinite(max_tilt_deg) and 0 <= max_tilt_deg <= 90):
+    if not (math.isfinite(max_tilt_deg) and 0 <= max_tilt_deg <= 90):
         raise ValueError("max_tilt_deg: expected an angle in [0, 90] degrees")
-    T = np.ascontiguousarray(T_cam_from_grasp, dtype=np.float64)
-    R, t = T[:3, :3], T[:3, 3]
+    Ts = np.ascontiguousarray(T_cam_from_grasp, dtype=np.float64).reshape(-1, 4, 4)
     if grid is None:
         pts = np.asarray(points_cam, dtype=np.float64).reshape(-1, 3)
         grid = PointGrid(pts[np.all(np.isfinite(pts), axis=1)])
-    # every point of the grid lies within `reach` of the origin: the box is the whole axis
-    corners = grid.lo + np.array([[i, j, k] for i in (0, 1) for j in (0, 1) for k in (0, 1)]) * grid.dims * grid.cell_m
-    reach = float(np.linalg.norm(corners - t, axis=1).max()) + grid.cell_m
-    n, coverage, spread, tilt, normal, contact = _seal(
-        grid.arrays, T, float(cup_radius_m), float(reach), float(p.seal_rim_band), int(p.seal_sectors),
+    # every point of the grid lies within `reach` of a grasp's origin: its box is the whole axis
+    corners = grid.lo + _CORNER_BITS * (grid.dims * grid.cell_m)
+    reach = np.sqrt(np.max(np.sum((corners[None] - Ts[:, None, :3, 3]) ** 2, axis=2), axis=1)) + grid.cell_m
+    n, coverage, spread, tilt, normal, contact = _seals(
+        grid.arrays, Ts, float(cup_radius_m), reach, float(p.seal_rim_band), int(p.seal_sectors),
         float(p.seal_outlier_fraction))
-    if n < 3:
-        nan3 = np.full(3, np.nan)
-        return SealResult(False, "seal_gap", float("nan"), float("nan"), nan3, nan3, 0.0, int(n))
-    if n < p.seal_min_points or coverage < p.seal_min_coverage - 1e-12:
-        reason = "seal_gap"
-    elif spread > seal_tolerance_m:
-        reason = "seal_uneven"
-    elif tilt > max_tilt_deg:
-        reason = "seal_tilt"
-    else:
-        reason = None
-    return SealResult(reason is None, reason, float(spread), float(tilt), R @ normal, R @ contact + t, float(coverage),
-                      int(n))
+    normal_cam = np.einsum("kij,kj->ki", Ts[:, :3, :3], normal)
+    contact_cam = np.einsum("kij,kj->ki", Ts[:, :3, :3], contact) + Ts[:, :3, 3]
+    out = []
+    for k in range(len(Ts)):
+        if n[k] < 3:
+            nan3 = np.full(3, np.nan)
+            out.append(SealResult(False, "seal_gap", float("nan"), float("nan"), nan3, nan3, 0.0, int(n[k])))
+            continue
+        if n[k] < p.seal_min_points or coverage[k] < p.seal_min_coverage - 1e-12:
+            reason = "seal_gap"
+        elif spread[k] > seal_tolerance_m:
+            reason = "seal_uneven"
+        elif tilt[k] > max_tilt_deg:
+            reason = "seal_tilt"
+        else:
+            reason = None
+        out.append(SealResult(reason is None, reason, float(spread[k]), float(tilt[k]), normal_cam[k], contact_cam[k],
+                              float(coverage[k]), int(n[k])))
+    return out
+
+
+@numba.njit(cache=True)
+def _seals(grid, Ts, r, reach, rim_band, sectors, f):  # pragma: no cover - compiled
+    """_seal at each of the grasps Ts (n,4,4), reach (n,): arrays of its figures."""
+    k = Ts.shape[0]
+    n = np.zeros(k, np.int64)
+    coverage = np.zeros(k)
+    spread = np.full(k, np.nan)
+    tilt = np.full(k, np.nan)
+    normal = np.zeros((k, 3))
+    contact = np.zeros((k, 3))
+    for i in range(k):
+        n[i], coverage[i], spread[i], tilt[i], normal[i], contact[i] = _seal(
+            grid, np.ascontiguousarray(Ts[i]), r, reach[i], rim_band, sectors, f)
+    return n, coverage, spread, tilt, normal, contact
 
 
 @numba.njit(cache=True)

@@ -47,6 +47,7 @@ import functools
 
 import numpy as np
 
+from binpick_cli.geometry import transforms
 from binpick_cli.pose.observation import View, pixel_rays
 
 RULES = ("pair", "all")
@@ -291,9 +292,9 @@ def grasp_frame(cluster: ValleyCluster) -> np.ndarray:
     x /= np.linalg.norm(x)
     if x[0] < -eps or (abs(x[0]) <= eps and x[1] < 0):
         x = -x
-    y = np.cross(z, x)
+    y = transforms.cross(z, x)
     y /= np.linalg.norm(y)
-    x = np.cross(y, z)  # re-orthogonalise against rounding
+    x = transforms.cross(y, z)  # re-orthogonalise against rounding
     T = np.eye(4)
     T[:3, 0], T[:3, 1], T[:3, 2], T[:3, 3] = x, y, z, centre
     return T

@@ -247,16 +247,13 @@ def _instance_family(fr: FrameInput, sc: scene_mod.GraspScene, gripper, p: Any, 
 
 
 def _suction_at(fr: FrameInput, sc, gripper: Suction, T_contact: np.ndarray, inst: InstanceInput,
-                cp: collision.CheckParams, sp: surface.SurfaceParams,
-                points_cam: np.ndarray | None = None, grid: scene_mod.PointGrid | None = None
+                cp: collision.CheckParams, sp: surface.SurfaceParams, seal: surface.SealResult | None = None
                 ) -> collision.CheckResult:
     """Seal (grasp/surface.py) then collision (grasp/collision.py) of the cup at a contact frame;
-    the contact moves onto the fitted patch and the approach onto its normal. points_cam: the
-    instance's points (default: from its mask), grid: a PointGrid of them."""
-    if points_cam is None:
-        points_cam, _, _ = instance_points(fr.view, inst.mask, inst.mask_box)
-    seal = surface.suction_seal(points_cam, T_contact, gripper.cup_diameter_m / 2, gripper.seal_tolerance_m,
-                                gripper.max_tilt_deg, sp, grid=grid)
+    the contact moves onto the fitted patch and the approach onto its normal. seal: the seal at
+    T_contact on the instance's points, when already fitted (see _seals)."""
+    if seal is None:
+        seal = _seals(fr, gripper, T_contact[None], inst, sp)[0]
     if not seal.ok:
         return collision.CheckResult(False, seal.reason, {"max_deviation_m": seal.max_deviation_m, "tilt_deg": seal.tilt_deg})
     # the lip lands where the approach axis meets the fitted patch and conforms to it (within the
@@ -269,17 +266,28 @@ def _suction_at(fr: FrameInput, sc, gripper: Suction, T_contact: np.ndarray, ins
     return res
 
 
+def _seals(fr: FrameInput, gripper: Suction, Ts_contact: np.ndarray, inst: InstanceInput, sp: surface.SurfaceParams,
+           points_cam: np.ndarray | None = None, grid: scene_mod.PointGrid | None = None) -> list[surface.SealResult]:
+    """The cup's seal at each contact frame (n,4,4) on the instance's points (default: from its
+    mask; grid: a PointGrid of them)."""
+    if points_cam is None:
+        points_cam, _, _ = instance_points(fr.view, inst.mask, inst.mask_box)
+    return surface.suction_seals(points_cam, Ts_contact, gripper.cup_diameter_m / 2, gripper.seal_tolerance_m,
+                                 gripper.max_tilt_deg, sp, grid=grid)
+
+
 def _aligned(T: np.ndarray, z_cam: np.ndarray, origin_cam: np.ndarray) -> np.ndarray:
     """T turned by the smallest rotation that takes its z axis onto z_cam, moved to origin_cam."""
-    from binpick_cli.geometry import rotations
-
     z0 = T[:3, 2]
     z1 = z_cam / np.linalg.norm(z_cam)
-    axis = np.cross(z0, z1)
-    s, c = np.linalg.norm(axis), float(np.clip(z0 @ z1, -1, 1))
+    v = transforms.cross(z0, z1)
+    s, c = float(np.linalg.norm(v)), float(np.clip(z0 @ z1, -1, 1))
     out = T.copy()
     if s > 1e-12:
-        out[:3, :3] = rotations.matrix_from_axis_angle(axis / s, np.arctan2(s, c)) @ T[:3, :3]
+        # Rodrigues with axis v/s and angle atan2(s, c): R = I + [v]x + [v]x²·(1 - c)/s² (not
+        # 1/(1 + c), which loses every digit near a half turn)
+        V = np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
+        out[:3, :3] = (np.eye(3) + V + (V @ V) * ((1.0 - c) / (s * s))) @ T[:3, :3]
     out[:3, 3] = origin_cam
     return out
 
@@ -392,11 +400,12 @@ def _surface_family(fr: FrameInput, sc, gripper, p: Any, scorer: _Scorer, rng: n
         mesh = None
         # pixel-dense points: small cells, so a crop around the cup visits few beyond its disk
         grid = scene_mod.PointGrid(pts_all, cell_m=0.005) if suction and np.all(np.isfinite(pts_all)) else None
-        for T_surface, k in zip(Ts, src):
+        seals = _seals(fr, gripper, Ts, inst, sp, pts_all, grid) if suction else None
+        for j, (T_surface, k) in enumerate(zip(Ts, src)):
             c = Candidate("surface", gripper.name, T_surface, instance=inst.pose_index)
             out.append(c)
             if kind == "suction":
-                res = _suction_at(fr, sc, gripper, T_surface, inst, cp, sp, points_cam=pts_all, grid=grid)
+                res = _suction_at(fr, sc, gripper, T_surface, inst, cp, sp, seal=seals[j])
                 if not _apply_check(c, res):
                     continue
                 seal = res.seal  # type: ignore[attr-defined]
