@@ -300,3 +300,12 @@ def test_scale_K_matches_resized_pixel_coordinates():
     uv_scaled = camera.project(camera.scale_K(K, sx, sy), pts)
     np.testing.assert_allclose(uv_scaled[:, 0], (uv[:, 0] + 0.5) * sx - 0.5, atol=1e-10)
     np.testing.assert_allclose(uv_scaled[:, 1], (uv[:, 1] + 0.5) * sy - 0.5, atol=1e-10)
+
+
+def test_cross_is_numpys_cross_bit_for_bit():
+    from binpick_cli.geometry.transforms import cross
+
+    rng = np.random.default_rng(0)
+    for sa, sb in [((3,), (3,)), ((50, 3), (50, 3)), ((3,), (40, 3)), ((7, 5, 3), (5, 3)), ((2, 3), (3,))]:
+        a, b = rng.normal(size=sa), rng.normal(size=sb)
+        np.testing.assert_array_equal(cross(a, b), np.cross(a, b))

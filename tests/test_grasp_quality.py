@@ -173,3 +173,18 @@ def test_invalid_model_parameters(kw, field):
     c = np.array([[-0.02, 0, 0], [0.02, 0, 0]])
     with pytest.raises(ValueError, match=field):
         q.wrench_matrix(c, -c / 0.02, np.zeros(3), **args)
+
+
+def test_single_vector_paths_equal_the_array_paths():
+    """Q_align, Q_clear and the unit vectors take plain-float paths for one grasp: the same
+    numbers, bit for bit, as for a batch of one."""
+    rng = np.random.default_rng(4)
+    for _ in range(200):
+        z, n, v = rng.normal(size=(3, 3))
+        wn = rng.uniform()
+        assert q.q_align(z, n, v, wn) == q.q_align(z[None], n[None], v[None], wn)[0]
+        np.testing.assert_array_equal(q._unit(z, "z"), q._unit(z[None], "z")[0])
+        d = float(rng.choice([rng.uniform(-0.01, 0.05), np.inf, np.nan]))
+        assert q.q_clear(d, 0.02) == q.q_clear(np.array([d]), 0.02)[0]
+    with pytest.raises(ValueError, match="non-zero"):
+        q.q_align(np.zeros(3), np.ones(3), np.ones(3))

@@ -301,10 +301,12 @@ def test_suction_seal_matches_the_numpy_reference():
     pts = pts[(np.hypot(pts[:, 0] + 0.02, pts[:, 1] - 0.02) > 0.006) & (pts[:, 1] < 0.03)]  # a hole, an edge
     grid = PointGrid(pts)
     reasons = set()
+    Ts = []
     for k in range(200):
         T = _down((rng.uniform(-0.04, 0.04), rng.uniform(-0.04, 0.04), 0.49))
         axis = np.array([rng.normal(), rng.normal(), 0.0])
         T[:3, :3] = matrix_from_axis_angle(axis / np.linalg.norm(axis), np.deg2rad(rng.uniform(0, 25)))
+        Ts.append(T)
         tol = [TOL, 0.001, 0.004][k % 3]
         a = s.suction_seal(pts, T, CUP_R, tol, TILT, grid=grid if k % 2 else None)
         b = _reference_seal(pts, T, CUP_R, tol, TILT)
@@ -314,6 +316,12 @@ def test_suction_seal_matches_the_numpy_reference():
         np.testing.assert_allclose([a.max_deviation_m, a.tilt_deg], [b.max_deviation_m, b.tilt_deg], rtol=1e-9, atol=1e-12)
         np.testing.assert_allclose(np.r_[a.normal_cam, a.contact_cam], np.r_[b.normal_cam, b.contact_cam], atol=1e-9)
     assert {None, "seal_gap", "seal_uneven", "seal_tilt"} <= reasons, reasons
+    # all grasps in one batch: the same results as one call each
+    for a, T in zip(s.suction_seals(pts, np.array(Ts), CUP_R, TOL, TILT, grid=grid), Ts):
+        b = s.suction_seal(pts, T, CUP_R, TOL, TILT, grid=grid)
+        assert (a.ok, a.reason, a.num_points, a.coverage) == (b.ok, b.reason, b.num_points, b.coverage)
+        np.testing.assert_array_equal(np.r_[a.max_deviation_m, a.tilt_deg, a.normal_cam, a.contact_cam],
+                                      np.r_[b.max_deviation_m, b.tilt_deg, b.normal_cam, b.contact_cam])
 
 
 def test_quantile_is_numpys_linear_quantile():
