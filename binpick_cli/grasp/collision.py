@@ -120,32 +120,39 @@ def _own(x, y, z, lab, dz, target, half_w, m, grasp_depth, x_lo_c, x_hi_c):  # p
 
 
 @numba.njit(cache=True)
-def _jaw_pass1(grid, labels, T, target, g, c):  # pragma: no cover - compiled
+def _jaw_pass1(grid, labels, T, target, g, c, own_grid):  # pragma: no cover - compiled
     """Width, centring and free depth (check_parallel's first pass). g: (max_opening, min_opening,
     finger_length, finger_width, finger_thickness, palm_width, palm_depth, palm_height); c:
-    _kernel_params. Returns (verdict, width,
-    opening, centre_x, depth, x_lo, x_hi, label of the blocking point)."""
+    _kernel_params; own_grid: the PointGrid arrays of the target's points alone (any grid without
+    a target). Returns (verdict, width, opening, centre_x, depth, x_lo, x_hi, label of the
+    blocking point).
+
+    The points are those in the box [±(span + t + m), ±(half_w + m), -L - m .. grasp_depth +
+    tip + m] of the surface frame. With a target, its extremes come from its own grid and the
+    points under the fingers from two crops of the fingers' slots: a tenth of the points of one
+    crop of the whole box, and the same points (in scene order)."""
     L, t, m = g[2], g[4], c[0]
     half_w = g[3] / 2
     span = g[0] / 2 if target == _NO_TARGET else g[0]
     lo = np.array([-span - t - m, -half_w - m, -L - m])
     hi = np.array([span + t + m, half_w + m, c[4] + c[1] + m])
-    idx, q = _crop(grid, T, lo, hi)
-    n = len(idx)
     x_lo, x_hi, found = np.inf, -np.inf, False
-    for i in range(n):
-        x, y, z = q[i, 0], q[i, 1], q[i, 2]
-        lab = labels[idx[i]]
-        if not (abs(y) <= half_w and abs(x) <= span and z <= c[4]):
-            continue
-        if target == _NO_TARGET:
-            ok = z >= -c[7] and z <= c[7] and lab != BIN_WALL
-        else:
-            ok = lab == target
-        if ok:
+    if target == _NO_TARGET:
+        idx, q = _crop(grid, T, lo, hi)
+        for i in range(len(idx)):
+            x, y, z = q[i, 0], q[i, 1], q[i, 2]
+            lab = labels[idx[i]]
+            if (abs(y) <= half_w and abs(x) <= span and z <= c[4] and z >= -c[7] and z <= c[7]
+                    and lab != BIN_WALL):
+                found = True
+                x_lo = min(x_lo, x)
+                x_hi = max(x_hi, x)
+    else:
+        _, q = _crop(own_grid, T, np.array([-span, -half_w, lo[2]]), np.array([span, half_w, c[4]]))
+        for i in range(len(q)):
             found = True
-            x_lo = min(x_lo, x)
-            x_hi = max(x_hi, x)
+            x_lo = min(x_lo, q[i, 0])
+            x_hi = max(x_hi, q[i, 0])
     if not found:
         return _EMPTY, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0
     width = x_hi - x_lo
@@ -156,6 +163,29 @@ def _jaw_pass1(grid, labels, T, target, g, c):  # pragma: no cover - compiled
         return _TOO_NARROW, width, opening, 0.0, 0.0, x_lo, x_hi, 0
     centre_x = 0.5 * (x_lo + x_hi)
     h = opening / 2
+    if target != _NO_TARGET:
+        # the fingers' slots h - m <= |x - centre_x| <= h + t + m within the box, a hair wider (the
+        # exact test below decides), as one crop where they meet
+        eps = 1e-9
+        a_lo, a_hi = max(centre_x + h - m, lo[0]) - eps, min(centre_x + h + t + m, hi[0]) + eps
+        b_lo, b_hi = max(centre_x - h - t - m, lo[0]) - eps, min(centre_x - h + m, hi[0]) + eps
+        zlo = max(0.0, lo[2])
+        if b_hi >= a_lo:
+            idx, q = _crop(grid, T, np.array([b_lo, lo[1], zlo]), np.array([a_hi, hi[1], hi[2]]))
+        else:
+            ia, qa = _crop(grid, T, np.array([a_lo, lo[1], zlo]), np.array([a_hi, hi[1], hi[2]]))
+            ib, qb = _crop(grid, T, np.array([b_lo, lo[1], zlo]), np.array([b_hi, hi[1], hi[2]]))
+            idx = np.concatenate((ia, ib))
+            q = np.concatenate((qa, qb))
+            order = np.argsort(idx)  # scene order, as one crop gives
+            idx, q = idx[order], q[order]
+        # the box's own bounds, exactly
+        keep = np.empty(len(idx), np.bool_)
+        for i in range(len(idx)):
+            keep[i] = (q[i, 0] >= lo[0] and q[i, 0] <= hi[0] and q[i, 1] >= lo[1] and q[i, 1] <= hi[1]
+                       and q[i, 2] >= lo[2] and q[i, 2] <= hi[2])
+        idx, q = idx[keep], q[keep]
+    n = len(idx)
     zs = np.empty(n)
     ks = np.empty(n, np.int64)
     nu = 0
@@ -287,7 +317,9 @@ def check_parallel(scene: GraspScene, gripper: ParallelJaw, T_cam_from_surface: 
     T_s = np.ascontiguousarray(T_cam_from_surface, np.float64)
     if len(grid.points) == 0:
         return CheckResult(False, "empty_grasp", {"what": "no part points between the open fingers"})
-    verdict, width, opening, centre_x, depth, x_lo, x_hi, blocker = _jaw_pass1(grid.arrays, labels, T_s, tgt, g, c)
+    own_grid = grid if target is None else scene.label_grid(tgt)
+    verdict, width, opening, centre_x, depth, x_lo, x_hi, blocker = _jaw_pass1(grid.arrays, labels, T_s, tgt, g, c,
+                                                                               own_grid.arrays)
     if verdict == _EMPTY:
         return CheckResult(False, "empty_grasp", {"what": "no part points between the open fingers"})
     if verdict == _TOO_WIDE:

@@ -66,6 +66,15 @@ class GraspScene:
         grid = PointGrid(self.points_cam, self.cell_m)
         object.__setattr__(self, "points_cam", grid.points)
         object.__setattr__(self, "_grid", grid)
+        object.__setattr__(self, "_label_grids", {})
+
+    def label_grid(self, label: int) -> PointGrid:
+        """A PointGrid of the points of one label alone (made on first use), for the checks that
+        look for a part's own points in a region crowded with others."""
+        grids = self._label_grids  # type: ignore[attr-defined]
+        if label not in grids:
+            grids[label] = PointGrid(self.points_cam[self.labels == label], self.cell_m)
+        return grids[label]
 
     def in_box(self, T_cam_from_x: np.ndarray, lo_x: np.ndarray, hi_x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """The points inside the box [lo_x, hi_x] (3,) of frame x, in frame x (n,3), and their
@@ -305,6 +314,23 @@ def _voxel_means(points, labels, voxel_size_m):  # pragma: no cover - compiled
     return means[:g + 1].copy(), out_labels[:g + 1].copy()
 
 
+@numba.njit(cache=True)
+def _inside_box(pts, T, lo, hi):  # pragma: no cover - compiled
+    """(N,) bool: points (N,3) inside the box [lo, hi] of frame x, T = T_cam_from_x (the same
+    arithmetic as (p - t) @ R, term by term)."""
+    out = np.empty(pts.shape[0], np.bool_)
+    for m in range(pts.shape[0]):
+        d0, d1, d2 = pts[m, 0] - T[0, 3], pts[m, 1] - T[1, 3], pts[m, 2] - T[2, 3]
+        ok = True
+        for a in range(3):
+            v = d0 * T[0, a] + d1 * T[1, a] + d2 * T[2, a]
+            if v < lo[a] or v > hi[a]:
+                ok = False
+                break
+        out[m] = ok
+    return out
+
+
 def build(view: View, labels_hw: np.ndarray, voxel_size_m: float, vertical_cam: np.ndarray,
           wall_points_cam: np.ndarray | None = None,
           roi: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None) -> GraspScene:
@@ -327,9 +353,8 @@ def build(view: View, labels_hw: np.ndarray, voxel_size_m: float, vertical_cam: 
     pts, labels = voxel_downsample(pts, labels, voxel_size_m)
     if roi is not None:
         T, lo, hi = roi
-        d = pts - T[:3, 3]
-        local = d[:, 0:1] * T[0, :3] + d[:, 1:2] * T[1, :3] + d[:, 2:3] * T[2, :3]
-        inside = np.all((local >= lo) & (local <= hi), axis=1)
+        inside = _inside_box(pts, np.ascontiguousarray(T, np.float64), np.asarray(lo, np.float64),
+                             np.asarray(hi, np.float64))
         pts, labels = pts[inside], labels[inside]
     if wall_points_cam is not None and len(wall_points_cam):
         pts = np.concatenate([pts, np.asarray(wall_points_cam, np.float64)])
