@@ -25,7 +25,8 @@ frame is judged the same way (how often the check's verdict holds; --judge-feasi
 
 Speed, on the first 5 frames: rank_grasps.compute_frame per family alone (robotiq_2f85: instance,
 surface with 500 candidates, valley; suction_30mm: instance, surface), inputs built once outside
-the timing; median ms per frame (best of --repeats per frame; a frame that has taken 2 s is not
+the timing (reading the frame, decoding each instance mask and its bounding box:
+rank_grasps.frame_inputs); median ms per frame (best of --repeats per frame; a frame that has taken 2 s is not
 repeated; the scene build every family shares is also timed alone, and each family's time without
 it reported beside), and one forward pass of the default multi-task network (scale n, the dataset's 2
 classes / 4 keypoints, random weights, eval, torch.no_grad, batch 1, 3x320x320, torch's default
@@ -412,15 +413,12 @@ def speed(ds: Path, poses_path: Path, n_frames: int, repeats: int, fwd_repeats: 
     fams: dict = {}
     # the scene every family checks against (labels, de-projection, crop, voxels, bin points): built
     # once per frame whichever families run; reported so a family's own cost can be read apart
-    from binpick_cli.grasp import scene as scene_mod
-
     scene_ms = []
     for fr in frames:
         best = float("inf")
         for _ in range(max(repeats, 1)):
             t0 = time.perf_counter()
-            labels_hw = scene_mod.label_image([inst.mask for inst in fr.instances], fr.view.shape)
-            scene_mod.build(fr.view, labels_hw, p0.voxel_size_m, fr.vertical_cam, fr.wall_points_cam, fr.roi)
+            rank_grasps.frame_scene(fr, p0)
             best = min(best, 1e3 * (time.perf_counter() - t0))
         scene_ms.append(best)
     print(f"scene build     median {statistics.median(scene_ms):8.1f} ms/frame", flush=True)

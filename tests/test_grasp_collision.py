@@ -10,7 +10,7 @@ import pytest
 
 from binpick_cli.grasp import collision
 from binpick_cli.grasp.gripper import ParallelJaw, Primitive, Suction
-from binpick_cli.grasp.scene import BACKGROUND, BIN_WALL, GraspScene, voxel_downsample
+from binpick_cli.grasp.scene import BACKGROUND, BIN_WALL, GraspScene, _crop_any, voxel_downsample
 
 STEP = 0.002
 JAW = ParallelJaw("jaw", max_opening_m=0.085, min_opening_m=0.0, finger_length_m=0.04, finger_width_m=0.02,
@@ -221,6 +221,11 @@ def test_in_box_equals_a_brute_force_crop(seed):
         q, lab = sc.in_box(T, lo, hi)
         np.testing.assert_allclose(q, local[want], atol=1e-12)
         np.testing.assert_array_equal(lab, labels[want])
+        # the unsorted crop: the same points, the same coordinates, in another order
+        idx_any, q_any = _crop_any(sc._grid.arrays, T, lo, hi)
+        order = np.argsort(idx_any)
+        np.testing.assert_array_equal(idx_any[order], want)
+        np.testing.assert_array_equal(q_any[order], q)
 
 
 def test_in_box_of_an_empty_scene():

@@ -25,7 +25,7 @@ import numba
 import numpy as np
 
 from binpick_cli.grasp.gripper import ParallelJaw, Primitive, Suction
-from binpick_cli.grasp.scene import BIN_WALL, GraspScene, _crop
+from binpick_cli.grasp.scene import BIN_WALL, GraspScene, _crop, _crop_any
 
 
 @dataclasses.dataclass(frozen=True)
@@ -148,7 +148,7 @@ def _jaw_pass1(grid, labels, T, target, g, c, own_grid):  # pragma: no cover - c
                 x_lo = min(x_lo, x)
                 x_hi = max(x_hi, x)
     else:
-        _, q = _crop(own_grid, T, np.array([-span, -half_w, lo[2]]), np.array([span, half_w, c[4]]))
+        _, q = _crop_any(own_grid, T, np.array([-span, -half_w, lo[2]]), np.array([span, half_w, c[4]]))
         for i in range(len(q)):
             found = True
             x_lo = min(x_lo, q[i, 0])
@@ -170,15 +170,14 @@ def _jaw_pass1(grid, labels, T, target, g, c, own_grid):  # pragma: no cover - c
         a_lo, a_hi = max(centre_x + h - m, lo[0]) - eps, min(centre_x + h + t + m, hi[0]) + eps
         b_lo, b_hi = max(centre_x - h - t - m, lo[0]) - eps, min(centre_x - h + m, hi[0]) + eps
         zlo = max(0.0, lo[2])
+        # unsorted: the blocking point below is chosen by depth, then scene index
         if b_hi >= a_lo:
-            idx, q = _crop(grid, T, np.array([b_lo, lo[1], zlo]), np.array([a_hi, hi[1], hi[2]]))
+            idx, q = _crop_any(grid, T, np.array([b_lo, lo[1], zlo]), np.array([a_hi, hi[1], hi[2]]))
         else:
-            ia, qa = _crop(grid, T, np.array([a_lo, lo[1], zlo]), np.array([a_hi, hi[1], hi[2]]))
-            ib, qb = _crop(grid, T, np.array([b_lo, lo[1], zlo]), np.array([b_hi, hi[1], hi[2]]))
+            ia, qa = _crop_any(grid, T, np.array([a_lo, lo[1], zlo]), np.array([a_hi, hi[1], hi[2]]))
+            ib, qb = _crop_any(grid, T, np.array([b_lo, lo[1], zlo]), np.array([b_hi, hi[1], hi[2]]))
             idx = np.concatenate((ia, ib))
             q = np.concatenate((qa, qb))
-            order = np.argsort(idx)  # scene order, as one crop gives
-            idx, q = idx[order], q[order]
         # the box's own bounds, exactly
         keep = np.empty(len(idx), np.bool_)
         for i in range(len(idx)):
@@ -201,7 +200,8 @@ def _jaw_pass1(grid, labels, T, target, g, c, own_grid):  # pragma: no cover - c
     blocker = 0
     if nu > 0:
         nth = min(int(c[6]), nu) - 1
-        sel = np.argsort(zs[:nu], kind="mergesort")[nth]
+        by_index = np.argsort(ks[:nu])  # scene order first: the stable sort by depth breaks ties by it
+        sel = by_index[np.argsort(zs[:nu][by_index], kind="mergesort")[nth]]
         blocker = labels[ks[sel]]
         depth = min(depth, zs[sel] - c[1] - _EPS_M)
         if depth < c[5]:
@@ -238,7 +238,8 @@ def _jaw_pass2(grid, labels, T, target, g, c, opening, depth, x_lo_c, x_hi_c):  
     hi[0] = max(box[0, 1, 0], box[1, 1, 0], box[2, 1, 0]) + grow
     hi[1] = max(box[0, 1, 1], box[1, 1, 1], box[2, 1, 1]) + grow
     hi[2] = tip + ref
-    idx, q = _crop(grid, T, lo, hi)
+    # unsorted: everything below is order-free or breaks ties by the scene index
+    idx, q = _crop_any(grid, T, lo, hi)
     n = len(idx)
     own = np.empty(n, np.bool_)
     lab = np.empty(n, np.int64)
@@ -247,16 +248,19 @@ def _jaw_pass2(grid, labels, T, target, g, c, opening, depth, x_lo_c, x_hi_c):  
         own[i] = _own(q[i, 0], q[i, 1], q[i, 2], lab[i], depth, target, half_w, m, c[4], x_lo_c, x_hi_c)
     # the part's points between the fingers (whatever the verdict: the caller may look at them)
     closing = np.empty(n, np.bool_)
-    obj = np.empty((n, 3))
+    obj_at = np.empty(n, np.int64)
     k = 0
     for i in range(n):
         closing[i] = (q[i, 2] >= -L and q[i, 2] <= 0.0 and q[i, 0] >= -h and q[i, 0] <= h
                       and q[i, 1] >= -w and q[i, 1] <= w)
         if closing[i] and ((target != _NO_TARGET and lab[i] == target)
                            or (target == _NO_TARGET and abs(q[i, 2] + depth) <= c[7] and lab[i] != BIN_WALL)):
-            obj[k] = q[i]
+            obj_at[k] = i
             k += 1
-    obj = obj[:k].copy()
+    obj_at = obj_at[:k][np.argsort(idx[obj_at[:k]])]  # in scene order
+    obj = np.empty((k, 3))
+    for j in range(k):
+        obj[j] = q[obj_at[j]]
     min_pts = max(int(c[6]), 1)
     # others against the inflated swept parts (tip_margin under the fingertips), then the
     # target's own points against the bare ones; the first part with enough points inside
@@ -276,7 +280,7 @@ def _jaw_pass2(grid, labels, T, target, g, c, opening, depth, x_lo_c, x_hi_c):  
                               and q[i, 1] >= box[b, 0, 1] - m and q[i, 1] <= box[b, 1, 1] + m)
                 if inside:
                     count += 1
-                    if best < 0 or q[i, 2] < q[best, 2]:
+                    if best < 0 or q[i, 2] < q[best, 2] or (q[i, 2] == q[best, 2] and idx[i] < idx[best]):
                         best = i
             if count >= min_pts:
                 return (_HIT, b, lab[best], q[best, 2] < z_lo[b], q[best].copy(), np.inf, obj)
@@ -285,7 +289,7 @@ def _jaw_pass2(grid, labels, T, target, g, c, opening, depth, x_lo_c, x_hi_c):  
         for i in range(n):
             if closing[i] and not own[i]:
                 count += 1
-                if first < 0:
+                if first < 0 or idx[i] < idx[first]:
                     first = i
         if count >= int(c[6]):
             return (_HIT, 3, lab[first], False, q[first].copy(), np.inf, obj)
@@ -364,7 +368,8 @@ def _cup_check(grid, labels, T, target, g, c):  # pragma: no cover - compiled
     m, pre, ref = c[0], c[2], c[8]
     reach = max(r, rb) + m + ref
     behind = h + bl + pre + m + ref
-    idx, q = _crop(grid, T, np.array([-reach, -reach, -behind]), np.array([reach, reach, tol + m + ref]))
+    # unsorted: everything below is order-free or breaks ties by the scene index
+    idx, q = _crop_any(grid, T, np.array([-reach, -reach, -behind]), np.array([reach, reach, tol + m + ref]))
     n = len(idx)
     lab = np.empty(n, np.int64)
     own = np.empty(n, np.bool_)
@@ -392,7 +397,7 @@ def _cup_check(grid, labels, T, target, g, c):  # pragma: no cover - compiled
                     continue
                 if q[i, 2] >= lo and q[i, 2] <= hi and q[i, 0] ** 2 + q[i, 1] ** 2 <= rr ** 2:
                     count += 1
-                    if best < 0 or q[i, 2] < q[best, 2]:
+                    if best < 0 or q[i, 2] < q[best, 2] or (q[i, 2] == q[best, 2] and idx[i] < idx[best]):
                         best = i
             if count >= min_pts:
                 return 1, b, lab[best], q[best, 2] < z_lo[b], q[best].copy(), np.inf
@@ -402,7 +407,7 @@ def _cup_check(grid, labels, T, target, g, c):  # pragma: no cover - compiled
         for i in range(n):
             if not own[i] and math.hypot(q[i, 0], q[i, 1]) <= r and abs(q[i, 2]) <= tol + m:
                 count += 1
-                if first < 0:
+                if first < 0 or idx[i] < idx[first]:
                     first = i
         if count >= int(c[6]):
             return 1, 2, lab[first], False, q[first].copy(), np.inf

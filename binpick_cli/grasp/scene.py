@@ -152,6 +152,19 @@ def _cell_order(points, lo, cell_m, dims):  # pragma: no cover - compiled
 @numba.njit(cache=True)
 def _crop(grid, T, lo, hi):  # pragma: no cover - compiled
     """PointGrid.crop's kernel (grid: PointGrid.arrays): (indices ascending, points in frame x)."""
+    return _crop_cells(grid, T, lo, hi, True)
+
+
+@numba.njit(cache=True)
+def _crop_any(grid, T, lo, hi):  # pragma: no cover - compiled
+    """_crop in the order the cells are visited (not ascending): for callers whose results do not
+    depend on the order, or that break ties by index; sorting a large crop costs as much as
+    finding it."""
+    return _crop_cells(grid, T, lo, hi, False)
+
+
+@numba.njit(cache=True)
+def _crop_cells(grid, T, lo, hi, ascending):  # pragma: no cover - compiled
     points, by_cell, order, starts, g_lo, dims, cell_m = grid
     R = T[:3, :3]
     c = np.empty(3)
@@ -179,6 +192,7 @@ def _crop(grid, T, lo, hi):  # pragma: no cover - compiled
             if b[2] >= a[2]:
                 cap += starts[base + b[2] + 1] - starts[base + a[2]]
     idx = np.empty(cap, np.int64)
+    qc = np.empty((0 if ascending else cap, 3))
     n = 0
     for i in range(a[0], b[0] + 1):
         for j in range(a[1], b[1] + 1):
@@ -208,7 +222,13 @@ def _crop(grid, T, lo, hi):  # pragma: no cover - compiled
                     if v < lo1 or v > hi1:
                         continue
                     idx[n] = order[m]
+                    if not ascending:
+                        qc[n, 0] = d0 * r00 + d1 * r10 + d2 * r20
+                        qc[n, 1] = v
+                        qc[n, 2] = d0 * r02 + d1 * r12 + d2 * r22
                     n += 1
+    if not ascending:
+        return idx[:n].copy(), qc[:n].copy()
     idx = np.sort(idx[:n])
     q = np.empty((n, 3))
     for m in range(n):

@@ -23,7 +23,7 @@ import numpy as np
 
 from binpick_cli.geometry import transforms
 from binpick_cli.grasp.gripper import _CORNER_BITS, KINDS
-from binpick_cli.grasp.scene import PointGrid, _crop
+from binpick_cli.grasp.scene import PointGrid, _crop_any
 
 
 @dataclasses.dataclass(frozen=True)
@@ -594,7 +594,7 @@ def _seal(grid, T, r, reach, rim_band, sectors, f):  # pragma: no cover - compil
     """suction_seal's figures from the points within r of the approach axis (grasp frame):
     (count, rim coverage, trimmed spread of the cell means, tilt in degrees, the plane's normal
     and the axis' meeting point with it, both in the grasp frame)."""
-    _, q = _crop(grid, T, np.array([-r, -r, -reach]), np.array([r, r, reach]))
+    _, q = _crop_any(grid, T, np.array([-r, -r, -reach]), np.array([r, r, reach]))
     rad = np.empty(len(q))
     keep = np.zeros(len(q), np.bool_)
     for i in range(len(q)):

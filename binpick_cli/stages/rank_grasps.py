@@ -524,11 +524,16 @@ def _rejected_doc(c: Candidate, fr: FrameInput) -> dict:
     return doc
 
 
+def frame_scene(fr: FrameInput, p: Any) -> tuple[np.ndarray, scene_mod.GraspScene]:
+    """The frame's instance labels (H,W) and the scene every family checks against."""
+    labels_hw = scene_mod.label_image([inst.mask for inst in fr.instances], fr.view.shape,
+                                      [inst.mask_box for inst in fr.instances])
+    return labels_hw, scene_mod.build(fr.view, labels_hw, p.voxel_size_m, fr.vertical_cam, fr.wall_points_cam, fr.roi)
+
+
 def compute_frame(fr: FrameInput, gripper, p: Any, seed: int = 0) -> tuple[dict, list[Candidate]]:
     """The grasps.json image record of one frame, and its ranked candidates."""
-    labels_hw = scene_mod.label_image([inst.mask for inst in fr.instances], fr.view.shape,
-                                     [inst.mask_box for inst in fr.instances])
-    sc = scene_mod.build(fr.view, labels_hw, p.voxel_size_m, fr.vertical_cam, fr.wall_points_cam, fr.roi)
+    labels_hw, sc = frame_scene(fr, p)
     scorer = _Scorer(gripper, p)
     rng = np.random.default_rng([seed, int(fr.image["id"])])
     cands: list[Candidate] = []
