@@ -18,6 +18,7 @@ and the free depth under a finger is the `min_collision_points`-th shallowest po
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 from typing import Any
 
@@ -102,11 +103,25 @@ _OK, _EMPTY, _TOO_WIDE, _TOO_NARROW, _BLOCKED, _HIT = range(6)
 _NO_TARGET = np.iinfo(np.int32).min
 
 
+@functools.lru_cache(maxsize=32)  # every candidate of a run asks with the same parameters
 def _kernel_params(p: CheckParams) -> np.ndarray:
-    """The kernels' `c` array: (safety_margin, tip_margin, pre_grasp_distance, finger_clearance,
-    grasp_depth, min_grasp_depth, min_collision_points, top_band, clearance_ref), metres."""
-    return np.array([p.safety_margin_m, p.tip_margin_m, p.pre_grasp_distance_m, p.finger_clearance_m, p.grasp_depth_m,
-                     p.min_grasp_depth_m, p.min_collision_points, p.top_band_m, p.clearance_ref_m])
+    """The kernels' `c` array (read-only): (safety_margin, tip_margin, pre_grasp_distance,
+    finger_clearance, grasp_depth, min_grasp_depth, min_collision_points, top_band,
+    clearance_ref), metres."""
+    c = np.array([p.safety_margin_m, p.tip_margin_m, p.pre_grasp_distance_m, p.finger_clearance_m, p.grasp_depth_m,
+                  p.min_grasp_depth_m, p.min_collision_points, p.top_band_m, p.clearance_ref_m])
+    c.flags.writeable = False
+    return c
+
+
+@functools.lru_cache(maxsize=32)
+def _jaw_params(gripper: ParallelJaw) -> np.ndarray:
+    """The jaw kernels' `g` array (read-only): (max_opening, min_opening, finger_length,
+    finger_width, finger_thickness, palm_width, palm_depth, palm_height), metres."""
+    g = np.array([gripper.max_opening_m, gripper.min_opening_m, gripper.finger_length_m, gripper.finger_width_m,
+                  gripper.finger_thickness_m, gripper.palm_width_m, gripper.palm_depth_m, gripper.palm_height_m])
+    g.flags.writeable = False
+    return g
 
 
 @numba.njit(cache=True)
@@ -313,8 +328,7 @@ def check_parallel(scene: GraspScene, gripper: ParallelJaw, T_cam_from_surface: 
     width and depth from the points around the jaws only (where most candidates end), then the
     collision checks over the whole swept gripper (compiled: numpy's per-call cost dominated)."""
     grid = scene._grid  # type: ignore[attr-defined]
-    g = np.array([gripper.max_opening_m, gripper.min_opening_m, gripper.finger_length_m, gripper.finger_width_m,
-                  gripper.finger_thickness_m, gripper.palm_width_m, gripper.palm_depth_m, gripper.palm_height_m])
+    g = _jaw_params(gripper)
     c = _kernel_params(p)
     tgt = _NO_TARGET if target is None else int(target)
     labels = scene.labels

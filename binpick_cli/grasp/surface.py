@@ -415,6 +415,13 @@ def antipodal_contacts(mesh_scene: ObjectScene, T_cam_from_grasp: np.ndarray, ma
     the part: it is wider than the opening there). Of the valid slices the widest is returned (the
     closing jaws stop at the widest section between them; equal widths: the first listed). None when no slice is valid (nothing
     between the fingers, or wider than the opening)."""
+    return antipodal_contacts_many(mesh_scene, np.asarray(T_cam_from_grasp, dtype=np.float64)[None], max_opening_m,
+                                   depth_offsets_m)[0]
+
+
+def antipodal_contacts_many(mesh_scene: ObjectScene, T_cam_from_grasp: np.ndarray, max_opening_m: float,
+                            depth_offsets_m: tuple[float, ...] = (0.0,)) -> list[AntipodalResult | None]:
+    """`antipodal_contacts` at each of n grasps (n,4,4), all rays cast in one call."""
     if not (np.isfinite(max_opening_m) and max_opening_m > 0):
         raise ValueError("max_opening_m: expected a width > 0 in metres")
     depths = np.asarray(depth_offsets_m, dtype=np.float64).reshape(-1)
@@ -422,13 +429,18 @@ def antipodal_contacts(mesh_scene: ObjectScene, T_cam_from_grasp: np.ndarray, ma
         raise ValueError("depth_offsets_m: expected one or more finite depths in metres")
     import open3d as o3d
 
-    T = np.asarray(T_cam_from_grasp, dtype=np.float64)
-    R, t = T[:3, :3], T[:3, 3]
-    x, z = R[:, 0] / np.linalg.norm(R[:, 0]), R[:, 2]
+    Ts = np.asarray(T_cam_from_grasp, dtype=np.float64).reshape(-1, 4, 4)
+    if len(Ts) == 0:
+        return []
+    x = Ts[:, :3, 0] / np.linalg.norm(Ts[:, :3, 0], axis=1, keepdims=True)  # (n,3)
+    z = Ts[:, :3, 2]
     h = max_opening_m / 2
-    centres = t + depths[:, None] * z  # (k,3)
-    origins = np.concatenate([centres - h * x, centres + h * x])  # finger 1 rows, then finger 2 rows
-    dirs = np.concatenate([np.broadcast_to(x, centres.shape), np.broadcast_to(-x, centres.shape)])
+    k = len(depths)
+    centres = Ts[:, None, :3, 3] + depths[None, :, None] * z[:, None]  # (n,k,3)
+    xk = np.broadcast_to(x[:, None], centres.shape)
+    # per grasp: finger 1 rows, then finger 2 rows
+    origins = np.concatenate([centres - h * xk, centres + h * xk], axis=1).reshape(-1, 3)
+    dirs = np.concatenate([xk, -xk], axis=1).reshape(-1, 3)
     rays = np.concatenate([origins, dirs], axis=1).astype(np.float32)
     hit = mesh_scene.raycasting.cast_rays(o3d.core.Tensor(rays))
     t_hit = hit["t_hit"].numpy().astype(np.float64)
@@ -446,23 +458,27 @@ def antipodal_contacts(mesh_scene: ObjectScene, T_cam_from_grasp: np.ndarray, ma
         t_hit[ok] = t64
         # into the part: the ray enters it at its first hit, so the inward normal goes with the ray
         normals[ok] = np.where((den < 0)[:, None], -nf, nf)
-    k = len(depths)
     ok &= t_hit <= 2 * h + 1e-9
-    best = None
-    for i in range(k):
-        a, b = i, k + i
-        if not (ok[a] and ok[b]):
-            continue
-        p1 = origins[a] + t_hit[a] * x
-        p2 = origins[b] - t_hit[b] * x
-        width = float((p2 - p1) @ x)
-        # a finger ray that starts inside the part first meets the face it leaves by: then both
-        # rays hit the same face and the "width" is 0; no contact pair there
-        if width <= 1e-6 or normals[a] @ x <= 0 or normals[b] @ x >= 0:
-            continue
-        if best is None or width > best.width_m + 1e-9:  # ties (round-off): the first slice listed
-            best = AntipodalResult(np.stack([p1, p2]), np.stack([normals[a], normals[b]]), width, float(depths[i]), x.copy())
-    return best
+    out: list[AntipodalResult | None] = []
+    for g in range(len(Ts)):
+        best = None
+        xg = x[g]
+        for i in range(k):
+            a, b = 2 * k * g + i, 2 * k * g + k + i
+            if not (ok[a] and ok[b]):
+                continue
+            p1 = origins[a] + t_hit[a] * xg
+            p2 = origins[b] - t_hit[b] * xg
+            width = float((p2 - p1) @ xg)
+            # a finger ray that starts inside the part first meets the face it leaves by: then both
+            # rays hit the same face and the "width" is 0; no contact pair there
+            if width <= 1e-6 or normals[a] @ xg <= 0 or normals[b] @ xg >= 0:
+                continue
+            if best is None or width > best.width_m + 1e-9:  # ties (round-off): the first slice listed
+                best = AntipodalResult(np.stack([p1, p2]), np.stack([normals[a], normals[b]]), width, float(depths[i]),
+                                       xg.copy())
+        out.append(best)
+    return out
 
 
 def friction_cone_ok(normals_into: np.ndarray, closing_axis: np.ndarray, mu: float) -> np.ndarray:

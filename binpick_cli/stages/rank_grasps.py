@@ -25,6 +25,7 @@ Parameters are flat: the stage's own, then each component's with its prefix (`ch
 from __future__ import annotations
 
 import dataclasses
+import math
 from pathlib import Path
 from typing import Any, Callable, Iterable, Iterator
 
@@ -397,27 +398,31 @@ def _surface_family(fr: FrameInput, sc, gripper, p: Any, scorer: _Scorer, rng: n
             Ts, _ = surface.lean_from_walls(Ts, *fr.bin_inner, sp.wall_lean_within_m, sp.wall_lean_deg)
         centre, scale = _model_centre_cam(inst)
         mu = scorer.mu(inst.model)
-        mesh = None
         # pixel-dense points: small cells, so a crop around the cup visits few beyond its disk
         grid = scene_mod.PointGrid(pts_all, cell_m=0.005) if suction and np.all(np.isfinite(pts_all)) else None
         seals = _seals(fr, gripper, Ts, inst, sp, pts_all, grid) if suction else None
+        checked = []  # (candidate, check result, normal index) of those that pass the checks
         for j, (T_surface, k) in enumerate(zip(Ts, src)):
             c = Candidate("surface", gripper.name, T_surface, instance=inst.pose_index)
             out.append(c)
             if kind == "suction":
                 res = _suction_at(fr, sc, gripper, T_surface, inst, cp, sp, seal=seals[j])
-                if not _apply_check(c, res):
-                    continue
+            else:
+                res = collision.check_parallel(sc, gripper, T_surface, inst.pose_index + 1, cp)
+            if _apply_check(c, res):
+                checked.append((c, res, k))
+        if kind == "parallel_jaw" and checked:
+            # the jaws' contacts on the model at its pose, every checked grasp's rays in one cast
+            T = inst.T_cam_from_obj
+            mesh = surface.object_scene(inst.model.vertices_m @ T[:3, :3].T + T[:3, 3], inst.model.faces)
+            contacts = surface.antipodal_contacts_many(mesh, np.array([c.T_cam_from_grasp for c, _, _ in checked]),
+                                                       gripper.max_opening_m)
+        for j, (c, res, k) in enumerate(checked):
+            if kind == "suction":
                 seal = res.seal  # type: ignore[attr-defined]
                 Qw = scorer.suction(np.asarray(seal.contact_cam), -np.asarray(seal.normal_cam), centre, scale, mu)
             else:
-                res = collision.check_parallel(sc, gripper, T_surface, inst.pose_index + 1, cp)
-                if not _apply_check(c, res):
-                    continue
-                if mesh is None:
-                    T = inst.T_cam_from_obj
-                    mesh = surface.object_scene(inst.model.vertices_m @ T[:3, :3].T + T[:3, 3], inst.model.faces)
-                ap = surface.antipodal_contacts(mesh, c.T_cam_from_grasp, gripper.max_opening_m)
+                ap = contacts[j]
                 if ap is None:
                     c.reject("no_contact", what="the model at its pose is not between the fingers")
                     continue
@@ -480,10 +485,15 @@ def _instance_doc(fr: FrameInput, index: int | None) -> dict | None:
 
 
 def _plain(v: Any) -> Any:
+    t = type(v)
+    if t is float:  # the common cases first: every rejected candidate's detail passes here
+        return v if math.isfinite(v) else None
+    if t is str or t is int or v is None:
+        return v
     if isinstance(v, np.ndarray):
         return v.tolist()
     if isinstance(v, (np.floating, float)):
-        return float(v) if np.isfinite(v) else None
+        return float(v) if math.isfinite(v) else None
     if isinstance(v, (np.integer,)):
         return int(v)
     if isinstance(v, dict):
