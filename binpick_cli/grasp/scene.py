@@ -165,6 +165,7 @@ def _crop_any(grid, T, lo, hi):  # pragma: no cover - compiled
 
 @numba.njit(cache=True)
 def _crop_cells(grid, T, lo, hi, ascending):  # pragma: no cover - compiled
+    """_crop (ascending) or _crop_any (in cell order, the points transformed as they are found)."""
     points, by_cell, order, starts, g_lo, dims, cell_m = grid
     R = T[:3, :3]
     c = np.empty(3)
