@@ -184,59 +184,47 @@ def _pca_normals(grid, radius_m, max_nn):  # pragma: no cover - compiled
     normals = np.zeros((n, 3))
     r2 = radius_m * radius_m
     reach = int(math.ceil(radius_m / cell_m))
-    near = np.empty((0, 3))  # the neighbours' offsets, only kept where more than max_nn lie in the radius
+    near = np.empty((256, 3))  # the neighbours' offsets d = q - p of one point (grown when full)
     for m in range(n):
         px, py, pz = points[m, 0], points[m, 1], points[m, 2]
         ci = min(int(math.floor((px - g_lo[0]) / cell_m)), dims[0] - 1)
         cj = min(int(math.floor((py - g_lo[1]) / cell_m)), dims[1] - 1)
         ck = min(int(math.floor((pz - g_lo[2]) / cell_m)), dims[2] - 1)
         k0, k1 = max(ck - reach, 0), min(ck + reach, dims[2] - 1)
-        # moments of the offsets d = q - p (small numbers: no cancellation in the covariance)
         cnt = 0
-        sx = sy = sz = sxx = sxy = sxz = syy = syz = szz = 0.0
-        for keep in range(2):
-            if keep == 1:
-                if cnt <= max_nn:
-                    break
-                near = np.empty((cnt, 3))
-                cnt = 0
-            for i in range(max(ci - reach, 0), min(ci + reach, dims[0] - 1) + 1):
-                for j in range(max(cj - reach, 0), min(cj + reach, dims[1] - 1) + 1):
-                    base = (i * dims[1] + j) * dims[2]
-                    for t in range(starts[base + k0], starts[base + k1 + 1]):
-                        dx, dy, dz = by_cell[t, 0] - px, by_cell[t, 1] - py, by_cell[t, 2] - pz
-                        if dx * dx + dy * dy + dz * dz < r2:
-                            if keep == 1:
-                                near[cnt, 0], near[cnt, 1], near[cnt, 2] = dx, dy, dz
-                            else:
-                                sx += dx
-                                sy += dy
-                                sz += dz
-                                sxx += dx * dx
-                                sxy += dx * dy
-                                sxz += dx * dz
-                                syy += dy * dy
-                                syz += dy * dz
-                                szz += dz * dz
-                            cnt += 1
-        if cnt > max_nn:  # the max_nn nearest only
-            nearest = np.argsort(near[:, 0] ** 2 + near[:, 1] ** 2 + near[:, 2] ** 2)[:max_nn]
-            cnt = max_nn
-            sx = sy = sz = sxx = sxy = sxz = syy = syz = szz = 0.0
-            for t in nearest:
-                dx, dy, dz = near[t, 0], near[t, 1], near[t, 2]
-                sx += dx
-                sy += dy
-                sz += dz
-                sxx += dx * dx
-                sxy += dx * dy
-                sxz += dx * dz
-                syy += dy * dy
-                syz += dy * dz
-                szz += dz * dz
+        for i in range(max(ci - reach, 0), min(ci + reach, dims[0] - 1) + 1):
+            for j in range(max(cj - reach, 0), min(cj + reach, dims[1] - 1) + 1):
+                base = (i * dims[1] + j) * dims[2]
+                for t in range(starts[base + k0], starts[base + k1 + 1]):
+                    dx, dy, dz = by_cell[t, 0] - px, by_cell[t, 1] - py, by_cell[t, 2] - pz
+                    if dx * dx + dy * dy + dz * dz < r2:
+                        if cnt == near.shape[0]:
+                            grown = np.empty((2 * cnt, 3))
+                            grown[:cnt] = near
+                            near = grown
+                        near[cnt, 0], near[cnt, 1], near[cnt, 2] = dx, dy, dz
+                        cnt += 1
         if cnt < 3:
             normals[m, 2] = -1.0  # the optical axis, towards the camera
             continue
+        if cnt > max_nn:  # the max_nn nearest only
+            sel = np.argsort(near[:cnt, 0] ** 2 + near[:cnt, 1] ** 2 + near[:cnt, 2] ** 2)[:max_nn]
+        else:
+            sel = np.arange(cnt)
+        # moments of the offsets (small numbers: no cancellation in the covariance)
+        sx = sy = sz = sxx = sxy = sxz = syy = syz = szz = 0.0
+        for t in sel:
+            dx, dy, dz = near[t, 0], near[t, 1], near[t, 2]
+            sx += dx
+            sy += dy
+            sz += dz
+            sxx += dx * dx
+            sxy += dx * dy
+            sxz += dx * dz
+            syy += dy * dy
+            syz += dy * dz
+            szz += dz * dz
+        cnt = len(sel)
         mx, my, mz = sx / cnt, sy / cnt, sz / cnt
         e0, e1, e2 = _smallest_eigenvector(sxx / cnt - mx * mx, sxy / cnt - mx * my, sxz / cnt - mx * mz,
                                            syy / cnt - my * my, syz / cnt - my * mz, szz / cnt - mz * mz)
