@@ -553,3 +553,30 @@ def test_label_image_and_instance_points_on_the_mask_boxes():
     for m, b in zip(masks, boxes):
         for a, w in zip(instance_points(view, m, b), instance_points(view, m)):
             np.testing.assert_array_equal(a, w)
+
+
+def test_ties_go_to_the_lowest_scene_index():
+    """Points at exactly the same depth, of different labels: the blocking point under a finger and
+    the point a collision reports are the first of them in scene order, wherever the unsorted crops
+    find them."""
+    p1 = dataclasses.replace(P, min_collision_points=1)
+    # two single points of labels 2 and 3 side by side under the +y finger, 2 mm below the top
+    a, b = np.array([[0.0, 0.0255, 0.772]]), np.array([[0.0005, 0.0255, 0.772]])
+    for first, second, want in ((a, b, "instance 1"), (b, a, "instance 1")):
+        res = collision.check_parallel(box_scene(extra=[(first, 2), (second, 3)]), JAW,
+                                       frame([0.0, 0.0, 0.77], (0, 1, 0)), 1, p1)
+        assert res.reason == "fingers_blocked" and res.detail["with"] == want, res.detail
+    # two points of labels 2 and 3 at the same depth inside the palm (its width runs along y here)
+    pa, pb = np.array([[0.0, 0.05, 0.70]]), np.array([[0.0, -0.05, 0.70]])
+    for first, second, want, at_x in ((2, 3, "instance 1", 0.05), (3, 2, "instance 2", 0.05)):
+        res = collision.check_parallel(box_scene(extra=[(pa, first), (pb, second)]), JAW,
+                                       frame([0.0, 0.0, 0.77], (0, 1, 0)), 1, p1)
+        assert res.reason == "collision" and res.detail["part"] == "palm", res.detail
+        assert res.detail["with"] == want and res.detail["point_grasp_m"][0] == pytest.approx(at_x)
+
+
+def test_a_target_without_points_is_an_empty_grasp():
+    sc = box_scene()
+    assert len(sc.label_grid(7).points) == 0
+    res = collision.check_parallel(sc, JAW, frame([0.0, 0.0, 0.77], (0, 1, 0)), 7, P)
+    assert not res.ok and res.reason == "empty_grasp"

@@ -149,3 +149,4 @@ def test_silhouette_equals_counting_covered_sub_pixels(pack, f):
         count = canvas.reshape(h, f, w, f).sum(axis=(1, 3))
         assert np.array_equal(E, 2 * count >= f * f)
         assert 0 < E.sum() < E.size
+

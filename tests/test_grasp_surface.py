@@ -218,6 +218,54 @@ def test_antipodal_contacts_miss_too_wide_and_depths():
     assert res.width_m == pytest.approx(0.040, abs=1e-12)
 
 
+def test_antipodal_contacts_many_equal_one_call_each():
+    """All grasps' rays in one cast: per grasp the result of its own call, misses included."""
+    T_obj, scene = _posed_box(np.random.default_rng(6))
+    rng = np.random.default_rng(7)
+    Gs = []
+    for _ in range(40):
+        G = _grasp(T_obj, rng.uniform(-0.03, 0.03, 3))
+        G[:3, :3] = G[:3, :3] @ matrix_from_axis_angle(rng.normal(size=3), rng.uniform(0, 0.6))
+        Gs.append(G)
+    for depths in ((0.0,), (0.0, 0.01, -0.005)):
+        many = s.antipodal_contacts_many(scene, np.array(Gs), 0.085, depths)
+        assert sum(r is None for r in many) not in (0, len(Gs))
+        for r, G in zip(many, Gs):
+            one = s.antipodal_contacts(scene, G, 0.085, depths)
+            assert (r is None) == (one is None)
+            if r is not None:
+                np.testing.assert_array_equal(np.r_[r.contacts_cam.ravel(), r.normals_into.ravel(), r.width_m,
+                                                    r.depth_m], np.r_[one.contacts_cam.ravel(),
+                                                                      one.normals_into.ravel(), one.width_m, one.depth_m])
+    assert s.antipodal_contacts_many(scene, np.zeros((0, 4, 4)), 0.085) == []
+
+
+def test_smallest_eigenvector_of_degenerate_matrices():
+    """Closed-form eigenvector of the smallest eigenvalue: random, double, triple, rank-deficient
+    and (numerically) scalar matrices, against numpy's eigh."""
+    rng = np.random.default_rng(8)
+    for k in range(3000):
+        Q = matrix_from_axis_angle(rng.normal(size=3), rng.uniform(0, np.pi))
+        lam = np.sort(rng.uniform(0, 1, 3))
+        if k % 4 == 1:
+            lam[1] = lam[2]  # the larger two equal: the smallest is isolated
+        elif k % 4 == 2:
+            lam[1] = lam[0]  # the smaller two equal (points on a line): any vector orthogonal to the third
+        elif k % 4 == 3:
+            lam[0] = 0.0  # a plane through the points
+        A = Q @ np.diag(lam) @ Q.T * 10.0 ** rng.uniform(-8, 2)
+        e = np.array(s._smallest_eigenvector(A[0, 0], A[0, 1], A[0, 2], A[1, 1], A[1, 2], A[2, 2]))
+        assert np.linalg.norm(e) == pytest.approx(1.0, abs=1e-12)
+        w, V = np.linalg.eigh(A)
+        # the Rayleigh quotient reaches the smallest eigenvalue
+        assert e @ A @ e == pytest.approx(w[0], abs=1e-9 * max(abs(w[-1]), 1e-300))
+    for args in ((1, 1e-100, 0, 1, 0, 1), (1, 1e-110, 1e-110, 1, 1e-110, 1), (0, 0, 0, 0, 0, 0), (2, 0, 0, 1, 0, 3),
+                 (5, 0, 0, 5, 0, 5)):
+        e = np.array(s._smallest_eigenvector(*args))
+        assert np.linalg.norm(e) == pytest.approx(1.0)
+    assert s._smallest_eigenvector(2, 0, 0, 1, 0, 3) == (0.0, 1.0, 0.0)
+
+
 def test_friction_cone_ok():
     axis = np.array([1.0, 0.0, 0.0])
     a = np.deg2rad([0.0, 25.0, 28.0])

@@ -143,9 +143,10 @@ def _jaw_pass1(grid, labels, T, target, g, c, own_grid):  # pragma: no cover - c
     blocking point).
 
     The points are those in the box [±(span + t + m), ±(half_w + m), -L - m .. grasp_depth +
-    tip + m] of the surface frame. With a target, its extremes come from its own grid and the
-    points under the fingers from two crops of the fingers' slots: a tenth of the points of one
-    crop of the whole box, and the same points (in scene order)."""
+    tip + m] of the surface frame. With a target, its extremes come from its own grid, and the
+    points under the fingers from crops of the two finger slots alone (about a tenth of the
+    points of the whole box; the same points, and ties broken by scene index as the box's
+    ascending crop did)."""
     L, t, m = g[2], g[4], c[0]
     half_w = g[3] / 2
     span = g[0] / 2 if target == _NO_TARGET else g[0]

@@ -249,7 +249,7 @@ def label_image(masks: list[np.ndarray], shape: tuple[int, int],
     labels = np.zeros(shape, np.int32)
     for i in range(len(masks) - 1, -1, -1):
         r0, r1, c0, c1 = boxes[i] if boxes is not None else (0, shape[0], 0, shape[1])
-        labels[r0:r1, c0:c1][np.asarray(masks[i][r0:r1, c0:c1], bool)] = i + 1
+        labels[r0:r1, c0:c1][np.asarray(masks[i], bool)[r0:r1, c0:c1]] = i + 1
     return labels
 
 

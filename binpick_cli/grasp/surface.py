@@ -95,13 +95,14 @@ def point_normals(points_cam: np.ndarray, radius_m: float, max_nn: int = 80) -> 
     itself included; at most the max_nn nearest), as open3d's hybrid-search `estimate_normals`
     fits them; a point with fewer than 3 neighbours gets the optical axis. Fitting over a
     centimetre averages the depth noise that makes one-pixel differences of the depth map
-    scatter by tens of degrees on a real sensor."""
+    scatter by tens of degrees on a real sensor. ValueError for non-finite points, radius_m <= 0
+    or max_nn < 3."""
     pts = np.ascontiguousarray(points_cam, dtype=np.float64).reshape(-1, 3)
     if len(pts) < 3:
         return np.zeros_like(pts)
     if not (np.isfinite(radius_m) and radius_m > 0) or max_nn < 3:
         raise ValueError("radius_m: expected a length > 0 in metres (max_nn: at least 3)")
-    # cells of the radius: a point's neighbours lie in the 27 cells around its own
+    # cells of half the radius: a point's neighbours lie in the 5 x 5 x 5 cells around its own
     grid = PointGrid(pts, cell_m=float(radius_m) / 2)
     return _pca_normals(grid.arrays, float(radius_m), int(max_nn))
 
@@ -123,12 +124,12 @@ def _smallest_eigenvector(a00, a01, a02, a11, a12, a22):  # pragma: no cover - c
     a00, a01, a02, a11, a12, a22 = a00 / scale, a01 / scale, a02 / scale, a11 / scale, a12 / scale, a22 / scale
     off = a01 * a01 + a02 * a02 + a12 * a12
     if off == 0.0:  # diagonal: the axis of the smallest entry
-        if a00 <= a11 and a00 <= a22:
-            return 1.0, 0.0, 0.0
-        return (0.0, 1.0, 0.0) if a11 <= a22 else (0.0, 0.0, 1.0)
+        return _diagonal_axis(a00, a11, a22)
     q = (a00 + a11 + a22) / 3.0
     b00, b11, b22 = a00 - q, a11 - q, a22 - q
     pp = math.sqrt((b00 * b00 + b11 * b11 + b22 * b22 + 2.0 * off) / 6.0)
+    if not pp ** 3 > 0:  # λ·I up to round-off (pp³ underflows): every direction is as good
+        return _diagonal_axis(a00, a11, a22)
     det = (b00 * (b11 * b22 - a12 * a12) - a01 * (a01 * b22 - a12 * a02) + a02 * (a01 * a12 - b11 * a02)) / (pp ** 3)
     half = min(max(0.5 * det, -1.0), 1.0)
     phi = math.acos(half) / 3.0
@@ -148,6 +149,8 @@ def _smallest_eigenvector(a00, a01, a02, a11, a12, a22):  # pragma: no cover - c
         e0, e1, e2, d = y0, y1, y2, dy
     else:
         e0, e1, e2, d = z0, z1, z2, dz
+    if not d > 0:  # the rows of A - λI are parallel up to round-off: A is λ·I to working precision
+        return _diagonal_axis(a00, a11, a22)
     d = math.sqrt(d)
     e0, e1, e2 = e0 / d, e1 / d, e2 / d
     if half < 0:
@@ -173,12 +176,23 @@ def _smallest_eigenvector(a00, a01, a02, a11, a12, a22):  # pragma: no cover - c
         x, y = (m11, -m01) if max(abs(m11), abs(m01)) > 0 else (1.0, 0.0)
     w0, w1, w2 = x * u0 + y * v0, x * u1 + y * v1, x * u2 + y * v2
     d = math.sqrt(w0 * w0 + w1 * w1 + w2 * w2)
+    if not d > 0:
+        w0, w1, w2, d = u0, u1, u2, 1.0
     return _cross(e0, e1, e2, w0 / d, w1 / d, w2 / d)
 
 
 @numba.njit(cache=True)
+def _diagonal_axis(a00, a11, a22):  # pragma: no cover - compiled
+    """The coordinate axis of the smallest diagonal entry (the first on ties)."""
+    if a00 <= a11 and a00 <= a22:
+        return 1.0, 0.0, 0.0
+    return (0.0, 1.0, 0.0) if a11 <= a22 else (0.0, 0.0, 1.0)
+
+
+@numba.njit(cache=True)
 def _pca_normals(grid, radius_m, max_nn):  # pragma: no cover - compiled
-    """point_normals' kernel over a PointGrid's arrays with cells of at least radius_m."""
+    """point_normals' kernel over a PointGrid's arrays (any cell size: the cells within
+    ceil(radius_m / cell) of a point's own are searched)."""
     points, by_cell, order, starts, g_lo, dims, cell_m = grid
     n = points.shape[0]
     normals = np.zeros((n, 3))
@@ -556,8 +570,9 @@ def suction_seals(points_cam: np.ndarray, T_cam_from_grasp: np.ndarray, cup_radi
     n, coverage, spread, tilt, normal, contact = _seals(
         grid.arrays, Ts, float(cup_radius_m), reach, float(p.seal_rim_band), int(p.seal_sectors),
         float(p.seal_outlier_fraction))
-    normal_cam = np.einsum("kij,kj->ki", Ts[:, :3, :3], normal)
-    contact_cam = np.einsum("kij,kj->ki", Ts[:, :3, :3], contact) + Ts[:, :3, 3]
+    # batched R @ v (the arithmetic of one 3x3 @ 3 product; einsum's differs in the last bit)
+    normal_cam = (Ts[:, :3, :3] @ normal[..., None])[..., 0]
+    contact_cam = (Ts[:, :3, :3] @ contact[..., None])[..., 0] + Ts[:, :3, 3]
     out = []
     for k in range(len(Ts)):
         if n[k] < 3:
