@@ -26,7 +26,7 @@ import numba
 import numpy as np
 
 from binpick_cli.grasp.gripper import ParallelJaw, Primitive, Suction
-from binpick_cli.grasp.scene import BIN_WALL, GraspScene, _crop, _crop_any
+from binpick_cli.grasp.scene import BIN_WALL, GraspScene, _crop_any
 
 
 @dataclasses.dataclass(frozen=True)
@@ -154,7 +154,8 @@ def _jaw_pass1(grid, labels, T, target, g, c, own_grid):  # pragma: no cover - c
     hi = np.array([span + t + m, half_w + m, c[4] + c[1] + m])
     x_lo, x_hi, found = np.inf, -np.inf, False
     if target == _NO_TARGET:
-        idx, q = _crop(grid, T, lo, hi)
+        # unsorted: the extremes are order-free and the blocking point below breaks ties by index
+        idx, q = _crop_any(grid, T, lo, hi)
         for i in range(len(idx)):
             x, y, z = q[i, 0], q[i, 1], q[i, 2]
             lab = labels[idx[i]]

@@ -154,6 +154,7 @@ class _Scorer:
 
     def __init__(self, gripper, p: Any):
         self.gripper, self.p = gripper, p
+        self.clearance_ref_m = group(p, "check_").clearance_ref_m  # once: align_clear runs per candidate
 
     def mu(self, model: object_model.ObjectModel | None) -> float:
         if self.p.friction_mu > 0:
@@ -180,9 +181,8 @@ class _Scorer:
                                                               p.cone_edges))
 
     def align_clear(self, T: np.ndarray, normal_cam: np.ndarray, vertical_cam: np.ndarray, clearance_m: float) -> dict:
-        cp = group(self.p, "check_")
         return {"Q_align": quality.q_align(T[:3, 2], normal_cam, vertical_cam, self.p.align_w_normal),
-                "Q_clear": quality.q_clear(clearance_m, cp.clearance_ref_m)}
+                "Q_clear": quality.q_clear(clearance_m, self.clearance_ref_m)}
 
 
 def _apply_check(c: Candidate, res: collision.CheckResult) -> bool:
