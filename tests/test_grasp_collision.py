@@ -312,7 +312,7 @@ def _reference_check_parallel(scene, gripper, T_cam_from_surface, target, p):
             hit = {"part": "closing_region", "with": scene.label_name(int(labels[k])), "phase": "grasp",
                    "point_grasp_m": [float(v) for v in pts[k]]}
     if hit is None:
-        hit = collision._out_of_view(scene, T_grasp, prims[:2])
+        hit = _out_of_view(scene, T_grasp, prims[:2])
     res = collision.CheckResult(hit is None, None if hit is None else hit.pop("reason", "collision"), hit or {}, T_grasp,
                       collision.pregrasp(T_grasp, p.pre_grasp_distance_m), width, opening)
     res.surface_point_cam = T_grasp[:3, 3] - T_grasp[:3, 2] * depth
@@ -332,6 +332,38 @@ def _reference_check_parallel(scene, gripper, T_cam_from_surface, target, p):
         return collision.CheckResult(False, "empty_grasp", {"what": "no part points between the fingers at the grasp"},
                            T_grasp, res.T_cam_from_pregrasp, width, opening)
     return res
+
+
+@pytest.mark.parametrize("closing, part", [((1.0, 0.0, 0.0), "finger_2"), ((-1.0, 0.0, 0.0), "finger_1")])
+def test_a_finger_beyond_the_image_is_out_of_view(closing, part):
+    """The image ends at x = 0 on the right: the finger on the +x side is out of view, the space
+    there unknown; with the whole box in view the same grasp is fine."""
+    sc = box_scene()
+    T = frame([0.0, 0.0, 0.77], closing)
+    assert collision.check_parallel(sc, JAW, T, 1, P).ok
+    K = np.array([[600.0, 0.0, 320.0], [0.0, 600.0, 240.0], [0.0, 0.0, 1.0]])
+    cut = GraspScene(sc.points_cam, sc.labels, sc.vertical_cam, K=K, image_shape=(480, 320))
+    res = collision.check_parallel(cut, JAW, T, 1, P)
+    assert (res.ok, res.reason, res.detail) == (False, "out_of_view", {"part": part})
+    wide = GraspScene(sc.points_cam, sc.labels, sc.vertical_cam, K=K, image_shape=(480, 640))
+    assert collision.check_parallel(wide, JAW, T, 1, P).ok
+
+
+def _out_of_view(scene, T, prims):
+    """The numpy out-of-view test the kernels replaced: an `out_of_view` rejection naming the first
+    primitive one of whose box corners projects outside the image or lies behind the camera."""
+    if scene.K is None or scene.image_shape is None:
+        return None
+    for prim in prims:
+        c = prim.corners() @ T[:3, :3].T + T[:3, 3]
+        front = c[:, 2] > 1e-3
+        c[:, 2] = np.where(front, c[:, 2], 1.0)
+        uvw = c @ np.asarray(scene.K, np.float64).T
+        u, v = uvw[:, 0] / uvw[:, 2], uvw[:, 1] / uvw[:, 2]
+        h, w = scene.image_shape
+        if not np.all(front & (u >= -0.5) & (u <= w - 0.5) & (v >= -0.5) & (v <= h - 0.5)):
+            return {"reason": "out_of_view", "part": prim.name}
+    return None
 
 
 def _first_hit(prims, pts, labels, scene,
@@ -381,7 +413,7 @@ def _reference_check_suction(scene, gripper, T_cam_from_contact, seal_tolerance_
             hit = {"part": "cup_lip", "with": scene.label_name(int(labels[k])), "phase": "grasp",
                    "point_grasp_m": [float(v) for v in pts[k]]}
     if hit is None:
-        hit = collision._out_of_view(scene, T_cam_from_contact, [cup])
+        hit = _out_of_view(scene, T_cam_from_contact, [cup])
     res = collision.CheckResult(hit is None, None if hit is None else hit.pop("reason", "collision"), hit or {},
                       T_cam_from_contact.copy(), collision.pregrasp(T_cam_from_contact, p.pre_grasp_distance_m))
     res.surface_point_cam = T_cam_from_contact[:3, 3].copy()
@@ -406,12 +438,22 @@ def _cluttered_scene(rng):
     return GraspScene(pts, sc.labels, sc.vertical_cam)
 
 
+def _cut_by_the_image(sc, right_only=False):
+    """The scene seen by a camera whose image is a band |x| <~ 0.02 m wide at the fingers' top
+    (right_only: ends at x ~ 0 on the right, reaches far to the left), so that the grasps that
+    pass every other test are out of view (finger_1 first, or finger_2 alone)."""
+    cx, w = (120.0, 120) if right_only else (15.0, 30)
+    K = np.array([[600.0, 0.0, cx], [0.0, 600.0, 90.0], [0.0, 0.0, 1.0]])
+    return GraspScene(sc.points_cam, sc.labels, sc.vertical_cam, K=K, image_shape=(180, w))
+
+
 @pytest.mark.parametrize("seed", range(4))
 def test_check_parallel_matches_the_numpy_reference(seed):
     from binpick_cli.geometry import rotations
 
     rng = np.random.default_rng(seed)
     sc = _cluttered_scene(rng)
+    scenes = (sc, _cut_by_the_image(sc), _cut_by_the_image(sc, right_only=True))
     params = [P, collision.CheckParams(min_collision_points=1, safety_margin_m=0.003),
               collision.CheckParams(grasp_depth_m=0.03, top_band_m=0.02)]
     reasons = set()
@@ -422,22 +464,23 @@ def test_check_parallel_matches_the_numpy_reference(seed):
             @ rotations.matrix_from_axis_angle(np.array([0.0, 0.0, 1.0]), rng.uniform(0, np.pi))
         target = None if rng.random() < 0.3 else 1
         p = params[int(rng.integers(len(params)))]
-        a, b = collision.check_parallel(sc, JAW, T, target, p), _reference_check_parallel(sc, JAW, T, target, p)
-        reasons.add(a.reason)
-        assert (a.ok, a.reason, sorted(a.detail)) == (b.ok, b.reason, sorted(b.detail))
-        for key, va in a.detail.items():  # the oracle transforms by matmul: the last bits may differ
-            if isinstance(va, str):
-                assert va == b.detail[key], key
-            else:
-                np.testing.assert_allclose(va, b.detail[key], rtol=0, atol=1e-12, err_msg=key)
-        for f in ("T_cam_from_grasp", "T_cam_from_pregrasp", "width_m", "opening_m", "clearance_m",
-                  "object_points_grasp", "surface_point_cam"):
-            va, vb = getattr(a, f), getattr(b, f)
-            if va is None or vb is None:
-                assert va is None and vb is None, f
-            else:
-                np.testing.assert_allclose(va, vb, rtol=0, atol=1e-12, err_msg=f)
-    assert {None, "collision", "fingers_blocked", "empty_grasp"} <= reasons, reasons
+        for s in scenes:
+            a, b = collision.check_parallel(s, JAW, T, target, p), _reference_check_parallel(s, JAW, T, target, p)
+            reasons.add(a.reason)
+            assert (a.ok, a.reason, sorted(a.detail)) == (b.ok, b.reason, sorted(b.detail))
+            for key, va in a.detail.items():  # the oracle transforms by matmul: the last bits may differ
+                if isinstance(va, str):
+                    assert va == b.detail[key], key
+                else:
+                    np.testing.assert_allclose(va, b.detail[key], rtol=0, atol=1e-12, err_msg=key)
+            for f in ("T_cam_from_grasp", "T_cam_from_pregrasp", "width_m", "opening_m", "clearance_m",
+                      "object_points_grasp", "surface_point_cam"):
+                va, vb = getattr(a, f), getattr(b, f)
+                if va is None or vb is None:
+                    assert va is None and vb is None, f
+                else:
+                    np.testing.assert_allclose(va, vb, rtol=0, atol=1e-12, err_msg=f)
+    assert {None, "collision", "fingers_blocked", "empty_grasp", "out_of_view"} <= reasons, reasons
 
 
 def test_check_suction_matches_the_numpy_reference():
@@ -447,24 +490,26 @@ def test_check_suction_matches_the_numpy_reference():
     reasons = set()
     for k in range(450):
         if k % 150 == 0:
-            sc = _cluttered_scene(rng)
+            scenes = (_cluttered_scene(rng),)
+            scenes += (_cut_by_the_image(scenes[0]),)
         T = frame([*rng.uniform(-0.06, 0.06, size=2), rng.uniform(0.766, 0.774)])
         tilt = rng.normal(size=3)
         T[:3, :3] = rotations.matrix_from_axis_angle(tilt / np.linalg.norm(tilt), np.deg2rad(rng.uniform(0, 20)))
         target = None if rng.random() < 0.3 else 1
         p = [P, collision.CheckParams(min_collision_points=1)][int(rng.integers(2))]
-        a = collision.check_suction(sc, CUP, T, CUP.seal_tolerance_m, p, target)
-        b = _reference_check_suction(sc, CUP, T, CUP.seal_tolerance_m, p, target)
-        reasons.add((a.reason, a.detail.get("part")))
-        assert (a.ok, a.reason, sorted(a.detail)) == (b.ok, b.reason, sorted(b.detail))
-        for key, va in a.detail.items():
-            if isinstance(va, str):
-                assert va == b.detail[key], key
-            else:
-                np.testing.assert_allclose(va, b.detail[key], rtol=0, atol=1e-12, err_msg=key)
-        np.testing.assert_allclose(a.clearance_m, b.clearance_m, rtol=0, atol=1e-12)
-        np.testing.assert_array_equal(a.T_cam_from_pregrasp, b.T_cam_from_pregrasp)
-    assert {(None, None), ("collision", "cup"), ("collision", "cup_lip")} <= reasons, reasons
+        for sc in scenes:
+            a = collision.check_suction(sc, CUP, T, CUP.seal_tolerance_m, p, target)
+            b = _reference_check_suction(sc, CUP, T, CUP.seal_tolerance_m, p, target)
+            reasons.add((a.reason, a.detail.get("part")))
+            assert (a.ok, a.reason, sorted(a.detail)) == (b.ok, b.reason, sorted(b.detail))
+            for key, va in a.detail.items():
+                if isinstance(va, str):
+                    assert va == b.detail[key], key
+                else:
+                    np.testing.assert_allclose(va, b.detail[key], rtol=0, atol=1e-12, err_msg=key)
+            np.testing.assert_allclose(a.clearance_m, b.clearance_m, rtol=0, atol=1e-12)
+            np.testing.assert_array_equal(a.T_cam_from_pregrasp, b.T_cam_from_pregrasp)
+    assert {(None, None), ("collision", "cup"), ("collision", "cup_lip"), ("out_of_view", "cup")} <= reasons, reasons
 
 
 def test_point_grid_of_far_flung_points_stays_small_and_exact():
@@ -580,3 +625,33 @@ def test_a_target_without_points_is_an_empty_grasp():
     assert len(sc.label_grid(7).points) == 0
     res = collision.check_parallel(sc, JAW, frame([0.0, 0.0, 0.77], (0, 1, 0)), 7, P)
     assert not res.ok and res.reason == "empty_grasp"
+
+
+def test_batched_checks_equal_one_at_a_time():
+    """check_parallel_many / check_suction_many over a batch give, candidate for candidate, what
+    one call each gives (the batch shares one compiled loop and its output buffers)."""
+    from binpick_cli.geometry import rotations
+
+    rng = np.random.default_rng(7)
+    sc = _cut_by_the_image(_cluttered_scene(rng), right_only=True)
+    Ts = []
+    for _ in range(120):
+        T = frame([*rng.uniform(-0.06, 0.06, size=2), rng.uniform(0.765, 0.775)])
+        T[:3, :3] = rotations.matrix_from_axis_angle(np.array([0.0, 0.0, 1.0]), rng.uniform(0, np.pi))
+        Ts.append(T)
+    Ts = np.array(Ts)
+    for target in (1, None):
+        many = collision.check_parallel_many(sc, JAW, Ts, target, P)
+        cups = collision.check_suction_many(sc, CUP, Ts, CUP.seal_tolerance_m, P, target)
+        assert len({r.reason for r in many}) >= 3 and len({r.reason for r in cups}) >= 2
+        for T, a, c in zip(Ts, many, cups):
+            for x, y in ((a, collision.check_parallel(sc, JAW, T, target, P)),
+                         (c, collision.check_suction(sc, CUP, T, CUP.seal_tolerance_m, P, target))):
+                assert (x.ok, x.reason, x.detail) == (y.ok, y.reason, y.detail)
+                for f in ("T_cam_from_grasp", "T_cam_from_pregrasp", "width_m", "opening_m", "clearance_m",
+                          "object_points_grasp", "surface_point_cam"):
+                    va, vb = getattr(x, f), getattr(y, f)
+                    assert (va is None) == (vb is None), f
+                    if va is not None:
+                        np.testing.assert_array_equal(va, vb, err_msg=f)
+    assert collision.check_parallel_many(sc, JAW, np.zeros((0, 4, 4)), 1, P) == []

@@ -188,3 +188,30 @@ def test_single_vector_paths_equal_the_array_paths():
         assert q.q_clear(d, 0.02) == q.q_clear(np.array([d]), 0.02)[0]
     with pytest.raises(ValueError, match="non-zero"):
         q.q_align(np.zeros(3), np.ones(3), np.ones(3))
+
+
+def test_stacked_suction_matrices_and_sigmas_equal_one_at_a_time():
+    """k cups in one call: each matrix that of its own call (tangent basis, cone edges and
+    moments per cup), and σ_min / Q_wrench of a stack those of each matrix."""
+    rng = np.random.default_rng(5)
+    contacts = rng.normal(scale=0.02, size=(40, 3))
+    normals = rng.normal(size=(40, 3))
+    normals[0] = [0.95, 0.1, 0.0]  # |n_x| >= 0.9 after normalising: the other helper axis
+    centre = np.array([0.001, -0.002, 0.003])
+    Gs = q.suction_wrench_matrices(contacts, normals, centre, MU, GAMMA, 0.01, EDGES, SCALE_M)
+    assert Gs.shape == (40, 6, EDGES + 7)
+    ref = q.reference_suction(MU, GAMMA, 0.01 / SCALE_M, EDGES)
+    sig = q.sigma_min(Gs)
+    qw = q.q_wrench(Gs, ref)
+    for k in range(40):
+        Gk = q.suction_wrench_matrix(contacts[k], normals[k], centre, MU, GAMMA, 0.01, EDGES, SCALE_M)
+        np.testing.assert_allclose(Gs[k], Gk, rtol=0, atol=1e-15)
+        # orthonormal tangents: the cone's edges have length mu and are normal to n
+        n = normals[k] / np.linalg.norm(normals[k])
+        np.testing.assert_allclose(np.linalg.norm(Gk[:3, 1:EDGES + 1], axis=0), MU, rtol=1e-12)
+        np.testing.assert_allclose(n @ Gk[:3, 1:EDGES + 1], 0.0, atol=1e-15)
+        assert sig[k] == pytest.approx(q.sigma_min(Gk), abs=1e-14)
+        assert qw[k] == pytest.approx(q.q_wrench(Gk, ref), abs=1e-14)
+    assert q.sigma_min(np.ones((3, 6, 5))).tolist() == [0.0, 0.0, 0.0]
+    with pytest.raises(ValueError, match="non-zero"):
+        q.suction_wrench_matrices(contacts[:2], np.zeros((2, 3)), centre, MU, GAMMA, 0.01, EDGES, SCALE_M)

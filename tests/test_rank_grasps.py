@@ -253,3 +253,31 @@ def test_cli(posed, tmp_path):
     assert doc["families"] == ["instance"] and doc["gripper"]["name"] == "franka_hand"
     r = binpick("rank-grasps", str(ds), str(poses), "-o", str(tmp_path / "h.json"), "--gripper", "nope")
     assert r.returncode == 2 and "nope" in r.stderr and not (tmp_path / "h.json").exists()
+
+
+def test_aligned_turns_each_frame_by_the_smallest_rotation():
+    """_aligned (the cup conforming to its sealed patch) on a batch: the new z is the target
+    direction, the rotation the smallest one (its axis normal to both z), the frame stays
+    orthonormal, also at a half turn and with no turn at all."""
+    from binpick_cli.geometry.rotations import random_rotation
+
+    rng = np.random.default_rng(3)
+    Ts = np.tile(np.eye(4), (6, 1, 1))
+    for k in range(6):
+        Ts[k, :3, :3] = random_rotation(rng)
+    z = rng.normal(size=(6, 3))
+    z[4] = -Ts[4, :3, 2]  # a half turn
+    z[5] = 2.0 * Ts[5, :3, 2]  # already aligned (not unit)
+    origins = rng.normal(size=(6, 3))
+    out = stage._aligned(Ts, z, origins)
+    for k in range(6):
+        R0, R1 = Ts[k, :3, :3], out[k, :3, :3]
+        np.testing.assert_allclose(R1.T @ R1, np.eye(3), atol=1e-12)
+        assert np.linalg.det(R1) == pytest.approx(1.0)
+        np.testing.assert_allclose(R1[:, 2], z[k] / np.linalg.norm(z[k]), atol=1e-12)
+        np.testing.assert_array_equal(out[k, :3, 3], origins[k])
+        if k < 4:  # the turn's axis is normal to both z axes: x and y turn by the same rotation
+            Q = R1 @ R0.T
+            axis = np.array([Q[2, 1] - Q[1, 2], Q[0, 2] - Q[2, 0], Q[1, 0] - Q[0, 1]])
+            assert abs(axis @ R0[:, 2]) < 1e-9 and abs(axis @ R1[:, 2]) < 1e-9
+    np.testing.assert_array_equal(out[5, :3, :3], Ts[5, :3, :3])

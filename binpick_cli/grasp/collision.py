@@ -87,16 +87,6 @@ def pregrasp(T_cam_from_grasp: np.ndarray, distance_m: float) -> np.ndarray:
     return _translated(T_cam_from_grasp, np.array([0.0, 0.0, -distance_m]))
 
 
-def _out_of_view(scene: GraspScene, T: np.ndarray, prims: list[Primitive]) -> dict[str, Any] | None:
-    """An `out_of_view` rejection when a part that goes down to the part (fingers, cup) leaves the
-    image: the space there is unknown, not free."""
-    seen = scene.in_view_each(T, np.stack([prim.corners() for prim in prims]))
-    for prim, ok in zip(prims, seen):
-        if not ok:
-            return {"reason": "out_of_view", "part": prim.name}
-    return None
-
-
 _PARTS = ("finger_1", "finger_2", "palm", "closing_region")
 # kernel verdicts of check_parallel's two passes
 _OK, _EMPTY, _TOO_WIDE, _TOO_NARROW, _BLOCKED, _HIT = range(6)
@@ -254,7 +244,9 @@ def _jaw_pass2(grid, labels, T, target, g, c, opening, depth, x_lo_c, x_hi_c):  
         lo[a] = min(box[0, 0, a], box[1, 0, a], box[2, 0, a]) - grow
     hi[0] = max(box[0, 1, 0], box[1, 1, 0], box[2, 1, 0]) + grow
     hi[1] = max(box[0, 1, 1], box[1, 1, 1], box[2, 1, 1]) + grow
-    hi[2] = tip + ref
+    # nothing below the inflated fingertips (z > tip) enters a test: the part's surface under
+    # them would be most of the crop
+    hi[2] = tip
     # unsorted: everything below is order-free or breaks ties by the scene index
     idx, q = _crop_any(grid, T, lo, hi)
     n = len(idx)
@@ -323,56 +315,151 @@ def _jaw_pass2(grid, labels, T, target, g, c, opening, depth, x_lo_c, x_hi_c):  
     return (_OK, -1, 0, False, np.zeros(3), clear, obj)
 
 
+_OUT_OF_VIEW, _EMPTY_AT_GRASP = 6, 7  # check_parallel_many's verdicts beyond the passes'
+
+
+@numba.njit(cache=True)
+def _box_in_view(T, lo, hi, K, hw):  # pragma: no cover - compiled
+    """Whether the 8 corners of the box [lo, hi] (3,) of frame T project inside the image of
+    hw = (rows, cols) in front of the camera (GraspScene.in_view); True when hw[0] < 0 (no camera)."""
+    if hw[0] < 0:
+        return True
+    for bits in range(8):
+        x = hi[0] if bits & 4 else lo[0]
+        y = hi[1] if bits & 2 else lo[1]
+        z = hi[2] if bits & 1 else lo[2]
+        cx = T[0, 0] * x + T[0, 1] * y + T[0, 2] * z + T[0, 3]
+        cy = T[1, 0] * x + T[1, 1] * y + T[1, 2] * z + T[1, 3]
+        cz = T[2, 0] * x + T[2, 1] * y + T[2, 2] * z + T[2, 3]
+        if not cz > 1e-3:
+            return False
+        w = K[2, 0] * cx + K[2, 1] * cy + K[2, 2] * cz
+        u = (K[0, 0] * cx + K[0, 1] * cy + K[0, 2] * cz) / w
+        v = (K[1, 0] * cx + K[1, 1] * cy + K[1, 2] * cz) / w
+        if not (u >= -0.5 and u <= hw[1] - 0.5 and v >= -0.5 and v <= hw[0] - 0.5):
+            return False
+    return True
+
+
+@numba.njit(cache=True)
+def _jaw_many(grid, labels, Ts, target, g, c, own_grid, K, hw):  # pragma: no cover - compiled
+    """Both passes of check_parallel for each surface frame Ts[i] (n,4,4), and the fingers'
+    in-view test. Returns (verdict (n,), part (n,), label (n,), approach (n,), values (n,5):
+    width, opening, centre_x, depth, clearance; point (n,3); T_cam_from_grasp (n,4,4); the
+    part's points between the fingers of candidate i: obj[starts[i]:starts[i + 1]])."""
+    n = Ts.shape[0]
+    verdict = np.empty(n, np.int64)
+    part = np.full(n, -1, np.int64)
+    label = np.zeros(n, np.int64)
+    approach = np.zeros(n, np.bool_)
+    vals = np.zeros((n, 5))
+    point = np.zeros((n, 3))
+    Tg = np.zeros((n, 4, 4))
+    starts = np.zeros(n + 1, np.int64)
+    obj = np.empty((256, 3))
+    L, t, w = g[2], g[4], g[3] / 2
+    for i in range(n):
+        T = Ts[i]
+        v, width, opening, cx, depth, x_lo, x_hi, blocker = _jaw_pass1(grid, labels, T, target, g, c, own_grid)
+        vals[i, 0], vals[i, 1], vals[i, 2], vals[i, 3], vals[i, 4] = width, opening, cx, depth, np.inf
+        label[i] = blocker
+        verdict[i] = v
+        starts[i + 1] = starts[i]
+        if v != _OK:
+            continue
+        G = T.copy()
+        for r in range(3):
+            G[r, 3] = T[r, 3] + (T[r, 0] * cx + T[r, 1] * 0.0 + T[r, 2] * depth)
+        Tg[i] = G
+        v, pt, lab, appr, p3, clear, o = _jaw_pass2(grid, labels, G, target, g, c, opening, depth, x_lo - cx, x_hi - cx)
+        k = starts[i]
+        if k + len(o) > len(obj):
+            grown = np.empty((2 * (k + len(o)), 3))
+            grown[:k] = obj[:k]
+            obj = grown
+        obj[k:k + len(o)] = o
+        starts[i + 1] = k + len(o)
+        if v == _HIT:
+            verdict[i], part[i], label[i], approach[i] = _HIT, pt, lab, appr
+            point[i] = p3
+            continue
+        h = opening / 2
+        if not _box_in_view(G, np.array([-h - t, -w, -L]), np.array([-h, w, 0.0]), K, hw):
+            verdict[i], part[i] = _OUT_OF_VIEW, 0
+        elif not _box_in_view(G, np.array([h, -w, -L]), np.array([h + t, w, 0.0]), K, hw):
+            verdict[i], part[i] = _OUT_OF_VIEW, 1
+        elif len(o) == 0:
+            verdict[i] = _EMPTY_AT_GRASP
+        else:
+            vals[i, 4] = clear
+    return verdict, part, label, approach, vals, point, Tg, starts, obj[:starts[n]].copy()
+
+
+def _camera(scene: GraspScene) -> tuple[np.ndarray, np.ndarray]:
+    """The kernels' (K (3,3), (rows, cols)) of the scene's camera; rows -1 when it has none."""
+    if scene.K is None or scene.image_shape is None:
+        return np.eye(3), np.array([-1, -1], np.int64)
+    return np.ascontiguousarray(scene.K, np.float64), np.array(scene.image_shape, np.int64)
+
+
 def check_parallel(scene: GraspScene, gripper: ParallelJaw, T_cam_from_surface: np.ndarray, target: int | None,
                    p: CheckParams) -> CheckResult:
     """Execute-and-check one parallel-jaw candidate (see the module docstring). target: the label of
     the part to grasp (None: the points within top_band_m below the surface point). Two passes:
     width and depth from the points around the jaws only (where most candidates end), then the
     collision checks over the whole swept gripper (compiled: numpy's per-call cost dominated)."""
+    return check_parallel_many(scene, gripper, np.asarray(T_cam_from_surface, np.float64)[None], target, p)[0]
+
+
+def check_parallel_many(scene: GraspScene, gripper: ParallelJaw, Ts_cam_from_surface: np.ndarray, target: int | None,
+                        p: CheckParams) -> list[CheckResult]:
+    """check_parallel of each surface frame (n,4,4), all with the same target, in one compiled
+    call: a candidate's own cost is a few microseconds, so the per-call overhead dominated."""
+    Ts = np.ascontiguousarray(np.asarray(Ts_cam_from_surface, np.float64).reshape(-1, 4, 4))
     grid = scene._grid  # type: ignore[attr-defined]
-    g = _jaw_params(gripper)
-    c = _kernel_params(p)
-    tgt = _NO_TARGET if target is None else int(target)
-    labels = scene.labels
-    T_s = np.ascontiguousarray(T_cam_from_surface, np.float64)
     if len(grid.points) == 0:
-        return CheckResult(False, "empty_grasp", {"what": "no part points between the open fingers"})
+        return [CheckResult(False, "empty_grasp", {"what": "no part points between the open fingers"}) for _ in Ts]
+    tgt = _NO_TARGET if target is None else int(target)
     own_grid = grid if target is None else scene.label_grid(tgt)
-    verdict, width, opening, centre_x, depth, x_lo, x_hi, blocker = _jaw_pass1(grid.arrays, labels, T_s, tgt, g, c,
-                                                                               own_grid.arrays)
-    if verdict == _EMPTY:
-        return CheckResult(False, "empty_grasp", {"what": "no part points between the open fingers"})
-    if verdict == _TOO_WIDE:
-        return CheckResult(False, "too_wide", {"width_m": width, "max_opening_m": gripper.max_opening_m}, width_m=width)
-    if verdict == _TOO_NARROW:
-        return CheckResult(False, "too_narrow", {"width_m": width, "min_opening_m": gripper.min_opening_m}, width_m=width)
-    if verdict == _BLOCKED:
-        return CheckResult(False, "fingers_blocked",
-                           {"with": scene.label_name(int(blocker)), "free_depth_m": max(depth, 0.0),
-                            "min_grasp_depth_m": p.min_grasp_depth_m}, width_m=width)
-    T_grasp = _translated(T_s, np.array([centre_x, 0.0, depth]))
-    verdict, part, label, approach, point, clearance, obj = _jaw_pass2(
-        grid.arrays, labels, np.ascontiguousarray(T_grasp), tgt, g, c, opening, depth, x_lo - centre_x, x_hi - centre_x)
-    hit: dict[str, Any] | None = None
-    if verdict == _HIT:
-        hit = {"part": _PARTS[part], "with": scene.label_name(int(label)), "phase": "approach" if approach else "grasp",
-               "point_grasp_m": [float(v) for v in point]}
-    else:
-        hit = _out_of_view(scene, T_grasp, list(gripper.primitives(opening))[:2])
-    res = CheckResult(hit is None, None if hit is None else hit.pop("reason", "collision"), hit or {}, T_grasp,
-                      pregrasp(T_grasp, p.pre_grasp_distance_m), width, opening)
-    res.surface_point_cam = T_grasp[:3, 3] - T_grasp[:3, 2] * depth
-    if hit is None:
-        # the surface under the fingertips is held off by tip_margin_m; Q_clear is about the
-        # neighbours and walls beside the jaws and along the approach
-        res.clearance_m = float(clearance)
-    res.object_points_grasp = obj
-    if res.ok and len(obj) == 0:
-        # the part seen between the open jaws is not between them once centred and lowered (a thin
-        # ridge at the band's edge): there is nothing to squeeze
-        return CheckResult(False, "empty_grasp", {"what": "no part points between the fingers at the grasp"},
-                           T_grasp, res.T_cam_from_pregrasp, width, opening)
-    return res
+    verdict, part, label, approach, vals, point, Tg, starts, obj = _jaw_many(
+        grid.arrays, scene.labels, Ts, tgt, _jaw_params(gripper), _kernel_params(p), own_grid.arrays, *_camera(scene))
+    Tp = Tg.copy()
+    Tp[:, :3, 3] = Tg[:, :3, 3] + Tg[:, :3, 2] * -p.pre_grasp_distance_m  # pregrasp() of each
+    out = []
+    for i, v in enumerate(verdict.tolist()):
+        width, opening, _, depth, clearance = vals[i].tolist()
+        if v == _EMPTY:
+            out.append(CheckResult(False, "empty_grasp", {"what": "no part points between the open fingers"}))
+        elif v == _TOO_WIDE:
+            out.append(CheckResult(False, "too_wide", {"width_m": width, "max_opening_m": gripper.max_opening_m},
+                                   width_m=width))
+        elif v == _TOO_NARROW:
+            out.append(CheckResult(False, "too_narrow", {"width_m": width, "min_opening_m": gripper.min_opening_m},
+                                   width_m=width))
+        elif v == _BLOCKED:
+            out.append(CheckResult(False, "fingers_blocked",
+                                   {"with": scene.label_name(int(label[i])), "free_depth_m": max(depth, 0.0),
+                                    "min_grasp_depth_m": p.min_grasp_depth_m}, width_m=width))
+        elif v == _EMPTY_AT_GRASP:
+            # the part seen between the open jaws is not between them once centred and lowered (a
+            # thin ridge at the band's edge): there is nothing to squeeze
+            out.append(CheckResult(False, "empty_grasp", {"what": "no part points between the fingers at the grasp"},
+                                   Tg[i], Tp[i], width, opening))
+        else:
+            if v == _HIT:
+                res = CheckResult(False, "collision", {"part": _PARTS[part[i]], "with": scene.label_name(int(label[i])),
+                                                       "phase": "approach" if approach[i] else "grasp",
+                                                       "point_grasp_m": point[i].tolist()}, Tg[i], Tp[i], width, opening)
+            elif v == _OUT_OF_VIEW:
+                res = CheckResult(False, "out_of_view", {"part": _PARTS[part[i]]}, Tg[i], Tp[i], width, opening)
+            else:
+                # the surface under the fingertips is held off by tip_margin_m; Q_clear is about
+                # the neighbours and walls beside the jaws and along the approach
+                res = CheckResult(True, None, {}, Tg[i], Tp[i], width, opening, clearance)
+            res.surface_point_cam = Tg[i, :3, 3] - Tg[i, :3, 2] * depth
+            res.object_points_grasp = obj[starts[i]:starts[i + 1]]
+            out.append(res)
+    return out
 
 
 @numba.njit(cache=True)
@@ -385,7 +472,9 @@ def _cup_check(grid, labels, T, target, g, c):  # pragma: no cover - compiled
     reach = max(r, rb) + m + ref
     behind = h + bl + pre + m + ref
     # unsorted: everything below is order-free or breaks ties by the scene index
-    idx, q = _crop_any(grid, T, np.array([-reach, -reach, -behind]), np.array([reach, reach, tol + m + ref]))
+    # nothing more than tol + m below the contact plane enters a test (the target's surface there
+    # would be most of the crop)
+    idx, q = _crop_any(grid, T, np.array([-reach, -reach, -behind]), np.array([reach, reach, tol + m]))
     n = len(idx)
     lab = np.empty(n, np.int64)
     own = np.empty(n, np.bool_)
@@ -438,6 +527,31 @@ def _cup_check(grid, labels, T, target, g, c):  # pragma: no cover - compiled
     return 0, -1, 0, False, np.zeros(3), clear
 
 
+@numba.njit(cache=True)
+def _cup_many(grid, labels, Ts, target, g, c, K, hw):  # pragma: no cover - compiled
+    """_cup_check at each contact frame Ts[i] (n,4,4), then the cup's in-view test for those
+    that pass (verdict 2: out of view). Returns (verdict, part, label, approach, point (n,3),
+    clearance), each over the n frames."""
+    n = Ts.shape[0]
+    verdict = np.zeros(n, np.int64)
+    part = np.full(n, -1, np.int64)
+    label = np.zeros(n, np.int64)
+    approach = np.zeros(n, np.bool_)
+    point = np.zeros((n, 3))
+    clearance = np.full(n, np.inf)
+    r, h = g[0], g[1]
+    for i in range(n):
+        v, pt, lab, appr, p3, clear = _cup_check(grid, labels, Ts[i], target, g, c)
+        if v:
+            verdict[i], part[i], label[i], approach[i] = 1, pt, lab, appr
+            point[i] = p3
+        elif not _box_in_view(Ts[i], np.array([-r, -r, -h]), np.array([r, r, 0.0]), K, hw):
+            verdict[i], part[i] = 2, 0
+        else:
+            clearance[i] = clear
+    return verdict, part, label, approach, point, clearance
+
+
 def check_suction(scene: GraspScene, gripper: Suction, T_cam_from_contact: np.ndarray, seal_tolerance_m: float,
                   p: CheckParams, target: int | None = None) -> CheckResult:
     """Collision of the cup and body at the contact and along the approach. The cup's lip sits on
@@ -446,21 +560,32 @@ def check_suction(scene: GraspScene, gripper: Suction, T_cam_from_contact: np.nd
     the un-inflated body and the cup's part at least max(2 x seal_tolerance_m, half the cup's
     height) off the contact plane: below that the seal check judged the target's surface, depth
     noise included. Compiled, as check_parallel."""
+    return check_suction_many(scene, gripper, np.asarray(T_cam_from_contact, np.float64)[None], seal_tolerance_m, p,
+                              target)[0]
+
+
+def check_suction_many(scene: GraspScene, gripper: Suction, Ts_cam_from_contact: np.ndarray, seal_tolerance_m: float,
+                       p: CheckParams, target: int | None = None) -> list[CheckResult]:
+    """check_suction at each contact frame (n,4,4) in one compiled call."""
+    Ts = np.ascontiguousarray(np.asarray(Ts_cam_from_contact, np.float64).reshape(-1, 4, 4))
     g = np.array([gripper.cup_diameter_m / 2, gripper.cup_height_m, gripper.body_diameter_m / 2, gripper.body_length_m,
                   seal_tolerance_m])
-    c = _kernel_params(p)
-    T = np.ascontiguousarray(T_cam_from_contact, np.float64)
-    verdict, part, label, approach, point, clearance = _cup_check(
-        scene._grid.arrays, scene.labels, T, _NO_TARGET if target is None else int(target), g, c)  # type: ignore[attr-defined]
-    hit: dict[str, Any] | None = None
-    if verdict:
-        hit = {"part": ("cup", "body", "cup_lip")[part], "with": scene.label_name(int(label)),
-               "phase": "approach" if approach else "grasp", "point_grasp_m": [float(v) for v in point]}
-    else:
-        hit = _out_of_view(scene, T, [gripper.primitives()[0]])
-    res = CheckResult(hit is None, None if hit is None else hit.pop("reason", "collision"), hit or {},
-                      T.copy(), pregrasp(T, p.pre_grasp_distance_m))
-    res.surface_point_cam = T[:3, 3].copy()
-    if hit is None:
-        res.clearance_m = float(clearance)
-    return res
+    verdict, part, label, approach, point, clearance = _cup_many(
+        scene._grid.arrays, scene.labels, Ts, _NO_TARGET if target is None else int(target), g,  # type: ignore[attr-defined]
+        _kernel_params(p), *_camera(scene))
+    Tp = Ts.copy()
+    Tp[:, :3, 3] = Ts[:, :3, 3] + Ts[:, :3, 2] * -p.pre_grasp_distance_m  # pregrasp() of each
+    out = []
+    for i, v in enumerate(verdict.tolist()):
+        if v == 1:
+            res = CheckResult(False, "collision", {"part": ("cup", "body", "cup_lip")[part[i]],
+                                                   "with": scene.label_name(int(label[i])),
+                                                   "phase": "approach" if approach[i] else "grasp",
+                                                   "point_grasp_m": point[i].tolist()}, Ts[i], Tp[i])
+        elif v == 2:
+            res = CheckResult(False, "out_of_view", {"part": "cup"}, Ts[i], Tp[i])
+        else:
+            res = CheckResult(True, None, {}, Ts[i], Tp[i], clearance_m=float(clearance[i]))
+        res.surface_point_cam = Ts[i, :3, 3].copy()
+        out.append(res)
+    return out

@@ -138,40 +138,63 @@ def suction_wrench_matrix(contact_m: np.ndarray, normal_into: np.ndarray, centre
       resists tipping until the lip lifts, a moment of about r_cup·V; Dex-Net bounds it by the
       cup's elastic limit π·r_cup·κ instead).
     """
+    return suction_wrench_matrices(np.asarray(contact_m, np.float64).reshape(1, 3),
+                                   np.asarray(normal_into, np.float64).reshape(1, 3), centre_m, friction_mu,
+                                   torsion_gamma, cup_radius_m, cone_edges, torque_scale_m)[0]
+
+
+def suction_wrench_matrices(contacts_m: np.ndarray, normals_into: np.ndarray, centre_m: np.ndarray,
+                            friction_mu: float, torsion_gamma: float, cup_radius_m: float, cone_edges: int,
+                            torque_scale_m: float) -> np.ndarray:
+    """suction_wrench_matrix of k cups on the same part at once: contacts_m, normals_into (k,3)
+    -> (k, 6, cone_edges + 7)."""
     _check_model(friction_mu, torsion_gamma, cone_edges, torque_scale_m)
     if not (np.isfinite(cup_radius_m) and cup_radius_m > 0):
         raise ValueError("cup_radius_m: expected a radius > 0 in metres")
-    n = _unit(np.asarray(normal_into, dtype=np.float64).reshape(3), "normal_into")
-    r = np.asarray(contact_m, dtype=np.float64).reshape(3) - np.asarray(centre_m, dtype=np.float64).reshape(3)
-    t1, t2 = tangent_basis(n)
+    n = np.asarray(normals_into, dtype=np.float64).reshape(-1, 3)
+    norm = np.sqrt(np.sum(n * n, axis=1, keepdims=True))
+    if not np.all(np.isfinite(norm) & (norm > 0)):
+        raise ValueError("normal_into: expected non-zero finite vectors")
+    n = n / norm
+    r = np.asarray(contacts_m, dtype=np.float64).reshape(-1, 3) - np.asarray(centre_m, dtype=np.float64).reshape(3)
+    # tangent_basis of each normal
+    a = np.where((np.abs(n[:, 0]) < 0.9)[:, None], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0])
+    t1 = a - np.sum(a * n, axis=1, keepdims=True) * n
+    t1 /= np.sqrt(np.sum(t1 * t1, axis=1, keepdims=True))
+    t2 = transforms.cross(n, t1)
     m = int(cone_edges)
-    W = np.zeros((m + 7, 6))  # one wrench a row: the vacuum pull, the friction edges, the six moments
-    W[0, :3] = -n
-    W[1:m + 1, :3] = friction_mu * _cone_dirs(n, m, (t1, t2))
-    W[:m + 1, 3:] = transforms.cross(r, W[:m + 1, :3]) / torque_scale_m
+    c, s = _cos_sin(m)
+    W = np.zeros((len(n), m + 7, 6))  # one wrench a row: the vacuum pull, the friction edges, the six moments
+    W[:, 0, :3] = -n
+    W[:, 1:m + 1, :3] = friction_mu * (c * t1[:, None] + s * t2[:, None])
+    W[:, :m + 1, 3:] = transforms.cross(r[:, None], W[:, :m + 1, :3]) / torque_scale_m
     b = cup_radius_m / torque_scale_m
-    W[m + 1:, 3:] = (torsion_gamma * n, -torsion_gamma * n, b * t1, -b * t1, b * t2, -b * t2)
-    return W.T
+    W[:, m + 1:, 3:] = np.stack((torsion_gamma * n, -torsion_gamma * n, b * t1, -b * t1, b * t2, -b * t2), axis=1)
+    return np.swapaxes(W, 1, 2)
 
 
-def sigma_min(G: np.ndarray) -> float:
-    """Smallest singular value of a wrench matrix G (6, M) (eq. 17); 0 when M < 6 (rank < 6)."""
+def sigma_min(G: np.ndarray) -> float | np.ndarray:
+    """Smallest singular value of a wrench matrix G (6, M) (eq. 17), or of each of a stack
+    (k, 6, M) (an array (k,)); 0 when M < 6 (rank < 6)."""
     G = np.asarray(G, dtype=np.float64)
-    if G.ndim != 2 or G.shape[0] != 6:
-        raise ValueError(f"G: expected a (6, M) wrench matrix, got shape {G.shape}")
-    if G.shape[1] < 6:
-        return 0.0
-    return float(np.linalg.svd(G, compute_uv=False)[-1])
+    if G.ndim not in (2, 3) or G.shape[-2] != 6:
+        raise ValueError(f"G: expected a (6, M) wrench matrix or a stack of them, got shape {G.shape}")
+    if G.shape[-1] < 6:
+        return 0.0 if G.ndim == 2 else np.zeros(len(G))
+    sv = np.linalg.svd(G, compute_uv=False)[..., -1]
+    return float(sv) if G.ndim == 2 else sv
 
 
-def q_wrench(G: np.ndarray, G_ref: np.ndarray | float) -> float:
-    """Q_wrench = clip(σ_min(G) / σ_min(G_ref), 0, 1): G (6, M); G_ref a reference wrench matrix
-    or its σ_min (a float, e.g. from `reference_antipodal` / `reference_suction`). ValueError when
-    the reference is degenerate (σ_min ~ 0, e.g. two contacts with torsion_gamma = 0)."""
+def q_wrench(G: np.ndarray, G_ref: np.ndarray | float) -> float | np.ndarray:
+    """Q_wrench = clip(σ_min(G) / σ_min(G_ref), 0, 1): G (6, M), or a stack (k, 6, M) (an array
+    (k,)); G_ref a reference wrench matrix or its σ_min (a float, e.g. from
+    `reference_antipodal` / `reference_suction`). ValueError when the reference is degenerate
+    (σ_min ~ 0, e.g. two contacts with torsion_gamma = 0)."""
     ref = sigma_min(G_ref) if np.ndim(G_ref) == 2 else float(G_ref)
     if not (np.isfinite(ref) and ref > 1e-9):  # a rank-deficient reference is 0 up to round-off
         raise ValueError("G_ref: expected a reference with σ_min > 0 (torsion_gamma > 0 for two contacts)")
-    return float(np.clip(sigma_min(G) / ref, 0.0, 1.0))
+    q = np.clip(sigma_min(G) / ref, 0.0, 1.0)
+    return float(q) if np.ndim(q) == 0 else q
 
 
 @functools.lru_cache(maxsize=64)  # one value per (μ, γ, edges): every candidate of an object asks for it

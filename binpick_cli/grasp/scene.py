@@ -58,7 +58,7 @@ class GraspScene:
     points_cam: np.ndarray
     labels: np.ndarray
     vertical_cam: np.ndarray
-    K: np.ndarray | None = None  # with image_shape: `in_view` tests against the camera
+    K: np.ndarray | None = None  # with image_shape: the checks' camera (what it cannot see is not free)
     image_shape: tuple[int, int] | None = None  # (H, W): what the camera saw
     cell_m: float = 0.02  # edge of the cells `in_box` looks points up by
 
@@ -81,24 +81,6 @@ class GraspScene:
         labels (n,), in scene order."""
         idx, q = self._grid.crop(T_cam_from_x, lo_x, hi_x)  # type: ignore[attr-defined]
         return q, self.labels[idx]
-
-    def in_view(self, T_cam_from_x: np.ndarray, corners_x: np.ndarray) -> bool:
-        """Whether every corner (M,3, frame x) projects inside the image in front of the camera:
-        beyond the image the depth says nothing, so a gripper part there is checked against
-        nothing. True without K / image_shape."""
-        return bool(self.in_view_each(T_cam_from_x, np.asarray(corners_x, np.float64)[None])[0])
-
-    def in_view_each(self, T_cam_from_x: np.ndarray, corners_x: np.ndarray) -> np.ndarray:
-        """`in_view` of each of P sets of corners (P,M,3) in one go: (P,) bool."""
-        corners_x = np.asarray(corners_x, np.float64)
-        if self.K is None or self.image_shape is None:
-            return np.ones(len(corners_x), bool)
-        c = transforms.apply(T_cam_from_x, corners_x.reshape(-1, 3)).reshape(corners_x.shape)
-        front = c[..., 2] > 1e-3
-        c[..., 2] = np.where(front, c[..., 2], 1.0)  # behind the camera: out of view whatever it projects to
-        u, v = np.moveaxis(camera.project(self.K, c), -1, 0)
-        h, w = self.image_shape
-        return np.all(front & (u >= -0.5) & (u <= w - 0.5) & (v >= -0.5) & (v <= h - 0.5), axis=1)
 
     def label_name(self, label: int) -> str:
         if label == BIN_WALL:

@@ -173,12 +173,15 @@ class _Scorer:
         G = quality.wrench_matrix(contacts, normals_into, centre, mu, p.torsion_gamma, p.cone_edges, scale_m)
         return quality.q_wrench(G, quality.reference_antipodal(mu, p.torsion_gamma, p.cone_edges))
 
-    def suction(self, contact: np.ndarray, normal_into: np.ndarray, centre: np.ndarray, scale_m: float, mu: float) -> float:
+    def suction(self, contacts: np.ndarray, normals_into: np.ndarray, centre: np.ndarray, scale_m: float,
+                mu: float) -> np.ndarray:
+        """Q_wrench (k,) of k cups (contacts, normals_into (k,3)) on one part."""
         p, g = self.p, self.gripper
-        G = quality.suction_wrench_matrix(contact, normal_into, centre, mu, p.torsion_gamma, g.cup_diameter_m / 2,
-                                          p.cone_edges, scale_m)
-        return quality.q_wrench(G, quality.reference_suction(mu, p.torsion_gamma, g.cup_diameter_m / 2 / scale_m,
-                                                              p.cone_edges))
+        G = quality.suction_wrench_matrices(contacts, normals_into, centre, mu, p.torsion_gamma, g.cup_diameter_m / 2,
+                                            p.cone_edges, scale_m)
+        return np.atleast_1d(quality.q_wrench(G, quality.reference_suction(mu, p.torsion_gamma,
+                                                                            g.cup_diameter_m / 2 / scale_m,
+                                                                            p.cone_edges)))
 
     def align_clear(self, T: np.ndarray, normal_cam: np.ndarray, vertical_cam: np.ndarray, clearance_m: float) -> dict:
         return {"Q_align": quality.q_align(T[:3, 2], normal_cam, vertical_cam, self.p.align_w_normal),
@@ -233,7 +236,7 @@ def _instance_family(fr: FrameInput, sc: scene_mod.GraspScene, gripper, p: Any, 
         frames = instance.top_face_frames(inst.model, inst.T_cam_from_obj, ip.offsets)
         for T_surface in frames:  # the centre across the narrow side first, then along the part, then across
             if isinstance(gripper, Suction):
-                res = _suction_at(fr, sc, gripper, T_surface, inst, cp, sp)
+                res = _suction_many(fr, sc, gripper, T_surface[None], inst, cp, sp)[0]
             else:
                 res = collision.check_parallel(sc, gripper, T_surface, inst.pose_index + 1, cp)
             first = first or (T_surface, res)
@@ -247,24 +250,34 @@ def _instance_family(fr: FrameInput, sc: scene_mod.GraspScene, gripper, p: Any, 
     return out
 
 
-def _suction_at(fr: FrameInput, sc, gripper: Suction, T_contact: np.ndarray, inst: InstanceInput,
-                cp: collision.CheckParams, sp: surface.SurfaceParams, seal: surface.SealResult | None = None
-                ) -> collision.CheckResult:
-    """Seal (grasp/surface.py) then collision (grasp/collision.py) of the cup at a contact frame;
-    the contact moves onto the fitted patch and the approach onto its normal. seal: the seal at
-    T_contact on the instance's points, when already fitted (see _seals)."""
-    if seal is None:
-        seal = _seals(fr, gripper, T_contact[None], inst, sp)[0]
-    if not seal.ok:
-        return collision.CheckResult(False, seal.reason, {"max_deviation_m": seal.max_deviation_m, "tilt_deg": seal.tilt_deg})
-    # the lip lands where the approach axis meets the fitted patch and conforms to it (within the
-    # cup's max_tilt_deg): the executed grasp approaches along the patch normal
-    T_contact = _aligned(T_contact, -np.asarray(seal.normal_cam), np.asarray(seal.contact_cam))
-    res = collision.check_suction(sc, gripper, T_contact, gripper.seal_tolerance_m, cp, inst.pose_index + 1)
-    res.detail.setdefault("max_deviation_m", seal.max_deviation_m)
-    res.detail.setdefault("tilt_deg", seal.tilt_deg)
-    res.seal = seal  # type: ignore[attr-defined]
-    return res
+def _suction_many(fr: FrameInput, sc, gripper: Suction, Ts_contact: np.ndarray, inst: InstanceInput,
+                  cp: collision.CheckParams, sp: surface.SurfaceParams, seals: list[surface.SealResult] | None = None
+                  ) -> list[collision.CheckResult]:
+    """Seal (grasp/surface.py) then collision (grasp/collision.py) of the cup at each contact
+    frame (n,4,4); the contact moves onto the fitted patch and the approach onto its normal.
+    seals: the seals at Ts_contact on the instance's points, when already fitted (see _seals)."""
+    if seals is None:
+        seals = _seals(fr, gripper, Ts_contact, inst, sp)
+    out: list[collision.CheckResult | None] = [None] * len(seals)
+    sealed = []
+    for j, seal in enumerate(seals):
+        if seal.ok:
+            sealed.append(j)
+        else:
+            out[j] = collision.CheckResult(False, seal.reason, {"max_deviation_m": seal.max_deviation_m,
+                                                                "tilt_deg": seal.tilt_deg})
+    if sealed:
+        # the lip lands where the approach axis meets the fitted patch and conforms to it (within
+        # the cup's max_tilt_deg): the executed grasp approaches along the patch normal
+        Ts = _aligned(np.asarray(Ts_contact)[sealed], -np.array([seals[j].normal_cam for j in sealed]),
+                      np.array([seals[j].contact_cam for j in sealed]))
+        checked = collision.check_suction_many(sc, gripper, Ts, gripper.seal_tolerance_m, cp, inst.pose_index + 1)
+        for j, res in zip(sealed, checked):
+            res.detail.setdefault("max_deviation_m", seals[j].max_deviation_m)
+            res.detail.setdefault("tilt_deg", seals[j].tilt_deg)
+            res.seal = seals[j]  # type: ignore[attr-defined]
+            out[j] = res
+    return out  # type: ignore[return-value]
 
 
 def _seals(fr: FrameInput, gripper: Suction, Ts_contact: np.ndarray, inst: InstanceInput, sp: surface.SurfaceParams,
@@ -277,19 +290,28 @@ def _seals(fr: FrameInput, gripper: Suction, Ts_contact: np.ndarray, inst: Insta
                                  gripper.max_tilt_deg, sp, grid=grid)
 
 
-def _aligned(T: np.ndarray, z_cam: np.ndarray, origin_cam: np.ndarray) -> np.ndarray:
-    """T turned by the smallest rotation that takes its z axis onto z_cam, moved to origin_cam."""
-    z0 = T[:3, 2]
-    z1 = z_cam / np.linalg.norm(z_cam)
+def _aligned(Ts: np.ndarray, z_cam: np.ndarray, origin_cam: np.ndarray) -> np.ndarray:
+    """Each frame Ts (k,4,4) turned by the smallest rotation that takes its z axis onto z_cam
+    (k,3), and moved to origin_cam (k,3)."""
+    z0 = Ts[:, :3, 2]
+    z1 = z_cam / np.sqrt(np.sum(z_cam * z_cam, axis=1, keepdims=True))
     v = transforms.cross(z0, z1)
-    s, c = float(np.linalg.norm(v)), float(np.clip(z0 @ z1, -1, 1))
-    out = T.copy()
-    if s > 1e-12:
+    s = np.sqrt(np.sum(v * v, axis=1))
+    c = np.clip(np.sum(z0 * z1, axis=1), -1, 1)
+    out = Ts.copy()
+    turn = s > 1e-12
+    # opposite z axes: half a turn about the frame's own x
+    flip = ~turn & (c < 0)
+    out[flip, :3, 1:3] = -Ts[flip, :3, 1:3]
+    if np.any(turn):
         # Rodrigues with axis v/s and angle atan2(s, c): R = I + [v]x + [v]x²·(1 - c)/s² (not
         # 1/(1 + c), which loses every digit near a half turn)
-        V = np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
-        out[:3, :3] = (np.eye(3) + V + (V @ V) * ((1.0 - c) / (s * s))) @ T[:3, :3]
-    out[:3, 3] = origin_cam
+        v, s, c = v[turn], s[turn], c[turn]
+        V = np.zeros((len(v), 3, 3))
+        V[:, 0, 1], V[:, 0, 2], V[:, 1, 2] = -v[:, 2], v[:, 1], -v[:, 0]
+        V[:, 1, 0], V[:, 2, 0], V[:, 2, 1] = v[:, 2], -v[:, 1], v[:, 0]
+        out[turn, :3, :3] = (np.eye(3) + V + (V @ V) * ((1.0 - c) / (s * s))[:, None, None]) @ Ts[turn, :3, :3]
+    out[:, :3, 3] = origin_cam
     return out
 
 
@@ -402,13 +424,11 @@ def _surface_family(fr: FrameInput, sc, gripper, p: Any, scorer: _Scorer, rng: n
         grid = scene_mod.PointGrid(pts_all, cell_m=0.005) if suction and np.all(np.isfinite(pts_all)) else None
         seals = _seals(fr, gripper, Ts, inst, sp, pts_all, grid) if suction else None
         checked = []  # (candidate, check result, normal index) of those that pass the checks
-        for j, (T_surface, k) in enumerate(zip(Ts, src)):
+        results = _suction_many(fr, sc, gripper, Ts, inst, cp, sp, seals) if suction else \
+            collision.check_parallel_many(sc, gripper, Ts, inst.pose_index + 1, cp)
+        for T_surface, k, res in zip(Ts, src, results):
             c = Candidate("surface", gripper.name, T_surface, instance=inst.pose_index)
             out.append(c)
-            if kind == "suction":
-                res = _suction_at(fr, sc, gripper, T_surface, inst, cp, sp, seal=seals[j])
-            else:
-                res = collision.check_parallel(sc, gripper, T_surface, inst.pose_index + 1, cp)
             if _apply_check(c, res):
                 checked.append((c, res, k))
         if kind == "parallel_jaw" and checked:
@@ -417,10 +437,13 @@ def _surface_family(fr: FrameInput, sc, gripper, p: Any, scorer: _Scorer, rng: n
             mesh = surface.object_scene(inst.model.vertices_m @ T[:3, :3].T + T[:3, 3], inst.model.faces)
             contacts = surface.antipodal_contacts_many(mesh, np.array([c.T_cam_from_grasp for c, _, _ in checked]),
                                                        gripper.max_opening_m)
+        if kind == "suction" and checked:
+            seals_ok = [res.seal for _, res, _ in checked]  # type: ignore[attr-defined]
+            Qw_all = scorer.suction(np.array([sl.contact_cam for sl in seals_ok]),
+                                    -np.array([sl.normal_cam for sl in seals_ok]), centre, scale, mu)
         for j, (c, res, k) in enumerate(checked):
             if kind == "suction":
-                seal = res.seal  # type: ignore[attr-defined]
-                Qw = scorer.suction(np.asarray(seal.contact_cam), -np.asarray(seal.normal_cam), centre, scale, mu)
+                Qw = float(Qw_all[j])
             else:
                 ap = contacts[j]
                 if ap is None:
