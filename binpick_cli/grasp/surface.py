@@ -15,6 +15,7 @@ parameter names that say so).
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 from typing import Any
 
@@ -569,7 +570,7 @@ def suction_seals(points_cam: np.ndarray, T_cam_from_grasp: np.ndarray, cup_radi
     reach = np.sqrt(np.max(np.sum((corners[None] - Ts[:, None, :3, 3]) ** 2, axis=2), axis=1)) + grid.cell_m
     n, coverage, spread, tilt, normal, contact = _seals(
         grid.arrays, Ts, float(cup_radius_m), reach, float(p.seal_rim_band), int(p.seal_sectors),
-        float(p.seal_outlier_fraction))
+        float(p.seal_outlier_fraction), _sector_bounds(int(p.seal_sectors)))
     # batched R @ v (the arithmetic of one 3x3 @ 3 product; einsum's differs in the last bit)
     normal_cam = (Ts[:, :3, :3] @ normal[..., None])[..., 0]
     contact_cam = (Ts[:, :3, :3] @ contact[..., None])[..., 0] + Ts[:, :3, 3]
@@ -593,7 +594,7 @@ def suction_seals(points_cam: np.ndarray, T_cam_from_grasp: np.ndarray, cup_radi
 
 
 @numba.njit(cache=True)
-def _seals(grid, Ts, r, reach, rim_band, sectors, f):  # pragma: no cover - compiled
+def _seals(grid, Ts, r, reach, rim_band, sectors, f, bounds):  # pragma: no cover - compiled
     """_seal at each of the grasps Ts (n,4,4), reach (n,): arrays of its figures."""
     k = Ts.shape[0]
     n = np.zeros(k, np.int64)
@@ -604,72 +605,118 @@ def _seals(grid, Ts, r, reach, rim_band, sectors, f):  # pragma: no cover - comp
     contact = np.zeros((k, 3))
     for i in range(k):
         n[i], coverage[i], spread[i], tilt[i], normal[i], contact[i] = _seal(
-            grid, np.ascontiguousarray(Ts[i]), r, reach[i], rim_band, sectors, f)
+            grid, np.ascontiguousarray(Ts[i]), r, reach[i], rim_band, sectors, f, bounds)
     return n, coverage, spread, tilt, normal, contact
 
 
+@functools.lru_cache(maxsize=8)
+def _sector_bounds(sectors: int) -> np.ndarray:
+    """The pseudo-angles (_pseudo_angle) of the bounds 2πk / sectors, k = 1..sectors - 1, between
+    the rim's sectors (read-only)."""
+    a = 2 * np.pi * np.arange(1, sectors) / sectors
+    b = np.array([_pseudo_angle(math.cos(t), math.sin(t)) for t in a], np.float64)
+    b.flags.writeable = False
+    return b
+
+
 @numba.njit(cache=True)
-def _seal(grid, T, r, reach, rim_band, sectors, f):  # pragma: no cover - compiled
+def _pseudo_angle(u, v):  # pragma: no cover - compiled
+    """A number in [0, 4] that grows with the angle of (u, v) from +x counter-clockwise (the
+    diamond angle: no trigonometry)."""
+    if v >= 0:
+        if u > 0 and v == 0 and math.copysign(1.0, v) < 0:
+            return 4.0  # (u, -0): a full turn less a hair, as atan2(-0, ·) is -0 (its sign of zero)
+        return v / (u + v) if u >= 0 else 1.0 - u / (v - u)
+    return 2.0 - v / (-u - v) if u < 0 else 3.0 + u / (u - v)
+
+
+@numba.njit(cache=True)
+def _seal(grid, T, r, reach, rim_band, sectors, f, bounds):  # pragma: no cover - compiled
     """suction_seal's figures from the points within r of the approach axis (grasp frame):
     (count, rim coverage, trimmed spread of the cell means, tilt in degrees, the plane's normal
-    and the axis' meeting point with it, both in the grasp frame)."""
+    and the axis' meeting point with it, both in the grasp frame). bounds: _sector_bounds."""
     _, q = _crop_any(grid, T, np.array([-r, -r, -reach]), np.array([r, r, reach]))
-    rad = np.empty(len(q))
-    keep = np.zeros(len(q), np.bool_)
+    r2 = r * r
+    rim2 = ((1 - rim_band) * r) ** 2
+    ring2 = 0.5 * r2
+    rim_hit = np.zeros(sectors, np.bool_)
+    cell = np.empty(len(q), np.int64)
+    n = 0
+    cx = cy = cz = 0.0
+    # one pass: the points under the cup (compacted to the front of q), their sector and ring
+    # cell, the rim's sectors and the centroid
     for i in range(len(q)):
-        rad[i] = math.hypot(q[i, 0], q[i, 1])
-        keep[i] = rad[i] <= r
-    q, rad = q[keep], rad[keep]
-    n = len(q)
+        x, y = q[i, 0], q[i, 1]
+        d2 = x * x + y * y
+        if d2 > r2:
+            continue
+        if d2 == 0.0:
+            s = sectors // 2  # atan2(0, 0) = 0: half a turn from the sectors' start
+        else:
+            # sector floor((atan2(y, x) + π) / 2π · sectors): atan2(y, x) + π is the angle of
+            # (-x, -y) from +x, compared with the sector bounds as pseudo-angles
+            a = _pseudo_angle(-x, -y)
+            s = 0
+            while s < sectors - 1 and a >= bounds[s]:
+                s += 1
+        if d2 >= rim2:
+            rim_hit[s] = True
+        cell[n] = s * 2 + (1 if d2 >= ring2 else 0)
+        q[n, 0], q[n, 1], q[n, 2] = x, y, q[i, 2]
+        cx += x
+        cy += y
+        cz += q[i, 2]
+        n += 1
     if n < 3:
         return n, 0.0, np.nan, np.nan, np.zeros(3), np.zeros(3)
-    rim_hit = np.zeros(sectors, np.bool_)
-    cell = np.empty(n, np.int64)
-    for i in range(n):
-        s = int(np.floor((math.atan2(q[i, 1], q[i, 0]) + np.pi) / (2 * np.pi) * sectors))
-        s = min(max(s, 0), sectors - 1)
-        if rad[i] >= (1 - rim_band) * r:
-            rim_hit[s] = True
-        cell[i] = s * 2 + (1 if rad[i] >= r / np.sqrt(2.0) else 0)
     coverage = rim_hit.sum() / sectors
-    centroid = np.zeros(3)
+    cx, cy, cz = cx / n, cy / n, cz / n
+    sxx = sxy = sxz = syy = syz = szz = 0.0
     for i in range(n):
-        centroid += q[i]
-    centroid /= n
+        dx, dy, dz = q[i, 0] - cx, q[i, 1] - cy, q[i, 2] - cz
+        sxx += dx * dx
+        sxy += dx * dy
+        sxz += dx * dz
+        syy += dy * dy
+        syz += dy * dz
+        szz += dz * dz
     # the plane's normal: the scatter matrix's eigenvector of the smallest eigenvalue
-    S = np.zeros((3, 3))
-    for i in range(n):
-        d = q[i] - centroid
-        for a in range(3):
-            for b in range(3):
-                S[a, b] += d[a] * d[b]
-    _, vecs = np.linalg.eigh(S)
-    normal = vecs[:, 0].copy()
-    if normal[2] > 0:  # out of the surface, towards the gripper: against the approach +z
-        normal = -normal
+    n0, n1, n2 = _smallest_eigenvector(sxx, sxy, sxz, syy, syz, szz)
+    if n2 > 0:  # out of the surface, towards the gripper: against the approach +z
+        n0, n1, n2 = -n0, -n1, -n2
     # the spread of the surface, not of the sensor's speckle: distances averaged per cell of the
     # cup's disk (sectors x 2 rings), then trimmed; a step or an edge moves whole cells,
     # millimetre noise on a flat patch averages out
-    dist = np.empty(n)
     sums = np.zeros(2 * sectors)
     counts = np.zeros(2 * sectors, np.int64)
     for i in range(n):
-        dist[i] = (q[i, 0] - centroid[0]) * normal[0] + (q[i, 1] - centroid[1]) * normal[1] \
-            + (q[i, 2] - centroid[2]) * normal[2]
-        sums[cell[i]] += dist[i]
+        d = (q[i, 0] - cx) * n0 + (q[i, 1] - cy) * n1 + (q[i, 2] - cz) * n2
+        sums[cell[i]] += d
         counts[cell[i]] += 1
-    means = sums[counts >= 3] / counts[counts >= 3]
-    if len(means) < 2:
-        means = dist
+    m = 0
+    for c in range(2 * sectors):
+        if counts[c] >= 3:
+            m += 1
+    if m >= 2:
+        means = np.empty(m)
+        m = 0
+        for c in range(2 * sectors):
+            if counts[c] >= 3:
+                means[m] = sums[c] / counts[c]
+                m += 1
+    else:
+        means = np.empty(n)
+        for i in range(n):
+            means[i] = (q[i, 0] - cx) * n0 + (q[i, 1] - cy) * n1 + (q[i, 2] - cz) * n2
     means = np.sort(means)
     if f > 0:
         spread = _quantile(means, 1 - f) - _quantile(means, f)
     else:
         spread = means[-1] - means[0]
-    tilt = np.degrees(np.arccos(min(max(-normal[2], -1.0), 1.0)))
-    contact = centroid.copy()
-    if abs(normal[2]) > 1e-6:
+    tilt = np.degrees(np.arccos(min(max(-n2, -1.0), 1.0)))
+    normal = np.array([n0, n1, n2])
+    contact = np.array([cx, cy, cz])
+    if abs(n2) > 1e-6:
         # the approach axis (0, 0, s) meets the plane where (s·ẑ − centroid)·n = 0
-        contact = np.array([0.0, 0.0, (centroid[0] * normal[0] + centroid[1] * normal[1] + centroid[2] * normal[2])
-                            / normal[2]])
+        contact = np.array([0.0, 0.0, (cx * n0 + cy * n1 + cz * n2) / n2])
     return n, coverage, spread, tilt, normal, contact
