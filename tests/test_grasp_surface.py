@@ -6,6 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from binpick_cli.geometry import transforms
 from binpick_cli.geometry.rotations import matrix_from_axis_angle, random_rotation
 from binpick_cli.grasp import surface as s
 from binpick_cli.pose.observation import View, instance_points, pixel_rays
@@ -131,6 +132,56 @@ def test_sample_grasps_noise_roll_and_determinism():
     T, _ = s.sample_grasps(pts, flat, 400, np.random.default_rng(2), p0)
     roll = np.arctan2(T[:, 1, 0], T[:, 0, 0])  # from the camera x (the reference x for this z)
     assert roll.min() >= -1e-12 and roll.max() < np.pi and np.ptp(roll) > 0.95 * np.pi
+
+
+def _reference_sample_grasps(points_cam, normals_cam, n, rng, p, kind, closing_ref_cam=None):
+    """The numpy sample_grasps the kernel replaced (the oracle): the same draws in the same order."""
+    pts, nrm = np.asarray(points_cam, np.float64), np.asarray(normals_cam, np.float64)
+    unit = s._normalized(nrm)
+    sight = -np.sum(unit * s._normalized(pts), axis=1)
+    eligible = np.flatnonzero((np.linalg.norm(nrm, axis=1) > 0.5) & (sight >= p.min_normal_z))
+    idx = rng.choice(eligible, size=n, replace=len(eligible) < n)
+    z0 = -unit[idx]
+
+    def tangent(z):
+        a = np.where(np.abs(z[:, :1]) < 0.9, np.array([[1.0, 0.0, 0.0]]), np.array([[0.0, 1.0, 0.0]]))
+        x0 = s._normalized(a - np.sum(a * z, axis=1, keepdims=True) * z)
+        return x0, transforms.cross(z, x0)
+
+    t1, t2 = tangent(z0)
+    d = rng.normal(0.0, np.deg2rad(p.sigma_rotation_deg), size=(n, 2))
+    w = d[:, :1] * t1 + d[:, 1:] * t2
+    ang = np.linalg.norm(w, axis=1, keepdims=True)
+    z = s._normalized(z0 * np.cos(ang) + transforms.cross(s._normalized(w), z0) * np.sin(ang))
+    roll = rng.uniform(0.0, np.pi if kind == "parallel_jaw" else 2 * np.pi, size=n)
+    x0, y0 = tangent(z)
+    if closing_ref_cam is not None:
+        ref = closing_ref_cam[idx]
+        roll = np.arctan2(np.sum(ref * y0, axis=1), np.sum(ref * x0, axis=1)) \
+            + rng.normal(0.0, np.deg2rad(p.sigma_roll_deg), size=n)
+    origin = pts[idx] + rng.normal(0.0, p.sigma_position_m, size=(n, 3))
+    x = np.cos(roll)[:, None] * x0 + np.sin(roll)[:, None] * y0
+    T = np.tile(np.eye(4), (n, 1, 1))
+    T[:, :3, :3] = np.stack([x, transforms.cross(z, x), z], axis=2)
+    T[:, :3, 3] = origin
+    return T, idx
+
+
+@pytest.mark.parametrize("kind, with_ref", [("parallel_jaw", False), ("parallel_jaw", True), ("suction", False)])
+def test_sample_grasps_equal_the_numpy_reference(kind, with_ref):
+    """The compiled frames against the numpy code they replaced: the same bits, for normals near
+    the x axis too (the other helper axis of the tangent basis)."""
+    rng = np.random.default_rng(11)
+    pts = rng.uniform([-0.1, -0.1, 0.6], [0.1, 0.1, 0.8], size=(300, 3))
+    nrm = -pts / np.linalg.norm(pts, axis=1, keepdims=True) + rng.normal(scale=0.3, size=(300, 3))
+    nrm[:40] = [[-0.95, 0.1, -0.3]] * 40
+    nrm /= np.linalg.norm(nrm, axis=1, keepdims=True)
+    ref = rng.normal(size=(300, 3)) if with_ref else None
+    p = s.SurfaceParams(min_normal_z=0.1)
+    T, src = s.sample_grasps(pts, nrm, 250, np.random.default_rng(5), p, kind, closing_ref_cam=ref)
+    T_ref, src_ref = _reference_sample_grasps(pts, nrm, 250, np.random.default_rng(5), p, kind, ref)
+    np.testing.assert_array_equal(src, src_ref)
+    np.testing.assert_array_equal(T, T_ref)
 
 
 def test_sample_grasps_skips_grazing_and_missing_normals():

@@ -252,17 +252,6 @@ def _pca_normals(grid, radius_m, max_nn):  # pragma: no cover - compiled
 # ---------------------------------------------------------------------------------------------
 # sampling (eq. 15)
 
-def _frames_from_z(z: np.ndarray, roll_rad: np.ndarray) -> np.ndarray:
-    """Rotations (n,3,3) with third column z (n,3) unit, rotated by roll_rad (n,) about z from a
-    fixed reference x (Align(z, ·) followed by Rot_z)."""
-    a = np.where(np.abs(z[:, :1]) < 0.9, np.array([[1.0, 0.0, 0.0]]), np.array([[0.0, 1.0, 0.0]]))
-    x0 = _normalized(a - np.sum(a * z, axis=1, keepdims=True) * z)
-    y0 = transforms.cross(z, x0)
-    c, s = np.cos(roll_rad)[:, None], np.sin(roll_rad)[:, None]
-    x = c * x0 + s * y0
-    return np.stack([x, transforms.cross(z, x), z], axis=2)
-
-
 def sample_grasps(points_cam: np.ndarray, normals_cam: np.ndarray, n: int, rng: np.random.Generator,
                   p: SurfaceParams = SurfaceParams(), kind: str = "parallel_jaw",
                   closing_ref_cam: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
@@ -299,32 +288,75 @@ def sample_grasps(points_cam: np.ndarray, normals_cam: np.ndarray, n: int, rng: 
     if n == 0 or len(eligible) == 0:
         return np.zeros((0, 4, 4)), np.zeros(0, dtype=np.int64)
     idx = rng.choice(eligible, size=n, replace=len(eligible) < n)
-    z0 = -unit[idx]
-    # tilt: rotation vector ω ⟂ z0 with Gaussian components in a tangent basis of z0
-    a = np.where(np.abs(z0[:, :1]) < 0.9, np.array([[1.0, 0.0, 0.0]]), np.array([[0.0, 1.0, 0.0]]))
-    t1 = _normalized(a - np.sum(a * z0, axis=1, keepdims=True) * z0)
-    t2 = transforms.cross(z0, t1)
     d = rng.normal(0.0, np.deg2rad(p.sigma_rotation_deg), size=(n, 2))
-    w = d[:, :1] * t1 + d[:, 1:] * t2
-    ang = np.linalg.norm(w, axis=1, keepdims=True)
-    # Rodrigues for ω ⟂ z0: z = z0 cos|ω| + (ω̂ × z0) sin|ω|
-    z = z0 * np.cos(ang) + transforms.cross(_normalized(w), z0) * np.sin(ang)
-    z = _normalized(z)
     roll = rng.uniform(0.0, np.pi if kind == "parallel_jaw" else 2 * np.pi, size=n)
+    ref = np.zeros((0, 3))
     if closing_ref_cam is not None:
-        ref = np.asarray(closing_ref_cam, dtype=np.float64).reshape(-1, 3)[idx]
-        # the reference's angle in the basis _frames_from_z starts from
-        a = np.where(np.abs(z[:, :1]) < 0.9, np.array([[1.0, 0.0, 0.0]]), np.array([[0.0, 1.0, 0.0]]))
-        x0 = _normalized(a - np.sum(a * z, axis=1, keepdims=True) * z)
-        y0 = transforms.cross(z, x0)
-        base = np.arctan2(np.sum(ref * y0, axis=1), np.sum(ref * x0, axis=1))
-        roll = base + rng.normal(0.0, np.deg2rad(p.sigma_roll_deg), size=n)
-    origin = pts[idx] + rng.normal(0.0, p.sigma_position_m, size=(n, 3))
-    T = np.zeros((n, 4, 4))
-    T[:, :3, :3] = _frames_from_z(z, roll)
-    T[:, :3, 3] = origin
-    T[:, 3, 3] = 1.0
+        ref = np.ascontiguousarray(np.asarray(closing_ref_cam, dtype=np.float64).reshape(-1, 3)[idx])
+        roll_noise = rng.normal(0.0, np.deg2rad(p.sigma_roll_deg), size=n)
+    else:
+        roll_noise = np.zeros(0)
+    shift = rng.normal(0.0, p.sigma_position_m, size=(n, 3))
+    # the draws above keep their order (a seeded run reproduces); the frames are compiled
+    T = _sample_frames(np.ascontiguousarray(pts), np.ascontiguousarray(unit), idx, d, roll, ref, roll_noise, shift)
     return T, idx.astype(np.int64)
+
+
+@numba.njit(cache=True)
+def _unit_or_zero(v0, v1, v2):  # pragma: no cover - compiled
+    """_normalized of one vector (np.linalg.norm's arithmetic): zeros for a zero vector."""
+    nv = math.sqrt(v0 * v0 + v1 * v1 + v2 * v2)
+    if nv > 0:
+        return v0 / nv, v1 / nv, v2 / nv
+    return 0.0, 0.0, 0.0
+
+
+@numba.njit(cache=True)
+def _tangent_x(z0, z1, z2):  # pragma: no cover - compiled
+    """The unit tangent _frames_from_z starts from: x or y (whichever is further from z)
+    made orthogonal to the unit z."""
+    a0, a1 = (1.0, 0.0) if abs(z0) < 0.9 else (0.0, 1.0)
+    dot = a0 * z0 + a1 * z1 + 0.0 * z2
+    return _unit_or_zero(a0 - dot * z0, a1 - dot * z1, 0.0 - dot * z2)
+
+
+@numba.njit(cache=True)
+def _sample_frames(pts, unit, idx, d, roll, ref, roll_noise, shift):  # pragma: no cover - compiled
+    """sample_grasps' frames (n,4,4) from its draws, with numpy's arithmetic (the same bits):
+    the approach -unit[idx] tilted by the rotation vector d (n,2) in its tangent basis, rolled
+    by roll (n,) or, with ref (n,3), by ref's angle plus roll_noise (n,), at pts[idx] + shift."""
+    n = len(idx)
+    T = np.zeros((n, 4, 4))
+    for i in range(n):
+        k = idx[i]
+        z0, z1, z2 = -unit[k, 0], -unit[k, 1], -unit[k, 2]
+        t10, t11, t12 = _tangent_x(z0, z1, z2)
+        t20, t21, t22 = _cross(z0, z1, z2, t10, t11, t12)
+        w0 = d[i, 0] * t10 + d[i, 1] * t20
+        w1 = d[i, 0] * t11 + d[i, 1] * t21
+        w2 = d[i, 0] * t12 + d[i, 1] * t22
+        ang = math.sqrt(w0 * w0 + w1 * w1 + w2 * w2)
+        # Rodrigues for ω ⟂ z0: z = z0 cos|ω| + (ω̂ × z0) sin|ω|
+        u0, u1, u2 = _unit_or_zero(w0, w1, w2)
+        c0, c1, c2 = _cross(u0, u1, u2, z0, z1, z2)
+        ca, sa = math.cos(ang), math.sin(ang)
+        z0, z1, z2 = _unit_or_zero(z0 * ca + c0 * sa, z1 * ca + c1 * sa, z2 * ca + c2 * sa)
+        x0, x1, x2 = _tangent_x(z0, z1, z2)
+        y0, y1, y2 = _cross(z0, z1, z2, x0, x1, x2)
+        r = roll[i]
+        if len(ref):
+            # the reference's angle in that basis, turned by the Gaussian δα
+            r = math.atan2(ref[i, 0] * y0 + ref[i, 1] * y1 + ref[i, 2] * y2,
+                           ref[i, 0] * x0 + ref[i, 1] * x1 + ref[i, 2] * x2) + roll_noise[i]
+        cr, sr = math.cos(r), math.sin(r)
+        x0, x1, x2 = cr * x0 + sr * y0, cr * x1 + sr * y1, cr * x2 + sr * y2
+        y0, y1, y2 = _cross(z0, z1, z2, x0, x1, x2)
+        T[i, 0, 0], T[i, 1, 0], T[i, 2, 0] = x0, x1, x2
+        T[i, 0, 1], T[i, 1, 1], T[i, 2, 1] = y0, y1, y2
+        T[i, 0, 2], T[i, 1, 2], T[i, 2, 2] = z0, z1, z2
+        T[i, 0, 3], T[i, 1, 3], T[i, 2, 3] = pts[k, 0] + shift[i, 0], pts[k, 1] + shift[i, 1], pts[k, 2] + shift[i, 2]
+        T[i, 3, 3] = 1.0
+    return T
 
 
 def lean_from_walls(T_cam_from_grasp: np.ndarray, T_cam_from_bin: np.ndarray, inner_lo_bin: np.ndarray,
