@@ -234,9 +234,12 @@ def _instance_family(fr: FrameInput, sc: scene_mod.GraspScene, gripper, p: Any, 
             continue
         first, chosen = None, None
         frames = instance.top_face_frames(inst.model, inst.T_cam_from_obj, ip.offsets)
-        for T_surface in frames:  # the centre across the narrow side first, then along the part, then across
+        if isinstance(gripper, Suction):
+            # the seals of every pickup point in one pass over the instance's points
+            seals = _seals(fr, gripper, np.array(frames), inst, sp, *_instance_cloud(fr, inst))
+        for j, T_surface in enumerate(frames):  # the centre across the narrow side first, then along the part, then across
             if isinstance(gripper, Suction):
-                res = _suction_many(fr, sc, gripper, T_surface[None], inst, cp, sp)[0]
+                res = _suction_many(fr, sc, gripper, T_surface[None], inst, cp, sp, seals[j:j + 1])[0]
             else:
                 res = collision.check_parallel(sc, gripper, T_surface, inst.pose_index + 1, cp)
             first = first or (T_surface, res)
@@ -278,6 +281,14 @@ def _suction_many(fr: FrameInput, sc, gripper: Suction, Ts_contact: np.ndarray, 
             res.seal = seals[j]  # type: ignore[attr-defined]
             out[j] = res
     return out  # type: ignore[return-value]
+
+
+def _instance_cloud(fr: FrameInput, inst: InstanceInput) -> tuple[np.ndarray, scene_mod.PointGrid | None]:
+    """Every pixel's point of the instance (N,3), for the seal fit under the cup, and a PointGrid of
+    them with small cells (a crop around the cup then visits few points beyond its disk; None
+    when a point is not finite)."""
+    pts_all = instance_points(fr.view, inst.mask, inst.mask_box)[0]
+    return pts_all, scene_mod.PointGrid(pts_all, cell_m=0.005) if np.all(np.isfinite(pts_all)) else None
 
 
 def _seals(fr: FrameInput, gripper: Suction, Ts_contact: np.ndarray, inst: InstanceInput, sp: surface.SurfaceParams,
@@ -391,7 +402,7 @@ def _surface_family(fr: FrameInput, sc, gripper, p: Any, scorer: _Scorer, rng: n
     suction = isinstance(gripper, Suction)
     for inst in posed:
         # every pixel's point, for the seal fit under the cup (the jaws look at the scene's voxels)
-        pts_all = instance_points(fr.view, inst.mask, inst.mask_box)[0] if suction else None
+        cloud = _instance_cloud(fr, inst) if suction else None
         # samples from the scene's voxel points of the instance (uniform density), normals fitted
         # to the instance's own points: the neighbour behind an edge does not bend them
         pts = sc.points_cam[sc.labels == inst.pose_index + 1]
@@ -399,7 +410,7 @@ def _surface_family(fr: FrameInput, sc, gripper, p: Any, scorer: _Scorer, rng: n
         good = np.linalg.norm(n, axis=1) > 0.5
         if len(n):
             good &= -np.sum(n * pts, axis=1) / np.maximum(np.linalg.norm(pts, axis=1), 1e-9) >= sp.min_normal_z
-        per_inst.append((inst, pts_all, pts[good], n[good]))
+        per_inst.append((inst, cloud, pts[good], n[good]))
     total = sum(len(x[2]) for x in per_inst)
     out: list[Candidate] = []
     if total == 0:
@@ -411,7 +422,7 @@ def _surface_family(fr: FrameInput, sc, gripper, p: Any, scorer: _Scorer, rng: n
     for k in np.argsort(-(share - counts), kind="stable")[:sp.num_samples - int(counts.sum())]:
         counts[k] += 1
     kind = "suction" if isinstance(gripper, Suction) else "parallel_jaw"
-    for (inst, pts_all, pts, nrm), n in zip(per_inst, counts):
+    for (inst, cloud, pts, nrm), n in zip(per_inst, counts):
         if n == 0 or len(pts) == 0:
             continue
         ref = _closing_refs(inst, nrm, rng) if kind == "parallel_jaw" else None
@@ -420,9 +431,7 @@ def _surface_family(fr: FrameInput, sc, gripper, p: Any, scorer: _Scorer, rng: n
             Ts, _ = surface.lean_from_walls(Ts, *fr.bin_inner, sp.wall_lean_within_m, sp.wall_lean_deg)
         centre, scale = _model_centre_cam(inst)
         mu = scorer.mu(inst.model)
-        # pixel-dense points: small cells, so a crop around the cup visits few beyond its disk
-        grid = scene_mod.PointGrid(pts_all, cell_m=0.005) if suction and np.all(np.isfinite(pts_all)) else None
-        seals = _seals(fr, gripper, Ts, inst, sp, pts_all, grid) if suction else None
+        seals = _seals(fr, gripper, Ts, inst, sp, *cloud) if suction else None
         checked = []  # (candidate, check result, normal index) of those that pass the checks
         results = _suction_many(fr, sc, gripper, Ts, inst, cp, sp, seals) if suction else \
             collision.check_parallel_many(sc, gripper, Ts, inst.pose_index + 1, cp)
