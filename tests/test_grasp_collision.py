@@ -325,7 +325,7 @@ def _reference_check_parallel(scene, gripper, T_cam_from_surface, target, p):
         obj_now = closing & (labels == target)
     else:
         obj_now = closing & (np.abs(pts[:, 2] + depth) <= p.top_band_m) & (labels != BIN_WALL)
-    res.object_points_grasp = pts[obj_now]
+    res.object_points_grasp = pts[obj_now] if res.ok else None  # kept for the feasible grasps only
     if res.ok and not obj_now.any():
         # the part seen between the open jaws is not between them once centred and lowered (a thin
         # ridge at the band's edge): there is nothing to squeeze
@@ -629,21 +629,28 @@ def test_a_target_without_points_is_an_empty_grasp():
 
 def test_batched_checks_equal_one_at_a_time():
     """check_parallel_many / check_suction_many over a batch give, candidate for candidate, what
-    one call each gives (the batch shares one compiled loop and its output buffers)."""
+    one call each gives (the batch runs on every core into shared output arrays)."""
     from binpick_cli.geometry import rotations
 
     rng = np.random.default_rng(7)
-    sc = _cut_by_the_image(_cluttered_scene(rng), right_only=True)
+    plain = _cluttered_scene(rng)
     Ts = []
     for _ in range(120):
         T = frame([*rng.uniform(-0.06, 0.06, size=2), rng.uniform(0.765, 0.775)])
         T[:3, :3] = rotations.matrix_from_axis_angle(np.array([0.0, 0.0, 1.0]), rng.uniform(0, np.pi))
         Ts.append(T)
     Ts = np.array(Ts)
-    for target in (1, None):
-        many = collision.check_parallel_many(sc, JAW, Ts, target, P)
+    feasible = 0
+    for sc, target in ((plain, 1), (plain, None), (_cut_by_the_image(plain, right_only=True), 1)):
+        many = collision.check_parallel_many(sc, JAW, Ts, target, P, with_points=True)
         cups = collision.check_suction_many(sc, CUP, Ts, CUP.seal_tolerance_m, P, target)
         assert len({r.reason for r in many}) >= 3 and len({r.reason for r in cups}) >= 2
+        feasible += sum(r.ok for r in many) + sum(r.ok for r in cups)
+        # without the points: the same verdicts and figures, no points
+        for a, b in zip(many, collision.check_parallel_many(sc, JAW, Ts, target, P)):
+            assert (a.ok, a.reason, a.detail, a.width_m, a.clearance_m) == (b.ok, b.reason, b.detail, b.width_m,
+                                                                               b.clearance_m)
+            assert b.object_points_grasp is None and (a.object_points_grasp is not None) == a.ok
         for T, a, c in zip(Ts, many, cups):
             for x, y in ((a, collision.check_parallel(sc, JAW, T, target, P)),
                          (c, collision.check_suction(sc, CUP, T, CUP.seal_tolerance_m, P, target))):
@@ -654,4 +661,5 @@ def test_batched_checks_equal_one_at_a_time():
                     assert (va is None) == (vb is None), f
                     if va is not None:
                         np.testing.assert_array_equal(va, vb, err_msg=f)
+    assert feasible >= 10
     assert collision.check_parallel_many(sc, JAW, np.zeros((0, 4, 4)), 1, P) == []

@@ -59,7 +59,8 @@ class CheckResult:
     no_seal...) with detail. T_cam_from_grasp / T_cam_from_pregrasp (4,4): the executed frames;
     width_m the part's measured width, opening_m the jaws' pre-grasp opening; clearance_m the
     distance from the swept gripper to the nearest other point (inf when none is near);
-    object_points_grasp (n,3): the part's points between the fingers in the final grasp frame."""
+    object_points_grasp (n,3): the part's points between the fingers in the final grasp frame
+    (a feasible parallel-jaw grasp; see check_parallel_many)."""
 
     ok: bool
     reason: str | None = None
@@ -341,30 +342,29 @@ def _box_in_view(T, lo, hi, K, hw):  # pragma: no cover - compiled
     return True
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, parallel=True)
 def _jaw_many(grid, labels, Ts, target, g, c, own_grid, K, hw):  # pragma: no cover - compiled
     """Both passes of check_parallel for each surface frame Ts[i] (n,4,4), and the fingers'
-    in-view test. Returns (verdict (n,), part (n,), label (n,), approach (n,), values (n,5):
-    width, opening, centre_x, depth, clearance; point (n,3); T_cam_from_grasp (n,4,4); the
-    part's points between the fingers of candidate i: obj[starts[i]:starts[i + 1]])."""
+    in-view test (the frames on every core). Returns (verdict (n,), part (n,), label (n,),
+    approach (n,), values (n,8): width, opening, centre_x, depth, clearance, the part's points
+    between the fingers at the grasp (their count), the measured extremes x_lo, x_hi relative to
+    centre_x; point (n,3); T_cam_from_grasp (n,4,4))."""
     n = Ts.shape[0]
     verdict = np.empty(n, np.int64)
     part = np.full(n, -1, np.int64)
     label = np.zeros(n, np.int64)
     approach = np.zeros(n, np.bool_)
-    vals = np.zeros((n, 5))
+    vals = np.zeros((n, 8))
     point = np.zeros((n, 3))
     Tg = np.zeros((n, 4, 4))
-    starts = np.zeros(n + 1, np.int64)
-    obj = np.empty((256, 3))
     L, t, w = g[2], g[4], g[3] / 2
-    for i in range(n):
+    for i in numba.prange(n):
         T = Ts[i]
         v, width, opening, cx, depth, x_lo, x_hi, blocker = _jaw_pass1(grid, labels, T, target, g, c, own_grid)
         vals[i, 0], vals[i, 1], vals[i, 2], vals[i, 3], vals[i, 4] = width, opening, cx, depth, np.inf
+        vals[i, 6], vals[i, 7] = x_lo - cx, x_hi - cx
         label[i] = blocker
         verdict[i] = v
-        starts[i + 1] = starts[i]
         if v != _OK:
             continue
         G = T.copy()
@@ -372,13 +372,7 @@ def _jaw_many(grid, labels, Ts, target, g, c, own_grid, K, hw):  # pragma: no co
             G[r, 3] = T[r, 3] + (T[r, 0] * cx + T[r, 1] * 0.0 + T[r, 2] * depth)
         Tg[i] = G
         v, pt, lab, appr, p3, clear, o = _jaw_pass2(grid, labels, G, target, g, c, opening, depth, x_lo - cx, x_hi - cx)
-        k = starts[i]
-        if k + len(o) > len(obj):
-            grown = np.empty((2 * (k + len(o)), 3))
-            grown[:k] = obj[:k]
-            obj = grown
-        obj[k:k + len(o)] = o
-        starts[i + 1] = k + len(o)
+        vals[i, 5] = len(o)
         if v == _HIT:
             verdict[i], part[i], label[i], approach[i] = _HIT, pt, lab, appr
             point[i] = p3
@@ -392,7 +386,25 @@ def _jaw_many(grid, labels, Ts, target, g, c, own_grid, K, hw):  # pragma: no co
             verdict[i] = _EMPTY_AT_GRASP
         else:
             vals[i, 4] = clear
-    return verdict, part, label, approach, vals, point, Tg, starts, obj[:starts[n]].copy()
+    return verdict, part, label, approach, vals, point, Tg
+
+
+@numba.njit(cache=True)
+def _jaw_points(grid, labels, Tg, target, g, c, vals):  # pragma: no cover - compiled
+    """The part's points between the fingers (k,3) at each executed grasp Tg (m,4,4) (pass 2
+    again, for the callers that look at them; vals: _jaw_many's rows of them), concatenated;
+    starts (m + 1,) their slices."""
+    m = Tg.shape[0]
+    starts = np.zeros(m + 1, np.int64)
+    parts = []
+    for i in range(m):
+        o = _jaw_pass2(grid, labels, Tg[i], target, g, c, vals[i, 1], vals[i, 3], vals[i, 6], vals[i, 7])[6]
+        parts.append(o)
+        starts[i + 1] = starts[i] + len(o)
+    obj = np.empty((starts[m], 3))
+    for i in range(m):
+        obj[starts[i]:starts[i + 1]] = parts[i]
+    return obj, starts
 
 
 def _camera(scene: GraspScene) -> tuple[np.ndarray, np.ndarray]:
@@ -408,26 +420,36 @@ def check_parallel(scene: GraspScene, gripper: ParallelJaw, T_cam_from_surface: 
     the part to grasp (None: the points within top_band_m below the surface point). Two passes:
     width and depth from the points around the jaws only (where most candidates end), then the
     collision checks over the whole swept gripper (compiled: numpy's per-call cost dominated)."""
-    return check_parallel_many(scene, gripper, np.asarray(T_cam_from_surface, np.float64)[None], target, p)[0]
+    return check_parallel_many(scene, gripper, np.asarray(T_cam_from_surface, np.float64)[None], target, p,
+                               with_points=True)[0]
 
 
 def check_parallel_many(scene: GraspScene, gripper: ParallelJaw, Ts_cam_from_surface: np.ndarray, target: int | None,
-                        p: CheckParams) -> list[CheckResult]:
+                        p: CheckParams, with_points: bool = False) -> list[CheckResult]:
     """check_parallel of each surface frame (n,4,4), all with the same target, in one compiled
-    call: a candidate's own cost is a few microseconds, so the per-call overhead dominated."""
+    call (a candidate's own cost is a few microseconds, so the per-call overhead dominated).
+    object_points_grasp is filled only with_points, for the feasible candidates (it costs pass 2
+    again); otherwise it is None."""
     Ts = np.ascontiguousarray(np.asarray(Ts_cam_from_surface, np.float64).reshape(-1, 4, 4))
     grid = scene._grid  # type: ignore[attr-defined]
     if len(grid.points) == 0:
         return [CheckResult(False, "empty_grasp", {"what": "no part points between the open fingers"}) for _ in Ts]
     tgt = _NO_TARGET if target is None else int(target)
     own_grid = grid if target is None else scene.label_grid(tgt)
-    verdict, part, label, approach, vals, point, Tg, starts, obj = _jaw_many(
-        grid.arrays, scene.labels, Ts, tgt, _jaw_params(gripper), _kernel_params(p), own_grid.arrays, *_camera(scene))
+    g, c = _jaw_params(gripper), _kernel_params(p)
+    verdict, part, label, approach, vals, point, Tg = _jaw_many(grid.arrays, scene.labels, Ts, tgt, g, c,
+                                                                own_grid.arrays, *_camera(scene))
     Tp = Tg.copy()
     Tp[:, :3, 3] = Tg[:, :3, 3] + Tg[:, :3, 2] * -p.pre_grasp_distance_m  # pregrasp() of each
+    objects: dict[int, np.ndarray] = {}
+    reached = np.flatnonzero(verdict == _OK)
+    if with_points and len(reached):
+        obj, starts = _jaw_points(grid.arrays, scene.labels, np.ascontiguousarray(Tg[reached]), tgt, g, c,
+                                  np.ascontiguousarray(vals[reached]))
+        objects = {int(i): obj[starts[k]:starts[k + 1]] for k, i in enumerate(reached)}
     out = []
     for i, v in enumerate(verdict.tolist()):
-        width, opening, _, depth, clearance = vals[i].tolist()
+        width, opening, _, depth, clearance = vals[i, :5].tolist()
         if v == _EMPTY:
             out.append(CheckResult(False, "empty_grasp", {"what": "no part points between the open fingers"}))
         elif v == _TOO_WIDE:
@@ -457,7 +479,7 @@ def check_parallel_many(scene: GraspScene, gripper: ParallelJaw, Ts_cam_from_sur
                 # the neighbours and walls beside the jaws and along the approach
                 res = CheckResult(True, None, {}, Tg[i], Tp[i], width, opening, clearance)
             res.surface_point_cam = Tg[i, :3, 3] - Tg[i, :3, 2] * depth
-            res.object_points_grasp = obj[starts[i]:starts[i + 1]]
+            res.object_points_grasp = objects.get(i)
             out.append(res)
     return out
 
@@ -527,11 +549,11 @@ def _cup_check(grid, labels, T, target, g, c):  # pragma: no cover - compiled
     return 0, -1, 0, False, np.zeros(3), clear
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, parallel=True)
 def _cup_many(grid, labels, Ts, target, g, c, K, hw):  # pragma: no cover - compiled
     """_cup_check at each contact frame Ts[i] (n,4,4), then the cup's in-view test for those
     that pass (verdict 2: out of view). Returns (verdict, part, label, approach, point (n,3),
-    clearance), each over the n frames."""
+    clearance), each over the n frames (the frames on every core)."""
     n = Ts.shape[0]
     verdict = np.zeros(n, np.int64)
     part = np.full(n, -1, np.int64)
@@ -540,7 +562,7 @@ def _cup_many(grid, labels, Ts, target, g, c, K, hw):  # pragma: no cover - comp
     point = np.zeros((n, 3))
     clearance = np.full(n, np.inf)
     r, h = g[0], g[1]
-    for i in range(n):
+    for i in numba.prange(n):
         v, pt, lab, appr, p3, clear = _cup_check(grid, labels, Ts[i], target, g, c)
         if v:
             verdict[i], part[i], label[i], approach[i] = 1, pt, lab, appr

@@ -190,17 +190,27 @@ def _diagonal_axis(a00, a11, a22):  # pragma: no cover - compiled
     return (0.0, 1.0, 0.0) if a11 <= a22 else (0.0, 0.0, 1.0)
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, parallel=True)
 def _pca_normals(grid, radius_m, max_nn):  # pragma: no cover - compiled
     """point_normals' kernel over a PointGrid's arrays (any cell size: the cells within
-    ceil(radius_m / cell) of a point's own are searched)."""
-    points, by_cell, order, starts, g_lo, dims, cell_m = grid
+    ceil(radius_m / cell) of a point's own are searched); the points in chunks on every core."""
+    points = grid[0]
     n = points.shape[0]
     normals = np.zeros((n, 3))
+    chunks = min(n, 64)
+    for k in numba.prange(chunks):
+        _pca_normals_of(grid, radius_m, max_nn, k * n // chunks, (k + 1) * n // chunks, normals)
+    return normals
+
+
+@numba.njit(cache=True)
+def _pca_normals_of(grid, radius_m, max_nn, m0, m1, normals):  # pragma: no cover - compiled
+    """_pca_normals of the points m0..m1 - 1, into normals (N,3)."""
+    points, by_cell, order, starts, g_lo, dims, cell_m = grid
     r2 = radius_m * radius_m
     reach = int(math.ceil(radius_m / cell_m))
     near = np.empty((256, 3))  # the neighbours' offsets d = q - p of one point (grown when full)
-    for m in range(n):
+    for m in range(m0, m1):
         px, py, pz = points[m, 0], points[m, 1], points[m, 2]
         ci = min(int(math.floor((px - g_lo[0]) / cell_m)), dims[0] - 1)
         cj = min(int(math.floor((py - g_lo[1]) / cell_m)), dims[1] - 1)
@@ -246,7 +256,6 @@ def _pca_normals(grid, radius_m, max_nn):  # pragma: no cover - compiled
         if e0 * px + e1 * py + e2 * pz > 0:
             e0, e1, e2 = -e0, -e1, -e2
         normals[m, 0], normals[m, 1], normals[m, 2] = e0, e1, e2
-    return normals
 
 
 # ---------------------------------------------------------------------------------------------
@@ -625,9 +634,10 @@ def suction_seals(points_cam: np.ndarray, T_cam_from_grasp: np.ndarray, cup_radi
     return out
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, parallel=True)
 def _seals(grid, Ts, r, reach, rim_band, sectors, f, bounds):  # pragma: no cover - compiled
-    """_seal at each of the grasps Ts (n,4,4), reach (n,): arrays of its figures."""
+    """_seal at each of the grasps Ts (n,4,4), reach (n,): arrays of its figures (the grasps on
+    every core)."""
     k = Ts.shape[0]
     n = np.zeros(k, np.int64)
     coverage = np.zeros(k)
@@ -635,7 +645,7 @@ def _seals(grid, Ts, r, reach, rim_band, sectors, f, bounds):  # pragma: no cove
     tilt = np.full(k, np.nan)
     normal = np.zeros((k, 3))
     contact = np.zeros((k, 3))
-    for i in range(k):
+    for i in numba.prange(k):
         n[i], coverage[i], spread[i], tilt[i], normal[i], contact[i] = _seal(
             grid, np.ascontiguousarray(Ts[i]), r, reach[i], rim_band, sectors, f, bounds)
     return n, coverage, spread, tilt, normal, contact

@@ -241,7 +241,7 @@ def _instance_family(fr: FrameInput, sc: scene_mod.GraspScene, gripper, p: Any, 
             if isinstance(gripper, Suction):
                 res = _suction_many(fr, sc, gripper, T_surface[None], inst, cp, sp, seals[j:j + 1])[0]
             else:
-                res = collision.check_parallel(sc, gripper, T_surface, inst.pose_index + 1, cp)
+                res = collision.check_parallel_many(sc, gripper, T_surface[None], inst.pose_index + 1, cp)[0]
             first = first or (T_surface, res)
             if res.ok:
                 chosen = (T_surface, res)
@@ -351,6 +351,7 @@ def _valley_family(fr: FrameInput, sc, gripper, p: Any, scorer: _Scorer, labels_
     width = vp.width_m if vp.width_m is not None else valley.width_from_gripper(gripper, cp.finger_clearance_m)
     band_cp = dataclasses.replace(cp, top_band_m=min(cp.top_band_m, vp.depth_level_m))
     out = []
+    todo = []  # (candidate, surface frame) of the ridges inside the bin
     for k, (cluster, T_surface) in enumerate(valley.detect(fr.view, width, vp)):
         label = _label_of(labels_hw, cluster.pixels)
         c = Candidate("valley", gripper.name, T_surface, instance=label)
@@ -364,13 +365,18 @@ def _valley_family(fr: FrameInput, sc, gripper, p: Any, scorer: _Scorer, labels_
             if not np.all((local >= lo) & (local <= hi)):
                 c.reject("outside_bin", what="a ridge of the bin itself or of what lies outside it")
                 continue
-        # the ridge is what rises at least the operator's depth level above its surroundings
-        res = collision.check_parallel(sc, gripper, T_surface, None, band_cp)
+        todo.append((c, T_surface))
+    if not todo:
+        return out
+    # the ridge is what rises at least the operator's depth level above its surroundings
+    results = collision.check_parallel_many(sc, gripper, np.array([T for _, T in todo]), None, band_cp,
+                                            with_points=True)
+    for (c, T_surface), res in zip(todo, results):
         if not _apply_check(c, res):
             continue
         contacts, normals, centre = _depth_contacts(res.object_points_grasp)
         R, t = c.T_cam_from_grasp[:3, :3], c.T_cam_from_grasp[:3, 3]
-        model = fr.instances[label].model if label is not None else None
+        model = fr.instances[c.instance].model if c.instance is not None else None
         q = {"Q_wrench": scorer.antipodal(contacts @ R.T + t, normals @ R.T, R @ centre + t,
                                           max(res.width_m / 2, 1e-3), scorer.mu(model))}
         q.update(scorer.align_clear(c.T_cam_from_grasp, -T_surface[:3, 2], fr.vertical_cam, res.clearance_m))
