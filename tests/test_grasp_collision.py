@@ -600,6 +600,28 @@ def test_label_image_and_instance_points_on_the_mask_boxes():
             np.testing.assert_array_equal(a, w)
 
 
+@pytest.mark.parametrize("dist", [np.zeros(5), np.array([-0.1, 0.02, 0.001, -0.002, 0.0])])
+def test_instance_points_equal_the_numpy_reference(dist):
+    """The compiled mask pass against the numpy code it replaced (nonzero over the valid pixels,
+    pixel_rays, rays times depth): the same pixels in the same order, the same bits; missing and
+    non-finite depths dropped, with lens distortion too."""
+    from binpick_cli.pose.observation import View, instance_points, pixel_rays
+
+    rng = np.random.default_rng(9)
+    depth = rng.uniform(0.4, 1.0, size=(48, 64)).astype(np.float32)
+    depth[rng.random(depth.shape) < 0.1] = 0.0
+    depth[rng.random(depth.shape) < 0.02] = np.nan
+    mask = rng.random(depth.shape) < 0.4
+    view = View(np.array([[60.0, 0, 31.3], [0, 61.0, 24.7], [0, 0, 1]]), dist, depth)
+    rows, cols = np.nonzero(mask & np.isfinite(depth) & (depth > 0))
+    rays = pixel_rays(view, np.stack([cols, rows], axis=1))
+    pts, rc, got_rays = instance_points(view, mask)
+    np.testing.assert_array_equal(rc, np.stack([rows, cols], axis=1))
+    np.testing.assert_array_equal(got_rays, rays)
+    np.testing.assert_array_equal(pts, rays * depth[rows, cols].astype(np.float64)[:, None])
+    assert len(pts) > 100
+
+
 def test_ties_go_to_the_lowest_scene_index():
     """Points at exactly the same depth, of different labels: the blocking point under a finger and
     the point a collision reports are the first of them in scene order, wherever the unsorted crops

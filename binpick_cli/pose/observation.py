@@ -6,6 +6,7 @@ from __future__ import annotations
 import dataclasses
 from typing import Any
 
+import numba
 import numpy as np
 
 
@@ -51,19 +52,51 @@ def mask_box(mask: np.ndarray) -> tuple[int, int, int, int]:
 def instance_points(view: View, mask: np.ndarray, box: tuple[int, int, int, int] | None = None
                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Camera-frame points (N,3) of the mask's (H,W) pixels with a depth measurement, their pixel
-    indices (N,2) as (row, col), and their rays (N,3) (see `pixel_rays`). box: the mask's
-    `mask_box`, when known (only its pixels are then visited)."""
+    indices (N,2) as (row, col) in row-major order, and their rays (N,3) (see `pixel_rays`). box:
+    the mask's `mask_box`, when known (only its pixels are then visited)."""
     depth = np.asarray(view.depth_m)
     mask = np.asarray(mask, dtype=bool)
     if mask.shape != depth.shape:
         raise ValueError(f"mask shape {mask.shape} does not match depth shape {depth.shape}")
     r0, r1, c0, c1 = box if box is not None else (0, mask.shape[0], 0, mask.shape[1])
-    d = depth[r0:r1, c0:c1]
-    rows, cols = np.nonzero(mask[r0:r1, c0:c1] & np.isfinite(d) & (d > 0))
-    rows, cols = rows + r0, cols + c0
-    rays = pixel_rays(view, np.stack([cols, rows], axis=1))
-    pts = rays * depth[rows, cols].astype(np.float64)[:, None]
-    return pts, np.stack([rows, cols], axis=1), rays
+    dist = np.asarray(view.dist, dtype=np.float64).reshape(-1)
+    pinhole = not (dist.size and np.any(dist != 0))
+    # one compiled pass over the box (numpy's nonzero, fancy indexing and ray arithmetic cost
+    # ten times as much); the pinhole rays and points with numpy's arithmetic
+    pts, rc, rays = _mask_points(depth, mask, int(r0), int(r1), int(c0), int(c1),
+                                 np.asarray(view.K, dtype=np.float64), pinhole)
+    if not pinhole:
+        rays = pixel_rays(view, rc[:, ::-1])
+        pts = rays * depth[rc[:, 0], rc[:, 1]].astype(np.float64)[:, None]
+    return pts, rc, rays
+
+
+@numba.njit(cache=True)
+def _mask_points(depth, mask, r0, r1, c0, c1, K, pinhole):  # pragma: no cover - compiled
+    """instance_points' pixels (row-major) of mask within rows r0..r1-1, cols c0..c1-1 with a
+    finite depth > 0: (points (N,3), (row, col) (N,2), rays (N,3)); points and rays only when
+    pinhole (zeros otherwise)."""
+    n = 0
+    for r in range(r0, r1):
+        for c in range(c0, c1):
+            if mask[r, c] and np.isfinite(depth[r, c]) and depth[r, c] > 0:
+                n += 1
+    rc = np.empty((n, 2), np.int64)
+    pts = np.zeros((n, 3))
+    rays = np.zeros((n, 3))
+    fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
+    k = 0
+    for r in range(r0, r1):
+        for c in range(c0, c1):
+            if mask[r, c] and np.isfinite(depth[r, c]) and depth[r, c] > 0:
+                rc[k, 0], rc[k, 1] = r, c
+                if pinhole:
+                    d = np.float64(depth[r, c])
+                    x, y = (c - cx) / fx, (r - cy) / fy
+                    rays[k, 0], rays[k, 1], rays[k, 2] = x, y, 1.0
+                    pts[k, 0], pts[k, 1], pts[k, 2] = x * d, y * d, d
+                k += 1
+    return pts, rc, rays
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
