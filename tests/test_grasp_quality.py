@@ -215,3 +215,28 @@ def test_stacked_suction_matrices_and_sigmas_equal_one_at_a_time():
     assert q.sigma_min(np.ones((3, 6, 5))).tolist() == [0.0, 0.0, 0.0]
     with pytest.raises(ValueError, match="non-zero"):
         q.suction_wrench_matrices(contacts[:2], np.zeros((2, 3)), centre, MU, GAMMA, 0.01, EDGES, SCALE_M)
+
+
+def test_stacked_wrench_matrices_equal_one_at_a_time():
+    """k two-finger grasps in one call: each matrix that of its own call, whose columns are, per
+    contact, its cone edges (unit normal plus mu times a unit tangent) and the two torsion
+    wrenches."""
+    rng = np.random.default_rng(6)
+    contacts = rng.normal(scale=0.02, size=(30, 2, 3))
+    normals = rng.normal(size=(30, 2, 3))
+    normals[0, 0] = [0.95, 0.1, 0.0]
+    Gs = q.wrench_matrices(contacts, normals, np.zeros(3), MU, GAMMA, EDGES, SCALE_M)
+    assert Gs.shape == (30, 6, 2 * (EDGES + 2))
+    for k in range(30):
+        Gk = q.wrench_matrix(contacts[k], normals[k], np.zeros(3), MU, GAMMA, EDGES, SCALE_M)
+        np.testing.assert_array_equal(Gs[k], Gk)
+        for i in range(2):
+            n = normals[k, i] / np.linalg.norm(normals[k, i])
+            cols = Gk[:, i * (EDGES + 2):(i + 1) * (EDGES + 2)]
+            tang = cols[:3, :EDGES] - n[:, None]
+            np.testing.assert_allclose(np.linalg.norm(tang, axis=0), MU, rtol=1e-12)
+            np.testing.assert_allclose(n @ tang, 0.0, atol=1e-15)
+            np.testing.assert_allclose(cols[3:, :EDGES], np.cross(contacts[k, i], cols[:3, :EDGES].T).T / SCALE_M,
+                                       atol=1e-15)
+            np.testing.assert_allclose(cols[3:, EDGES:], np.stack([n, -n], axis=1) * GAMMA, atol=1e-15)
+    assert q.wrench_matrix(np.zeros((0, 3)), np.zeros((0, 3)), np.zeros(3), MU, GAMMA, EDGES, SCALE_M).shape == (6, 0)

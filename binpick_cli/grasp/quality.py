@@ -104,21 +104,41 @@ def wrench_matrix(contacts_m: np.ndarray, normals: np.ndarray, centre_m: np.ndar
     Without torsion (γ = 0) two point contacts can never resist a torque about the line through
     them (every force column has zero moment about it), so σ_min(G) = 0 for any two-contact grasp.
     """
-    _check_model(friction_mu, torsion_gamma, cone_edges, torque_scale_m)
     c = np.asarray(contacts_m, dtype=np.float64).reshape(-1, 3)
-    n = _unit(np.asarray(normals, dtype=np.float64).reshape(-1, 3), "normals")
+    n = np.asarray(normals, dtype=np.float64).reshape(-1, 3)
     if len(c) != len(n):
         raise ValueError(f"normals: expected one per contact ({len(c)}), got {len(n)}")
-    centre = np.asarray(centre_m, dtype=np.float64).reshape(3)
-    cols = []
-    for ci, ni in zip(c, n):
-        f = ni + friction_mu * _cone_dirs(ni, cone_edges)  # (m, 3)
-        tau = transforms.cross(ci - centre, f) / torque_scale_m
-        cols.append(np.concatenate([f, tau], axis=1))
-        cols.append(np.concatenate([np.zeros((2, 3)), np.stack([ni, -ni]) * torsion_gamma], axis=1))
-    if not cols:
-        return np.zeros((6, 0))
-    return np.concatenate(cols, axis=0).T
+    return wrench_matrices(c[None], n[None], centre_m, friction_mu, torsion_gamma, cone_edges, torque_scale_m)[0]
+
+
+def wrench_matrices(contacts_m: np.ndarray, normals: np.ndarray, centre_m: np.ndarray, friction_mu: float,
+                    torsion_gamma: float, cone_edges: int, torque_scale_m: float) -> np.ndarray:
+    """wrench_matrix of k grasps with n contacts each on the same part at once: contacts_m,
+    normals (k,n,3) -> (k, 6, n·(cone_edges + 2))."""
+    _check_model(friction_mu, torsion_gamma, cone_edges, torque_scale_m)
+    c = np.asarray(contacts_m, dtype=np.float64)
+    nv = np.asarray(normals, dtype=np.float64)
+    if c.ndim != 3 or c.shape[-1] != 3 or nv.shape != c.shape:
+        raise ValueError(f"contacts_m, normals: expected (k, n, 3) arrays of one shape, got {c.shape}, {nv.shape}")
+    k, nc = c.shape[:2]
+    norm = np.sqrt(np.sum(nv * nv, axis=2, keepdims=True))
+    if not np.all(np.isfinite(norm) & (norm > 0)):
+        raise ValueError("normals: expected non-zero finite vectors")
+    n = nv / norm
+    # tangent_basis of each normal, the cone's edges about it
+    a = np.where((np.abs(n[..., 0]) < 0.9)[..., None], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0])
+    t1 = a - np.sum(a * n, axis=2, keepdims=True) * n
+    t1 /= np.sqrt(np.sum(t1 * t1, axis=2, keepdims=True))
+    t2 = transforms.cross(n, t1)
+    m = int(cone_edges)
+    cs, sn = _cos_sin(m)
+    W = np.zeros((k, nc, m + 2, 6))  # per contact: its m force edges, then the two torsion wrenches
+    W[:, :, :m, :3] = n[:, :, None] + friction_mu * (cs * t1[:, :, None] + sn * t2[:, :, None])
+    r = c - np.asarray(centre_m, dtype=np.float64).reshape(3)
+    W[:, :, :m, 3:] = transforms.cross(r[:, :, None], W[:, :, :m, :3]) / torque_scale_m
+    W[:, :, m, 3:] = n * torsion_gamma
+    W[:, :, m + 1, 3:] = -n * torsion_gamma
+    return np.swapaxes(W.reshape(k, nc * (m + 2), 6), 1, 2)
 
 
 def suction_wrench_matrix(contact_m: np.ndarray, normal_into: np.ndarray, centre_m: np.ndarray, friction_mu: float,

@@ -168,10 +168,12 @@ class _Scorer:
         den = p.alpha_wrench + p.alpha_align + p.alpha_clear
         return (p.alpha_wrench * q["Q_wrench"] + p.alpha_align * q["Q_align"] + p.alpha_clear * q["Q_clear"]) / den
 
-    def antipodal(self, contacts: np.ndarray, normals_into: np.ndarray, centre: np.ndarray, scale_m: float, mu: float) -> float:
+    def antipodal(self, contacts: np.ndarray, normals_into: np.ndarray, centre: np.ndarray, scale_m: float,
+                  mu: float) -> np.ndarray:
+        """Q_wrench (k,) of k two-finger grasps (contacts, normals_into (k,2,3)) on one part."""
         p = self.p
-        G = quality.wrench_matrix(contacts, normals_into, centre, mu, p.torsion_gamma, p.cone_edges, scale_m)
-        return quality.q_wrench(G, quality.reference_antipodal(mu, p.torsion_gamma, p.cone_edges))
+        G = quality.wrench_matrices(contacts, normals_into, centre, mu, p.torsion_gamma, p.cone_edges, scale_m)
+        return np.atleast_1d(quality.q_wrench(G, quality.reference_antipodal(mu, p.torsion_gamma, p.cone_edges)))
 
     def suction(self, contacts: np.ndarray, normals_into: np.ndarray, centre: np.ndarray, scale_m: float,
                 mu: float) -> np.ndarray:
@@ -377,8 +379,8 @@ def _valley_family(fr: FrameInput, sc, gripper, p: Any, scorer: _Scorer, labels_
         contacts, normals, centre = _depth_contacts(res.object_points_grasp)
         R, t = c.T_cam_from_grasp[:3, :3], c.T_cam_from_grasp[:3, 3]
         model = fr.instances[c.instance].model if c.instance is not None else None
-        q = {"Q_wrench": scorer.antipodal(contacts @ R.T + t, normals @ R.T, R @ centre + t,
-                                          max(res.width_m / 2, 1e-3), scorer.mu(model))}
+        q = {"Q_wrench": float(scorer.antipodal((contacts @ R.T + t)[None], (normals @ R.T)[None], R @ centre + t,
+                                                max(res.width_m / 2, 1e-3), scorer.mu(model))[0])}
         q.update(scorer.align_clear(c.T_cam_from_grasp, -T_surface[:3, 2], fr.vertical_cam, res.clearance_m))
         c.sub_scores, c.score = q, scorer.total(q)
     return out
@@ -456,22 +458,38 @@ def _surface_family(fr: FrameInput, sc, gripper, p: Any, scorer: _Scorer, rng: n
             seals_ok = [res.seal for _, res, _ in checked]  # type: ignore[attr-defined]
             Qw_all = scorer.suction(np.array([sl.contact_cam for sl in seals_ok]),
                                     -np.array([sl.normal_cam for sl in seals_ok]), centre, scale, mu)
-        for j, (c, res, k) in enumerate(checked):
-            if kind == "suction":
-                Qw = float(Qw_all[j])
-            else:
+        if kind == "parallel_jaw" and checked:
+            held = []  # the jaws' contacts on the model are there and fit in the opening
+            for j, (c, res, k) in enumerate(checked):
                 ap = contacts[j]
                 if ap is None:
                     c.reject("no_contact", what="the model at its pose is not between the fingers")
-                    continue
-                if ap.width_m + 2 * cp.finger_clearance_m > res.opening_m + 1e-9:
+                elif ap.width_m + 2 * cp.finger_clearance_m > res.opening_m + 1e-9:
                     c.reject("too_wide", width_m=float(ap.width_m), opening_m=float(res.opening_m), source="model")
-                    continue
-                if not np.all(surface.friction_cone_ok(ap.normals_into, c.T_cam_from_grasp[:3, 0], mu)):
-                    c.reject("not_antipodal", friction_mu=mu)
-                    continue
-                c.width_m = float(ap.width_m)
-                Qw = scorer.antipodal(ap.contacts_cam, ap.normals_into, centre, scale, mu)
+                else:
+                    held.append(j)
+            scored = []
+            if held:
+                cone = surface.friction_cone_ok(np.concatenate([contacts[j].normals_into for j in held]),
+                                                np.repeat([checked[j][0].T_cam_from_grasp[:3, 0] for j in held], 2, axis=0),
+                                                mu).reshape(len(held), -1).all(axis=1)
+                for j, ok in zip(held, cone.tolist()):
+                    if ok:
+                        checked[j][0].width_m = float(contacts[j].width_m)
+                        scored.append(j)
+                    else:
+                        checked[j][0].reject("not_antipodal", friction_mu=mu)
+            Qw_all = scorer.antipodal(np.array([contacts[j].contacts_cam for j in scored]).reshape(-1, 2, 3),
+                                      np.array([contacts[j].normals_into for j in scored]).reshape(-1, 2, 3),
+                                      centre, scale, mu) if scored else np.zeros(0)
+            Qw_of = dict(zip(scored, Qw_all.tolist()))
+        for j, (c, res, k) in enumerate(checked):
+            if kind == "suction":
+                Qw = float(Qw_all[j])
+            elif j in Qw_of:
+                Qw = Qw_of[j]
+            else:
+                continue  # rejected above
             q = {"Q_wrench": Qw}
             q.update(scorer.align_clear(c.T_cam_from_grasp, nrm[k], fr.vertical_cam, res.clearance_m))
             c.sub_scores, c.score = q, scorer.total(q)
