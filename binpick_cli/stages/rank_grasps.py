@@ -54,7 +54,7 @@ from binpick_cli.pose.observation import View, instance_points
 STAGE = "rank-grasps"
 STRATEGIES = ("score", "highest", "least_occluded", "nearest")
 MIN_FRICTION = 0.05
-_EYE4 = np.eye(4)
+_EYE4_LIST = np.eye(4).tolist()
 MIN_DEPTH_M = 0.01  # a posed model closer to the camera than this is an implausible pose
 GROUPS: dict[str, type] = {"check_": collision.CheckParams, "instance_": instance.InstanceParams,
                            "valley_": valley.ValleyParams, "surface_": surface.SurfaceParams}
@@ -585,8 +585,10 @@ def _rejected_doc(c: Candidate, fr: FrameInput) -> dict:
         doc["score"] = float(c.score)
     if c.width_m is not None:
         doc["width_m"] = float(c.width_m)
-    if not np.abs(c.T_cam_from_grasp - _EYE4).max() <= 1e-8:  # np.eye(4): no frame was made (NaN: write it)
-        doc["T_cam_from_grasp"] = c.T_cam_from_grasp.tolist()
+    T = c.T_cam_from_grasp.tolist()
+    # np.eye(4): no frame was made (NaN: write it)
+    if T != _EYE4_LIST and not all(abs(a - b) <= 1e-8 for ra, rb in zip(T, _EYE4_LIST) for a, b in zip(ra, rb)):
+        doc["T_cam_from_grasp"] = T
     return doc
 
 
