@@ -602,10 +602,10 @@ def test_label_image_and_instance_points_on_the_mask_boxes():
 
 @pytest.mark.parametrize("dist", [np.zeros(5), np.array([-0.1, 0.02, 0.001, -0.002, 0.0])])
 def test_instance_points_equal_the_numpy_reference(dist):
-    """The compiled mask pass against the numpy code it replaced (nonzero over the valid pixels,
-    pixel_rays, rays times depth): the same pixels in the same order, the same bits; missing and
-    non-finite depths dropped, with lens distortion too."""
-    from binpick_cli.pose.observation import View, instance_points, pixel_rays
+    """The compiled mask pass (instance_points, depth_points) against the numpy code it replaced
+    (nonzero over the valid pixels, pixel_rays, rays times depth): the same pixels in the same
+    order, the same bits; missing and non-finite depths dropped, with lens distortion too."""
+    from binpick_cli.pose.observation import View, depth_points, instance_points, pixel_rays
 
     rng = np.random.default_rng(9)
     depth = rng.uniform(0.4, 1.0, size=(48, 64)).astype(np.float32)
@@ -620,6 +620,16 @@ def test_instance_points_equal_the_numpy_reference(dist):
     np.testing.assert_array_equal(got_rays, rays)
     np.testing.assert_array_equal(pts, rays * depth[rows, cols].astype(np.float64)[:, None])
     assert len(pts) > 100
+    # every step-th pixel of every step-th row, whatever the masks (the scene's de-projection)
+    for step in (1, 2, 3):
+        sub = depth[::step, ::step]
+        rows, cols = np.nonzero(np.isfinite(sub) & (sub > 0))
+        rows, cols = rows * step, cols * step
+        rays = pixel_rays(view, np.stack([cols, rows], axis=1))
+        pts, rc, got_rays = depth_points(view, step)
+        np.testing.assert_array_equal(rc, np.stack([rows, cols], axis=1))
+        np.testing.assert_array_equal(got_rays, rays)
+        np.testing.assert_array_equal(pts, rays * depth[rows, cols].astype(np.float64)[:, None])
 
 
 def test_ties_go_to_the_lowest_scene_index():

@@ -9,7 +9,7 @@ import numba
 import numpy as np
 
 from binpick_cli.geometry import camera, transforms
-from binpick_cli.pose.observation import View, pixel_rays
+from binpick_cli.pose.observation import View, depth_points
 
 BACKGROUND = 0  # depth pixels in no instance mask (bin floor, unlabelled parts)
 BIN_WALL = -1  # points sampled on the bin model
@@ -347,12 +347,8 @@ def build(view: View, labels_hw: np.ndarray, voxel_size_m: float, vertical_cam: 
     coarse = depth[::8, ::8]
     z_med = float(np.median(coarse[coarse > 0])) if np.any(coarse > 0) else 0.0
     step = max(1, int(round(voxel_size_m * float(view.K[0, 0]) / (2 * z_med)))) if z_med > 0 else 1
-    sub = depth[::step, ::step]
-    rows, cols = np.nonzero(np.isfinite(sub) & (sub > 0))
-    rows, cols = rows * step, cols * step
-    rays = pixel_rays(view, np.stack([cols, rows], axis=1))
-    pts = rays * depth[rows, cols].astype(np.float64)[:, None]
-    labels = np.asarray(labels_hw, np.int32)[rows, cols]
+    pts, rc, _ = depth_points(view, step)
+    labels = np.asarray(labels_hw, np.int32)[rc[:, 0], rc[:, 1]]
     pts, labels = voxel_downsample(pts, labels, voxel_size_m)
     if roi is not None:
         T, lo, hi = roi

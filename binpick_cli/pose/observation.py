@@ -59,11 +59,24 @@ def instance_points(view: View, mask: np.ndarray, box: tuple[int, int, int, int]
     if mask.shape != depth.shape:
         raise ValueError(f"mask shape {mask.shape} does not match depth shape {depth.shape}")
     r0, r1, c0, c1 = box if box is not None else (0, mask.shape[0], 0, mask.shape[1])
+    return _points_of(view, mask, (int(r0), int(r1), int(c0), int(c1)), 1)
+
+
+def depth_points(view: View, step: int = 1) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """instance_points of every step-th pixel of every step-th row (from (0, 0)) with a depth
+    measurement, whatever it shows."""
+    h, w = np.asarray(view.depth_m).shape
+    return _points_of(view, None, (0, h, 0, w), int(step))
+
+
+def _points_of(view: View, mask: np.ndarray | None, box: tuple[int, int, int, int], step: int
+               ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    depth = np.asarray(view.depth_m)
     dist = np.asarray(view.dist, dtype=np.float64).reshape(-1)
     pinhole = not (dist.size and np.any(dist != 0))
     # one compiled pass over the box (numpy's nonzero, fancy indexing and ray arithmetic cost
     # ten times as much); the pinhole rays and points with numpy's arithmetic
-    pts, rc, rays = _mask_points(depth, mask, int(r0), int(r1), int(c0), int(c1),
+    pts, rc, rays = _mask_points(depth, np.ones((1, 1), bool) if mask is None else mask, mask is not None, *box, step,
                                  np.asarray(view.K, dtype=np.float64), pinhole)
     if not pinhole:
         rays = pixel_rays(view, rc[:, ::-1])
@@ -72,23 +85,23 @@ def instance_points(view: View, mask: np.ndarray, box: tuple[int, int, int, int]
 
 
 @numba.njit(cache=True)
-def _mask_points(depth, mask, r0, r1, c0, c1, K, pinhole):  # pragma: no cover - compiled
-    """instance_points' pixels (row-major) of mask within rows r0..r1-1, cols c0..c1-1 with a
-    finite depth > 0: (points (N,3), (row, col) (N,2), rays (N,3)); points and rays only when
-    pinhole (zeros otherwise)."""
+def _mask_points(depth, mask, masked, r0, r1, c0, c1, step, K, pinhole):  # pragma: no cover - compiled
+    """instance_points' pixels (row-major) within rows r0..r1-1, cols c0..c1-1 (every step-th
+    of each), in the mask when masked, with a finite depth > 0: (points (N,3), (row, col) (N,2),
+    rays (N,3)); points and rays only when pinhole (zeros otherwise)."""
     n = 0
-    for r in range(r0, r1):
-        for c in range(c0, c1):
-            if mask[r, c] and np.isfinite(depth[r, c]) and depth[r, c] > 0:
+    for r in range(r0, r1, step):
+        for c in range(c0, c1, step):
+            if (not masked or mask[r, c]) and np.isfinite(depth[r, c]) and depth[r, c] > 0:
                 n += 1
     rc = np.empty((n, 2), np.int64)
     pts = np.zeros((n, 3))
     rays = np.zeros((n, 3))
     fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
     k = 0
-    for r in range(r0, r1):
-        for c in range(c0, c1):
-            if mask[r, c] and np.isfinite(depth[r, c]) and depth[r, c] > 0:
+    for r in range(r0, r1, step):
+        for c in range(c0, c1, step):
+            if (not masked or mask[r, c]) and np.isfinite(depth[r, c]) and depth[r, c] > 0:
                 rc[k, 0], rc[k, 1] = r, c
                 if pinhole:
                     d = np.float64(depth[r, c])
