@@ -188,3 +188,24 @@ def test_silhouette_is_the_rendered_mask_of_a_whole_part(tiny_usb_dataset):
         exact += differ == 0
         compared += 1
     assert compared >= 10 and exact >= 0.7 * compared, (compared, exact)
+
+
+@pytest.mark.parametrize("r", [0, 1, 3, 5])
+def test_keypoints_inside_are_read_off_the_dilated_mask(r):
+    """S_inside's test (the mask's pixels at the structuring element's offsets) against cv2.dilate
+    read at each keypoint, keypoints outside the crop included."""
+    import cv2
+
+    rng = np.random.default_rng(r)
+    for _ in range(20):
+        mask = np.zeros((40, 50), bool)
+        y, x = rng.integers(0, 35), rng.integers(0, 45)
+        mask[y:y + rng.integers(1, 12), x:x + rng.integers(1, 12)] = True
+        mask &= rng.random(mask.shape) < 0.7
+        ij = rng.integers(-8, 58, size=(30, 2))
+        se = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1)) if r else np.ones((1, 1), np.uint8)
+        grown = cv2.dilate(mask.astype(np.uint8), se)
+        inb = (ij[:, 0] >= 0) & (ij[:, 0] < 50) & (ij[:, 1] >= 0) & (ij[:, 1] < 40)
+        want = np.zeros(30, bool)
+        want[inb] = grown[ij[inb, 1], ij[inb, 0]] > 0
+        np.testing.assert_array_equal(instance._near_mask(mask, ij, instance._ellipse_offsets(r)), want)

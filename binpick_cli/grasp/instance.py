@@ -33,6 +33,7 @@ collisions (grasp/collision.py).
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 
 import numba
@@ -166,8 +167,8 @@ def scores(mask: np.ndarray, keypoints_px: np.ndarray, conf: np.ndarray, visible
     else:
         r0 = c0 = 0
     E, _ = silhouette(model, T_cam_from_obj, K, dist)
-    area_e = float(E.sum())
-    area_m = float(mask.sum())
+    area_e = float(np.count_nonzero(E))
+    area_m = float(np.count_nonzero(mask))
     s_area = min(1.0, area_m / area_e) if area_e > 0 else 0.0
     c_e = _compactness(E)
     s_compact = min(1.0, _compactness(mask) / c_e) if c_e > 0 else 0.0
@@ -176,27 +177,54 @@ def scores(mask: np.ndarray, keypoints_px: np.ndarray, conf: np.ndarray, visible
     if n == 0:
         s_vis = s_inside = s_geo = s_conf = 0.0
     else:
-        s_vis = float(np.mean(np.asarray(visible, bool)))
-        grown = cv2.dilate(mask.astype(np.uint8), cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1))) \
-            if r > 0 else mask.astype(np.uint8)
-        ij = np.round(kp).astype(int) - [c0, r0]
-        h, w = mask.shape
-        inb = (ij[:, 0] >= 0) & (ij[:, 0] < w) & (ij[:, 1] >= 0) & (ij[:, 1] < h)
-        inside = np.zeros(n, bool)
-        inside[inb] = grown[ij[inb, 1], ij[inb, 0]] > 0
-        s_inside = float(inside.mean())
+        # K is a handful: plain floats (numpy's per-call cost would dominate; the same arithmetic)
+        s_vis = sum(bool(v) for v in np.asarray(visible, bool).tolist()) / n
+        ij = np.round(kp).astype(np.int64) - [c0, r0]
+        # inside the mask dilated by the elliptic structuring element of radius r (cv2.dilate's)
+        s_inside = float(np.count_nonzero(_near_mask(np.ascontiguousarray(mask), ij, _ellipse_offsets(r)))) / n
         cls = model.classes[class_index]
-        sigmas = np.asarray(cls.kpt_oks_sigmas if cls.kpt_oks_sigmas else [p.default_oks_sigma] * n, np.float64)
+        sigmas = cls.kpt_oks_sigmas if cls.kpt_oks_sigmas else [p.default_oks_sigma] * n
         expected = project(K, dist, T_cam_from_obj, cls.keypoints_obj)
-        d2 = np.sum((kp - expected) ** 2, axis=1)
-        kappa = 2 * sigmas
-        s_geo = float(np.mean(np.exp(-d2 / (2 * max(area_e, 1.0) * kappa ** 2))))
-        s_conf = float(np.mean(np.clip(np.asarray(conf, np.float64), 0, 1)))
+        d2 = ((kp - expected) ** 2).sum(axis=1).tolist()
+        scale = 2 * max(area_e, 1.0)
+        s_geo = sum(math.exp(-d / (scale * (2 * float(sg)) ** 2)) for d, sg in zip(d2, sigmas)) / n
+        s_conf = sum(min(max(c, 0.0), 1.0) for c in np.asarray(conf, np.float64).tolist()) / n
     s_mask = p.w_area * s_area + p.w_compact * s_compact
     s_kpt = p.w_vis * s_vis + p.w_inside * s_inside + p.w_geo * s_geo + p.w_conf * s_conf
     return {"S_area": s_area, "S_compact": s_compact, "S_mask": s_mask, "S_vis": s_vis, "S_inside": s_inside,
             "S_geo": s_geo, "S_conf": s_conf, "S_kpt": s_kpt, "S": p.alpha * s_mask + p.beta * s_kpt,
             "expected_area_px": area_e, "mask_area_px": area_m}
+
+
+@functools.lru_cache(maxsize=8)
+def _ellipse_offsets(r: int) -> np.ndarray:
+    """(M,2) (row, col) offsets of cv2's elliptic structuring element of size 2r + 1 from its
+    centre: the pixels cv2.dilate takes the maximum over (read-only)."""
+    import cv2
+
+    se = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1)) if r > 0 else np.ones((1, 1), np.uint8)
+    off = np.argwhere(se > 0).astype(np.int64) - r
+    off.flags.writeable = False
+    return off
+
+
+@numba.njit(cache=True)
+def _near_mask(mask, ij, offsets):  # pragma: no cover - compiled
+    """(K,) bool: whether each pixel ij (K,2) (col, row) lies in the image of mask (h, w) and
+    some mask pixel lies at one of the (row, col) offsets from it (cv2.dilate by that element,
+    read at ij)."""
+    h, w = mask.shape
+    out = np.zeros(len(ij), np.bool_)
+    for k in range(len(ij)):
+        c, r = ij[k, 0], ij[k, 1]
+        if not (0 <= c < w and 0 <= r < h):
+            continue
+        for m in range(len(offsets)):
+            rr, cc = r + offsets[m, 0], c + offsets[m, 1]
+            if 0 <= rr < h and 0 <= cc < w and mask[rr, cc]:
+                out[k] = True
+                break
+    return out
 
 
 def decide(s: dict[str, float], p: InstanceParams) -> tuple[str | None, dict]:
