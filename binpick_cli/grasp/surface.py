@@ -369,7 +369,8 @@ def _sample_frames(pts, unit, idx, d, roll, ref, roll_noise, shift):  # pragma: 
 
 
 def lean_from_walls(T_cam_from_grasp: np.ndarray, T_cam_from_bin: np.ndarray, inner_lo_bin: np.ndarray,
-                    inner_hi_bin: np.ndarray, within_m: float, lean_deg: float) -> tuple[np.ndarray, np.ndarray]:
+                    inner_hi_bin: np.ndarray, within_m: float, lean_deg: float, groups: np.ndarray | None = None
+                    ) -> tuple[np.ndarray, np.ndarray]:
     """Parallel-jaw grasp frames (n,4,4) near a bin wall and closing along it, every second of
     them turned by lean_deg about its closing axis x (through its origin) so that the approach z
     tilts towards the nearest wall: the gripper's back, and the arm's wrist behind it, move away
@@ -377,7 +378,8 @@ def lean_from_walls(T_cam_from_grasp: np.ndarray, T_cam_from_bin: np.ndarray, in
     both fingertips at the same depth. A frame counts as closing along the wall when x is at least
     60 degrees off the wall's normal (within 30 degrees of the wall). The bin's inside is the box
     [inner_lo_bin, inner_hi_bin] (3,) of frame T_cam_from_bin with walls at its x and y faces.
-    Returns the frames and which of them lean (n,) bool."""
+    groups (n,) int, non-decreasing: frames of several calls at once, every second counted within
+    each group (as one call per group would). Returns the frames and which of them lean (n,) bool."""
     T = np.array(T_cam_from_grasp, dtype=np.float64).reshape(-1, 4, 4)
     leaned = np.zeros(len(T), bool)
     if len(T) == 0 or lean_deg <= 0:
@@ -392,7 +394,13 @@ def lean_from_walls(T_cam_from_grasp: np.ndarray, T_cam_from_bin: np.ndarray, in
     n_cam = out_bin[nearest] @ R_cb.T
     x, y = T[:, :3, 0], T[:, :3, 1]
     along = np.abs(np.sum(x * n_cam, axis=1)) <= 0.5
-    near = np.flatnonzero((dist[np.arange(len(T)), nearest] <= within_m) & along)[1::2]
+    near = np.flatnonzero((dist[np.arange(len(T)), nearest] <= within_m) & along)
+    if groups is None:
+        near = near[1::2]
+    else:
+        g = np.asarray(groups)[near]
+        # each one's rank among its group's frames near a wall: every second of them
+        near = near[(np.arange(len(near)) - np.searchsorted(g, g, side="left")) % 2 == 1]
     # about x by +a, z turns towards -y: the sign that turns it towards the wall's outward normal
     a = np.deg2rad(lean_deg) * np.where(np.sum(y[near] * n_cam[near], axis=1) < 0, 1.0, -1.0)
     c, s = np.cos(a)[:, None], np.sin(a)[:, None]

@@ -430,13 +430,20 @@ def _surface_family(fr: FrameInput, sc, gripper, p: Any, scorer: _Scorer, rng: n
     for k in np.argsort(-(share - counts), kind="stable")[:sp.num_samples - int(counts.sum())]:
         counts[k] += 1
     kind = "suction" if isinstance(gripper, Suction) else "parallel_jaw"
+    sampled = []  # (instance, its cloud, normals, frames, their source points)
     for (inst, cloud, pts, nrm), n in zip(per_inst, counts):
         if n == 0 or len(pts) == 0:
             continue
         ref = _closing_refs(inst, nrm, rng) if kind == "parallel_jaw" else None
-        Ts, src = surface.sample_grasps(pts, nrm, n, rng, sp, kind, closing_ref_cam=ref)
-        if kind == "parallel_jaw" and sp.wall_lean_deg > 0 and fr.bin_inner is not None:
-            Ts, _ = surface.lean_from_walls(Ts, *fr.bin_inner, sp.wall_lean_within_m, sp.wall_lean_deg)
+        sampled.append((inst, cloud, nrm, *surface.sample_grasps(pts, nrm, n, rng, sp, kind, closing_ref_cam=ref)))
+    if kind == "parallel_jaw" and sp.wall_lean_deg > 0 and fr.bin_inner is not None and sampled:
+        # every instance's samples in one call, every second near a wall counted per instance
+        Ts, _ = surface.lean_from_walls(np.concatenate([x[3] for x in sampled]), *fr.bin_inner,
+                                        sp.wall_lean_within_m, sp.wall_lean_deg,
+                                        groups=np.repeat(np.arange(len(sampled)), [len(x[3]) for x in sampled]))
+        cut = np.cumsum([len(x[3]) for x in sampled])[:-1]
+        sampled = [(*x[:3], T, x[4]) for x, T in zip(sampled, np.split(Ts, cut))]
+    for inst, cloud, nrm, Ts, src in sampled:
         centre, scale = _model_centre_cam(inst)
         mu = scorer.mu(inst.model)
         seals = _seals(fr, gripper, Ts, inst, sp, *cloud) if suction else None
