@@ -523,6 +523,15 @@ def test_lean_from_walls_tilts_every_second_grasp_near_a_wall_towards_it():
     same, none = s.lean_from_walls(T, T_cam_from_bin, lo, hi, within_m=0.05, lean_deg=0.0)
     np.testing.assert_array_equal(same, T)
     assert not none.any()
+    # several calls' frames at once (groups): every second near a wall counted within each group,
+    # the same frames as one call per group
+    for cuts in ([3], [1, 4], [2, 5, 7], [8]):
+        groups = np.repeat(np.arange(len(cuts) + 1), np.diff([0, *cuts, 8]))
+        both, both_leaned = s.lean_from_walls(T, T_cam_from_bin, lo, hi, within_m=0.05, lean_deg=15.0, groups=groups)
+        parts = [s.lean_from_walls(T[groups == g], T_cam_from_bin, lo, hi, within_m=0.05, lean_deg=15.0)
+                 for g in range(len(cuts) + 1)]
+        np.testing.assert_array_equal(both, np.concatenate([x[0] for x in parts]))
+        np.testing.assert_array_equal(both_leaned, np.concatenate([x[1] for x in parts]))
 
 
 def test_lean_from_walls_in_a_turned_bin_leans_towards_each_wall():
