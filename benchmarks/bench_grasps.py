@@ -30,7 +30,8 @@ rank_grasps.frame_inputs); median ms per frame (best of --repeats per frame; a f
 repeated; the scene build every family shares is also timed alone, and each family's time without
 it reported beside), and one forward pass of the default multi-task network (scale n, the dataset's 2
 classes / 4 keypoints, random weights, eval, torch.no_grad, batch 1, 3x320x320, torch's default
-thread count), median of >= 20 timed passes after warm-up, measured before and after the
+thread count; rank-grasps' compiled kernels use numba's, as many as there are cores), median of
+>= 20 timed passes after warm-up, measured before and after the
 families and pooled. The load average is recorded: under load torch's threads stall, and the
 ratios are not this machine's (a warning says so).
 
@@ -54,6 +55,7 @@ import sys
 import time
 from pathlib import Path
 
+import numba
 import numpy as np
 
 HERE = Path(__file__).resolve().parent
@@ -69,6 +71,15 @@ from binpick_cli.grasp.gripper import ParallelJaw, Primitive  # noqa: E402
 from binpick_cli.stages import estimate_pose, rank_grasps, render_dataset  # noqa: E402
 
 WORK = HERE / "work" / "grasps"
+
+
+def _threading_layer() -> str:
+    """The threading layer numba's parallel kernels ran on (after they ran)."""
+    try:
+        return numba.threading_layer()
+    except ValueError:  # no parallel kernel has run
+        return "none"
+
 SEED = 601
 PARTS = 20
 RUNS = (("robotiq_2f85", "instance"), ("robotiq_2f85", "surface"), ("robotiq_2f85", "valley"),
@@ -469,7 +480,8 @@ def speed(ds: Path, poses_path: Path, n_frames: int, repeats: int, fwd_repeats: 
             "forward_ms_min": min(fwd_before + fwd_after), "forward_input": [1, 3, 320, 320],
             "load_average_1min_before_after": [load_before[0], load_after[0]], "warnings": warnings,
             "forward_net": {"scale": "n", "num_classes": nc, "num_keypoints": k, "weights": "random"},
-            "torch_threads": torch.get_num_threads(), "frames": len(frames), "repeats_per_frame": repeats,
+            "torch_threads": torch.get_num_threads(), "numba_threads": numba.get_num_threads(),
+            "numba_threading_layer": _threading_layer(), "frames": len(frames), "repeats_per_frame": repeats,
             "scene_build_ms": statistics.median(scene_ms), "families": fams}
 
 
@@ -494,7 +506,7 @@ def main() -> None:
     result: dict = {"benchmark": "grasps",
                     "machine": {"cpu": platform.processor() or platform.machine(), "cores": os.cpu_count(),
                                 "python": platform.python_version(), "torch": torch.__version__,
-                                "torch_threads": torch.get_num_threads()}}
+                                "torch_threads": torch.get_num_threads(), "numba_threads": numba.get_num_threads()}}
     ds = render(args.images, args.seed)
     t0 = time.perf_counter()
     poses_path = solve_poses(ds)
@@ -532,7 +544,8 @@ def main() -> None:
                   f"{d['success_rate']:6.3f} {fz['collision_free']:6d}/{fz['judged']:<6d}   {top}")
     if "speed" in result:
         s = result["speed"]
-        print(f"\nforward 320: {s['forward_ms']:.1f} ms   ({s['frames']} frames, {s['torch_threads']} torch threads); "
+        print(f"\nforward 320: {s['forward_ms']:.1f} ms   ({s['frames']} frames, {s['torch_threads']} torch threads, "
+              f"rank-grasps on {s['numba_threads']} numba threads ({s['numba_threading_layer']})); "
               f"scene build {s['scene_build_ms']:.1f} ms (in every family's time)")
         for key, d in s["families"].items():
             print(f"{key:22s} {d['median_ms']:8.1f} ms  {d['ratio_to_forward']:6.2f}x forward  "
