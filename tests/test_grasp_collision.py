@@ -695,3 +695,17 @@ def test_batched_checks_equal_one_at_a_time():
                         np.testing.assert_array_equal(va, vb, err_msg=f)
     assert feasible >= 10
     assert collision.check_parallel_many(sc, JAW, np.zeros((0, 4, 4)), 1, P) == []
+
+
+def test_nth_point_by_depth_then_scene_index():
+    """The free depth's blocking point: the nth by depth, ties by scene index, as the stable sort
+    of the scene-ordered points it replaced picks it (many ties included)."""
+    rng = np.random.default_rng(4)
+    for _ in range(500):
+        n = int(rng.integers(1, 40))
+        zs = rng.choice([0.001, 0.002, 0.003], size=n) if rng.random() < 0.5 else rng.uniform(0, 0.02, size=n)
+        ks = rng.permutation(1000)[:n].astype(np.int64)
+        nth = int(rng.integers(0, n))
+        by_index = np.argsort(ks)
+        want = by_index[np.argsort(zs[by_index], kind="mergesort")[nth]]
+        assert collision._nth_by_depth(zs, ks, nth) == want

@@ -208,13 +208,35 @@ def _jaw_pass1(grid, labels, T, target, g, c, own_grid):  # pragma: no cover - c
     blocker = 0
     if nu > 0:
         nth = min(int(c[6]), nu) - 1
-        by_index = np.argsort(ks[:nu])  # scene order first: the stable sort by depth breaks ties by it
-        sel = by_index[np.argsort(zs[:nu][by_index], kind="mergesort")[nth]]
+        sel = _nth_by_depth(zs[:nu], ks[:nu], nth)
         blocker = labels[ks[sel]]
         depth = min(depth, zs[sel] - c[1] - _EPS_M)
         if depth < c[5]:
             return _BLOCKED, width, opening, centre_x, depth, x_lo, x_hi, blocker
     return _OK, width, opening, centre_x, depth, x_lo, x_hi, blocker
+
+
+@numba.njit(cache=True)
+def _nth_by_depth(zs, ks, nth):  # pragma: no cover - compiled
+    """The position in zs (n,) of the nth (0-based) point ordered by depth, ties by scene index ks
+    (n,): the nth smallest (z, k) pair, kept among the nth + 1 smallest in one pass (nth is
+    min_collision_points - 1, a handful)."""
+    best = np.empty(nth + 1, np.int64)
+    m = 0
+    for i in range(len(zs)):
+        # insert i into best[:m] (sorted by (z, k)) when it is among the nth + 1 smallest so far
+        if m == nth + 1:
+            j = best[nth]
+            if not (zs[i] < zs[j] or (zs[i] == zs[j] and ks[i] < ks[j])):
+                continue
+            m -= 1
+        at = m
+        while at > 0 and (zs[i] < zs[best[at - 1]] or (zs[i] == zs[best[at - 1]] and ks[i] < ks[best[at - 1]])):
+            best[at] = best[at - 1]
+            at -= 1
+        best[at] = i
+        m += 1
+    return best[nth]
 
 
 @numba.njit(cache=True)
