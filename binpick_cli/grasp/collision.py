@@ -181,29 +181,16 @@ def _jaw_pass1(grid, labels, T, target, g, c, own_grid):  # pragma: no cover - c
         # unsorted: the blocking point below is chosen by depth, then scene index
         if b_hi >= a_lo:
             idx, q = _crop_any(grid, T, np.array([b_lo, lo[1], zlo]), np.array([a_hi, hi[1], hi[2]]))
+            ib, qb = idx[:0], q[:0]
         else:
-            ia, qa = _crop_any(grid, T, np.array([a_lo, lo[1], zlo]), np.array([a_hi, hi[1], hi[2]]))
+            idx, q = _crop_any(grid, T, np.array([a_lo, lo[1], zlo]), np.array([a_hi, hi[1], hi[2]]))
             ib, qb = _crop_any(grid, T, np.array([b_lo, lo[1], zlo]), np.array([b_hi, hi[1], hi[2]]))
-            idx = np.concatenate((ia, ib))
-            q = np.concatenate((qa, qb))
-        # the box's own bounds, exactly
-        keep = np.empty(len(idx), np.bool_)
-        for i in range(len(idx)):
-            keep[i] = (q[i, 0] >= lo[0] and q[i, 0] <= hi[0] and q[i, 1] >= lo[1] and q[i, 1] <= hi[1]
-                       and q[i, 2] >= lo[2] and q[i, 2] <= hi[2])
-        idx, q = idx[keep], q[keep]
-    n = len(idx)
-    zs = np.empty(n)
-    ks = np.empty(n, np.int64)
-    nu = 0
-    for i in range(n):
-        x, y, z = q[i, 0] - centre_x, q[i, 1], q[i, 2]
-        lab = labels[idx[i]]
-        if (abs(y) <= half_w + m and abs(x) >= h - m and abs(x) <= h + t + m and z > 0
-                and not _own(x, y, z, lab, 0.0, target, half_w, m, c[4], x_lo - centre_x, x_hi - centre_x)):
-            zs[nu] = z
-            ks[nu] = idx[i]
-            nu += 1
+    else:
+        ib, qb = idx[:0], q[:0]
+    zs = np.empty(len(idx) + len(ib))
+    ks = np.empty(len(idx) + len(ib), np.int64)
+    nu = _under_fingers(idx, q, labels, lo, hi, centre_x, h, t, m, half_w, target, c, x_lo, x_hi, zs, ks, 0)
+    nu = _under_fingers(ib, qb, labels, lo, hi, centre_x, h, t, m, half_w, target, c, x_lo, x_hi, zs, ks, nu)
     depth = c[4]
     blocker = 0
     if nu > 0:
@@ -214,6 +201,26 @@ def _jaw_pass1(grid, labels, T, target, g, c, own_grid):  # pragma: no cover - c
         if depth < c[5]:
             return _BLOCKED, width, opening, centre_x, depth, x_lo, x_hi, blocker
     return _OK, width, opening, centre_x, depth, x_lo, x_hi, blocker
+
+
+@numba.njit(cache=True)
+def _under_fingers(idx, q, labels, lo, hi, centre_x, h, t, m, half_w, target, c, x_lo, x_hi, zs, ks, nu
+                   ):  # pragma: no cover - compiled
+    """Pass 1's points under the fingers among a crop (idx, q): inside the box [lo, hi] (the
+    slots' crops are a hair wider), in a finger's inflated footprint, below the surface point, not
+    the part's own; their depth and scene index appended to zs, ks from nu on. Returns the new nu."""
+    for i in range(len(idx)):
+        x0, y, z = q[i, 0], q[i, 1], q[i, 2]
+        if not (x0 >= lo[0] and x0 <= hi[0] and y >= lo[1] and y <= hi[1] and z >= lo[2] and z <= hi[2]):
+            continue
+        x = x0 - centre_x
+        lab = labels[idx[i]]
+        if (abs(y) <= half_w + m and abs(x) >= h - m and abs(x) <= h + t + m and z > 0
+                and not _own(x, y, z, lab, 0.0, target, half_w, m, c[4], x_lo - centre_x, x_hi - centre_x)):
+            zs[nu] = z
+            ks[nu] = idx[i]
+            nu += 1
+    return nu
 
 
 @numba.njit(cache=True)
