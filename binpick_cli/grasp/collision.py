@@ -247,10 +247,18 @@ def _nth_by_depth(zs, ks, nth):  # pragma: no cover - compiled
 
 
 @numba.njit(cache=True)
-def _jaw_pass2(grid, labels, T, target, g, c, opening, depth, x_lo_c, x_hi_c):  # pragma: no cover - compiled
+def _jaw_pass2(grid, labels, T, target, g, c, opening, depth, x_lo_c, x_hi_c, want_obj):  # pragma: no cover - compiled
     """check_parallel's second pass at the executed grasp T (its frame already centred and
     lowered). Returns (verdict, part index into _PARTS, label, approach?, point (3,),
-    clearance, the part's points between the fingers (k,3))."""
+    clearance, how many of the part's points lie between the fingers, those points (k,3) in
+    scene order when want_obj, else (0,3)).
+
+    One pass over the crop gathers every test's figures; the verdict then takes them in the
+    order of precedence: the others against the inflated swept parts (tip_margin under the
+    fingertips), then the target's own points against the bare ones (the first part with
+    enough points inside reports its deepest-in-approach point, ties by scene index), then
+    another part between the jaws, else the clearance to the swept parts of the others beside
+    the jaws and along the approach (z <= 0)."""
     L, t, m, tip, pre, ref = g[2], g[4], c[0], c[1], c[2], c[8]
     half_w = w = g[3] / 2
     h = opening / 2
@@ -280,69 +288,59 @@ def _jaw_pass2(grid, labels, T, target, g, c, opening, depth, x_lo_c, x_hi_c):  
     # unsorted: everything below is order-free or breaks ties by the scene index
     idx, q = _crop_any(grid, T, lo, hi)
     n = len(idx)
-    own = np.empty(n, np.bool_)
-    lab = np.empty(n, np.int64)
-    for i in range(n):
-        lab[i] = labels[idx[i]]
-        own[i] = _own(q[i, 0], q[i, 1], q[i, 2], lab[i], depth, target, half_w, m, c[4], x_lo_c, x_hi_c)
-    # the part's points between the fingers (whatever the verdict: the caller may look at them)
-    closing = np.empty(n, np.bool_)
-    obj_at = np.empty(n, np.int64)
-    k = 0
-    for i in range(n):
-        closing[i] = (q[i, 2] >= -L and q[i, 2] <= 0.0 and q[i, 0] >= -h and q[i, 0] <= h
-                      and q[i, 1] >= -w and q[i, 1] <= w)
-        if closing[i] and ((target != _NO_TARGET and lab[i] == target)
-                           or (target == _NO_TARGET and abs(q[i, 2] + depth) <= c[7] and lab[i] != BIN_WALL)):
-            obj_at[k] = i
-            k += 1
-    obj_at = obj_at[:k][np.argsort(idx[obj_at[:k]])]  # in scene order
-    obj = np.empty((k, 3))
-    for j in range(k):
-        obj[j] = q[obj_at[j]]
     min_pts = max(int(c[6]), 1)
-    # others against the inflated swept parts (tip_margin under the fingertips), then the
-    # target's own points against the bare ones; the first part with enough points inside
-    # reports its deepest-in-approach point
-    for pass_own in (False, True):
-        for b in range(3):
-            count, best = 0, -1
-            for i in range(n):
-                if own[i] != pass_own:
-                    continue
-                if pass_own:
-                    inside = (q[i, 2] >= box[b, 0, 2] and q[i, 2] <= box[b, 1, 2] and q[i, 0] >= box[b, 0, 0]
-                              and q[i, 0] <= box[b, 1, 0] and q[i, 1] >= box[b, 0, 1] and q[i, 1] <= box[b, 1, 1])
-                else:
-                    inside = (q[i, 2] >= box[b, 0, 2] - m and q[i, 2] <= box[b, 1, 2] + tip
-                              and q[i, 0] >= box[b, 0, 0] - m and q[i, 0] <= box[b, 1, 0] + m
-                              and q[i, 1] >= box[b, 0, 1] - m and q[i, 1] <= box[b, 1, 1] + m)
-                if inside:
-                    count += 1
-                    if best < 0 or q[i, 2] < q[best, 2] or (q[i, 2] == q[best, 2] and idx[i] < idx[best]):
-                        best = i
-            if count >= min_pts:
-                return (_HIT, b, lab[best], q[best, 2] < z_lo[b], q[best].copy(), np.inf, obj)
-    if target != _NO_TARGET:
-        count, first = 0, -1
-        for i in range(n):
-            if closing[i] and not own[i]:
-                count += 1
-                if first < 0 or idx[i] < idx[first]:
-                    first = i
-        if count >= int(c[6]):
-            return (_HIT, 3, lab[first], False, q[first].copy(), np.inf, obj)
-    # clearance: the others beside the jaws and along the approach (z <= 0) to the swept parts
-    clear = np.inf
+    count = np.zeros(6, np.int64)  # (others, own) x (finger 1, finger 2, palm)
+    best = np.full(6, -1, np.int64)
+    between, first = 0, -1
+    k = 0
+    obj_at = np.empty(n if want_obj else 0, np.int64)
+    clear2 = np.inf
     for i in range(n):
-        if own[i] or q[i, 2] > 0.0:
-            continue
-        for b in range(3):
-            dx = max(max(box[b, 0, 0] - q[i, 0], q[i, 0] - box[b, 1, 0]), 0.0)
-            dy = max(max(box[b, 0, 1] - q[i, 1], q[i, 1] - box[b, 1, 1]), 0.0)
-            dz = max(max(box[b, 0, 2] - q[i, 2], q[i, 2] - box[b, 1, 2]), 0.0)
-            clear = min(clear, np.sqrt(dx * dx + dy * dy + dz * dz))
-    return (_OK, -1, 0, False, np.zeros(3), clear, obj)
+        x, y, z = q[i, 0], q[i, 1], q[i, 2]
+        lab = labels[idx[i]]
+        own = _own(x, y, z, lab, depth, target, half_w, m, c[4], x_lo_c, x_hi_c)
+        closing = z >= -L and z <= 0.0 and x >= -h and x <= h and y >= -w and y <= w
+        # the part's points between the fingers (whatever the verdict: the caller may look at them)
+        if closing and ((target != _NO_TARGET and lab == target)
+                        or (target == _NO_TARGET and abs(z + depth) <= c[7] and lab != BIN_WALL)):
+            if want_obj:
+                obj_at[k] = i
+            k += 1
+        if closing and not own and target != _NO_TARGET:
+            between += 1
+            if first < 0 or idx[i] < idx[first]:
+                first = i
+        for bx in range(3):
+            if own:
+                inside = (z >= box[bx, 0, 2] and z <= box[bx, 1, 2] and x >= box[bx, 0, 0] and x <= box[bx, 1, 0]
+                          and y >= box[bx, 0, 1] and y <= box[bx, 1, 1])
+            else:
+                inside = (z >= box[bx, 0, 2] - m and z <= box[bx, 1, 2] + tip and x >= box[bx, 0, 0] - m
+                          and x <= box[bx, 1, 0] + m and y >= box[bx, 0, 1] - m and y <= box[bx, 1, 1] + m)
+            if inside:
+                j = 3 * own + bx
+                count[j] += 1
+                e = best[j]
+                if e < 0 or z < q[e, 2] or (z == q[e, 2] and idx[i] < idx[e]):
+                    best[j] = i
+            if not own and z <= 0.0:
+                dx = max(max(box[bx, 0, 0] - x, x - box[bx, 1, 0]), 0.0)
+                dy = max(max(box[bx, 0, 1] - y, y - box[bx, 1, 1]), 0.0)
+                dz = max(max(box[bx, 0, 2] - z, z - box[bx, 1, 2]), 0.0)
+                clear2 = min(clear2, dx * dx + dy * dy + dz * dz)
+    obj = np.empty((k if want_obj else 0, 3))
+    if want_obj:
+        obj_at = obj_at[:k][np.argsort(idx[obj_at[:k]])]  # in scene order
+        for j in range(k):
+            obj[j] = q[obj_at[j]]
+    for j in range(6):
+        if count[j] >= min_pts:
+            e = best[j]
+            return (_HIT, j % 3, labels[idx[e]], q[e, 2] < z_lo[j % 3], q[e].copy(), np.inf, k, obj)
+    if target != _NO_TARGET and between >= int(c[6]):
+        return (_HIT, 3, labels[idx[first]], False, q[first].copy(), np.inf, k, obj)
+    # sqrt is monotonic (and correctly rounded): the smallest distance is the root of the smallest square
+    return (_OK, -1, 0, False, np.zeros(3), np.sqrt(clear2), k, obj)
 
 
 _OUT_OF_VIEW, _EMPTY_AT_GRASP = 6, 7  # check_parallel_many's verdicts beyond the passes'
@@ -400,8 +398,9 @@ def _jaw_many(grid, labels, Ts, target, g, c, own_grid, K, hw):  # pragma: no co
         for r in range(3):
             G[r, 3] = T[r, 3] + (T[r, 0] * cx + T[r, 1] * 0.0 + T[r, 2] * depth)
         Tg[i] = G
-        v, pt, lab, appr, p3, clear, o = _jaw_pass2(grid, labels, G, target, g, c, opening, depth, x_lo - cx, x_hi - cx)
-        vals[i, 5] = len(o)
+        v, pt, lab, appr, p3, clear, k, _ = _jaw_pass2(grid, labels, G, target, g, c, opening, depth, x_lo - cx,
+                                                       x_hi - cx, False)
+        vals[i, 5] = k
         if v == _HIT:
             verdict[i], part[i], label[i], approach[i] = _HIT, pt, lab, appr
             point[i] = p3
@@ -411,7 +410,7 @@ def _jaw_many(grid, labels, Ts, target, g, c, own_grid, K, hw):  # pragma: no co
             verdict[i], part[i] = _OUT_OF_VIEW, 0
         elif not _box_in_view(G, np.array([h, -w, -L]), np.array([h + t, w, 0.0]), K, hw):
             verdict[i], part[i] = _OUT_OF_VIEW, 1
-        elif len(o) == 0:
+        elif k == 0:
             verdict[i] = _EMPTY_AT_GRASP
         else:
             vals[i, 4] = clear
@@ -427,7 +426,7 @@ def _jaw_points(grid, labels, Tg, target, g, c, vals):  # pragma: no cover - com
     starts = np.zeros(m + 1, np.int64)
     parts = []
     for i in range(m):
-        o = _jaw_pass2(grid, labels, Tg[i], target, g, c, vals[i, 1], vals[i, 3], vals[i, 6], vals[i, 7])[6]
+        o = _jaw_pass2(grid, labels, Tg[i], target, g, c, vals[i, 1], vals[i, 3], vals[i, 6], vals[i, 7], True)[7]
         parts.append(o)
         starts[i + 1] = starts[i] + len(o)
     obj = np.empty((starts[m], 3))
