@@ -70,10 +70,17 @@ class GraspScene:
 
     def label_grid(self, label: int) -> PointGrid:
         """A PointGrid of the points of one label alone (made on first use), for the checks that
-        look for a part's own points in a region crowded with others."""
+        look for a part's own points in a region crowded with others; its points are
+        points_cam[labels == label], in scene order."""
         grids = self._label_grids  # type: ignore[attr-defined]
         if label not in grids:
-            grids[label] = PointGrid(self.points_cam[self.labels == label], self.cell_m)
+            if not hasattr(self, "_by_label"):
+                # one stable sort by label serves every label (a mask over all points each costs as much)
+                order = np.argsort(self.labels, kind="stable")
+                object.__setattr__(self, "_by_label", (order, self.labels[order]))
+            order, sorted_labels = self._by_label  # type: ignore[attr-defined]
+            lo, hi = np.searchsorted(sorted_labels, [label, label + 1])
+            grids[label] = PointGrid(self.points_cam[order[lo:hi]], self.cell_m)
         return grids[label]
 
     def in_box(self, T_cam_from_x: np.ndarray, lo_x: np.ndarray, hi_x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -413,7 +413,7 @@ def _surface_family(fr: FrameInput, sc, gripper, p: Any, scorer: _Scorer, rng: n
         cloud = _instance_cloud(fr, inst) if suction else None
         # samples from the scene's voxel points of the instance (uniform density), normals fitted
         # to the instance's own points: the neighbour behind an edge does not bend them
-        pts = sc.points_cam[sc.labels == inst.pose_index + 1]
+        pts = sc.label_grid(inst.pose_index + 1).points
         n = surface.point_normals(pts, sp.normal_radius_m)
         good = np.linalg.norm(n, axis=1) > 0.5
         if len(n):
