@@ -709,3 +709,12 @@ def test_nth_point_by_depth_then_scene_index():
         by_index = np.argsort(ks)
         want = by_index[np.argsort(zs[by_index], kind="mergesort")[nth]]
         assert collision._nth_by_depth(zs, ks, nth) == want
+
+
+def test_label_grid_holds_the_labels_points_in_scene_order():
+    rng = np.random.default_rng(8)
+    pts = rng.uniform(-0.1, 0.1, size=(3000, 3)) + [0, 0, 0.7]
+    labels = rng.integers(-1, 12, size=3000).astype(np.int32)
+    sc = GraspScene(pts, labels, np.array([0.0, 0.0, 1.0]))
+    for lab in (5, -1, 0, 11, 40, 3):  # 40: no such label
+        np.testing.assert_array_equal(sc.label_grid(lab).points, pts[labels == lab].reshape(-1, 3))
