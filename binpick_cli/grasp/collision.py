@@ -369,6 +369,14 @@ def _box_in_view(T, lo, hi, K, hw):  # pragma: no cover - compiled
     return True
 
 
+@numba.njit(cache=True)
+def _verdict_arrays(n):  # pragma: no cover - compiled
+    """The batched checks' outputs for n candidates: verdict (0), part (-1), label (0), approach
+    (False), point (3,) (zeros)."""
+    return (np.zeros(n, np.int64), np.full(n, -1, np.int64), np.zeros(n, np.int64), np.zeros(n, np.bool_),
+            np.zeros((n, 3)))
+
+
 @numba.njit(cache=True, parallel=True)
 def _jaw_many(grid, labels, Ts, target, g, c, own_grid, K, hw):  # pragma: no cover - compiled
     """Both passes of check_parallel for each surface frame Ts[i] (n,4,4), and the fingers'
@@ -377,12 +385,8 @@ def _jaw_many(grid, labels, Ts, target, g, c, own_grid, K, hw):  # pragma: no co
     between the fingers at the grasp (their count), the measured extremes x_lo, x_hi relative to
     centre_x; point (n,3); T_cam_from_grasp (n,4,4))."""
     n = Ts.shape[0]
-    verdict = np.empty(n, np.int64)
-    part = np.full(n, -1, np.int64)
-    label = np.zeros(n, np.int64)
-    approach = np.zeros(n, np.bool_)
+    verdict, part, label, approach, point = _verdict_arrays(n)
     vals = np.zeros((n, 8))
-    point = np.zeros((n, 3))
     Tg = np.zeros((n, 4, 4))
     L, t, w = g[2], g[4], g[3] / 2
     for i in numba.prange(n):
@@ -583,11 +587,7 @@ def _cup_many(grid, labels, Ts, target, g, c, K, hw):  # pragma: no cover - comp
     that pass (verdict 2: out of view). Returns (verdict, part, label, approach, point (n,3),
     clearance), each over the n frames (the frames on every core)."""
     n = Ts.shape[0]
-    verdict = np.zeros(n, np.int64)
-    part = np.full(n, -1, np.int64)
-    label = np.zeros(n, np.int64)
-    approach = np.zeros(n, np.bool_)
-    point = np.zeros((n, 3))
+    verdict, part, label, approach, point = _verdict_arrays(n)
     clearance = np.full(n, np.inf)
     r, h = g[0], g[1]
     for i in numba.prange(n):
