@@ -191,8 +191,9 @@ def test_single_vector_paths_equal_the_array_paths():
 
 
 def test_stacked_suction_matrices_and_sigmas_equal_one_at_a_time():
-    """k cups in one call: each matrix that of its own call (tangent basis, cone edges and
-    moments per cup), and σ_min / Q_wrench of a stack those of each matrix."""
+    """k cups in one call, each matrix built from its own cup (checked column by column against
+    the model: the pull, friction edges of length mu in the seal plane, their moments, torsion
+    and tipping), and σ_min / Q_wrench of a stack those of each matrix."""
     rng = np.random.default_rng(5)
     contacts = rng.normal(scale=0.02, size=(40, 3))
     normals = rng.normal(size=(40, 3))
@@ -210,6 +211,17 @@ def test_stacked_suction_matrices_and_sigmas_equal_one_at_a_time():
         n = normals[k] / np.linalg.norm(normals[k])
         np.testing.assert_allclose(np.linalg.norm(Gk[:3, 1:EDGES + 1], axis=0), MU, rtol=1e-12)
         np.testing.assert_allclose(n @ Gk[:3, 1:EDGES + 1], 0.0, atol=1e-15)
+        np.testing.assert_allclose(Gk[:3, 0], -n, atol=1e-15)
+        r = contacts[k] - centre
+        np.testing.assert_allclose(Gk[3:, :EDGES + 1], np.cross(r, Gk[:3, :EDGES + 1].T).T / SCALE_M, atol=1e-15)
+        extra = Gk[:, EDGES + 1:]
+        np.testing.assert_array_equal(extra[:3], 0.0)
+        np.testing.assert_allclose(extra[3:, 0], GAMMA * n, atol=1e-15)
+        np.testing.assert_allclose(extra[3:, 1], -GAMMA * n, atol=1e-15)
+        t1, t2 = extra[3:, 2] * SCALE_M / 0.01, extra[3:, 4] * SCALE_M / 0.01  # b = r_cup / scale
+        np.testing.assert_allclose([t1 @ t1, t2 @ t2, t1 @ t2, t1 @ n, t2 @ n], [1, 1, 0, 0, 0], atol=1e-12)
+        np.testing.assert_allclose(np.cross(t1, t2), n, atol=1e-12)
+        np.testing.assert_allclose(extra[3:, 3], -extra[3:, 2], atol=1e-15)
         assert sig[k] == pytest.approx(q.sigma_min(Gk), abs=1e-14)
         assert qw[k] == pytest.approx(q.q_wrench(Gk, ref), abs=1e-14)
     assert q.sigma_min(np.ones((3, 6, 5))).tolist() == [0.0, 0.0, 0.0]
@@ -218,9 +230,9 @@ def test_stacked_suction_matrices_and_sigmas_equal_one_at_a_time():
 
 
 def test_stacked_wrench_matrices_equal_one_at_a_time():
-    """k two-finger grasps in one call: each matrix that of its own call, whose columns are, per
-    contact, its cone edges (unit normal plus mu times a unit tangent) and the two torsion
-    wrenches."""
+    """k two-finger grasps in one call: each matrix that of its own call, and built from its own
+    contacts (checked column by column against the model: per contact its cone edges, the unit
+    normal plus mu times a unit tangent, their moments, and the two torsion wrenches)."""
     rng = np.random.default_rng(6)
     contacts = rng.normal(scale=0.02, size=(30, 2, 3))
     normals = rng.normal(size=(30, 2, 3))

@@ -426,16 +426,16 @@ def test_suction_seal_matches_the_numpy_reference():
 @pytest.mark.parametrize("sectors", [1, 2, 3, 5, 12, 16])
 def test_seal_sectors_by_pseudo_angle_are_atan2s(sectors):
     """The seal kernel finds a point's rim sector by comparing its pseudo-angle with the sectors'
-    bounds: the sector floor((atan2(y, x) + π) / 2π · sectors) of the atan2 it replaced."""
+    bounds: the sector floor((atan2(y, x) + π) / 2π · sectors) of the atan2 it replaced (random
+    directions, the axes, the diagonals, the seam at -x, the origin)."""
     rng = np.random.default_rng(sectors)
     xy = rng.normal(size=(20000, 2)) * rng.choice([1e-4, 1.0, 1e3], size=(20000, 1))
     xy[:8] = [[1, 0], [0, 1], [-1, 0], [0, -1], [1, 1], [-1, 1], [-1, -1], [1, -1]]
     bounds = s._sector_bounds(sectors)
     for x, y in xy:
         want = min(max(int(np.floor((np.arctan2(y, x) + np.pi) / (2 * np.pi) * sectors)), 0), sectors - 1)
-        a = s._pseudo_angle(-x, -y)
-        got = int(np.searchsorted(bounds, a, side="right"))
-        assert got == want, (x, y)
+        assert s._sector(x, y, sectors, bounds) == want, (x, y)
+    assert s._sector(0.0, 0.0, sectors, bounds) == sectors // 2
 
 
 def test_quantile_is_numpys_linear_quantile():

@@ -25,7 +25,7 @@ from typing import Any
 import numba
 import numpy as np
 
-from binpick_cli.grasp.gripper import ParallelJaw, Primitive, Suction
+from binpick_cli.grasp.gripper import ParallelJaw, Suction
 from binpick_cli.grasp.scene import BIN_WALL, GraspScene, _crop_any
 
 
@@ -300,7 +300,8 @@ def _jaw_pass2(grid, labels, T, target, g, c, opening, depth, x_lo_c, x_hi_c, wa
         lab = labels[idx[i]]
         own = _own(x, y, z, lab, depth, target, half_w, m, c[4], x_lo_c, x_hi_c)
         closing = z >= -L and z <= 0.0 and x >= -h and x <= h and y >= -w and y <= w
-        # the part's points between the fingers (whatever the verdict: the caller may look at them)
+        # the part's points between the fingers: their count decides empty_grasp, the points
+        # themselves are kept only when asked (want_obj)
         if closing and ((target != _NO_TARGET and lab == target)
                         or (target == _NO_TARGET and abs(z + depth) <= c[7] and lab != BIN_WALL)):
             if want_obj:
@@ -349,7 +350,8 @@ _OUT_OF_VIEW, _EMPTY_AT_GRASP = 6, 7  # check_parallel_many's verdicts beyond th
 @numba.njit(cache=True)
 def _box_in_view(T, lo, hi, K, hw):  # pragma: no cover - compiled
     """Whether the 8 corners of the box [lo, hi] (3,) of frame T project inside the image of
-    hw = (rows, cols) in front of the camera (GraspScene.in_view); True when hw[0] < 0 (no camera)."""
+    hw = (rows, cols) in front of the camera (beyond the image the depth says nothing, so a
+    gripper part there is checked against nothing); True when hw[0] < 0 (no camera)."""
     if hw[0] < 0:
         return True
     for bits in range(8):
@@ -617,7 +619,7 @@ def check_suction(scene: GraspScene, gripper: Suction, T_cam_from_contact: np.nd
 def check_suction_many(scene: GraspScene, gripper: Suction, Ts_cam_from_contact: np.ndarray, seal_tolerance_m: float,
                        p: CheckParams, target: int | None = None) -> list[CheckResult]:
     """check_suction at each contact frame (n,4,4) in one compiled call."""
-    Ts = np.ascontiguousarray(np.asarray(Ts_cam_from_contact, np.float64).reshape(-1, 4, 4))
+    Ts = np.array(Ts_cam_from_contact, np.float64).reshape(-1, 4, 4)  # a copy: the results hold its rows
     g = np.array([gripper.cup_diameter_m / 2, gripper.cup_height_m, gripper.body_diameter_m / 2, gripper.body_length_m,
                   seal_tolerance_m])
     verdict, part, label, approach, point, clearance = _cup_many(

@@ -94,7 +94,8 @@ def silhouette(model: ObjectModel, T_cam_from_obj: np.ndarray, K: np.ndarray, di
     box and the (row, col) of that box's top-left pixel in image coordinates. A pixel is in when
     its centre (OpenCV pixel coordinates: integers) lies in one of the mesh's triangles projected
     with K and the lens distortion (edges included), as a renderer samples pixel centres: a
-    rendered mask of the whole part at that pose is the same pixels."""
+    rendered mask of the whole part at that pose is the same pixels, up to a pixel or two whose
+    centre lies on an edge (the renderer's own rounding decides those)."""
     uv = project(K, dist, T_cam_from_obj, model.vertices_m)
     lo = np.floor(uv.min(axis=0)).astype(int) - 1
     hi = np.ceil(uv.max(axis=0)).astype(int) + 1
@@ -153,8 +154,6 @@ def scores(mask: np.ndarray, keypoints_px: np.ndarray, conf: np.ndarray, visible
     """Every term of eqs. 2-4 (see the module docstring). mask (H,W) bool; keypoints_px (K,2)
     OpenCV px; conf (K,) in [0, 1]; visible (K,) bool; box: the mask's tight bounding box
     (r0, r1, c0, c1) (observation.mask_box), found here when not given."""
-    import cv2
-
     mask = np.asarray(mask, bool)
     # everything below works on the mask's bounding box (keypoints shifted to it): the full
     # frame would cost a pass over every pixel per term and instance
@@ -177,13 +176,16 @@ def scores(mask: np.ndarray, keypoints_px: np.ndarray, conf: np.ndarray, visible
     if n == 0:
         s_vis = s_inside = s_geo = s_conf = 0.0
     else:
-        # K is a handful: plain floats (numpy's per-call cost would dominate; the same arithmetic)
+        # K is a handful: plain floats (numpy's per-call cost would dominate; np.mean's arithmetic
+        # below 8 keypoints, where its pairwise sum starts)
         s_vis = sum(bool(v) for v in np.asarray(visible, bool).tolist()) / n
         ij = np.round(kp).astype(np.int64) - [c0, r0]
         # inside the mask dilated by the elliptic structuring element of radius r (cv2.dilate's)
         s_inside = float(np.count_nonzero(_near_mask(np.ascontiguousarray(mask), ij, _ellipse_offsets(r)))) / n
         cls = model.classes[class_index]
         sigmas = cls.kpt_oks_sigmas if cls.kpt_oks_sigmas else [p.default_oks_sigma] * n
+        if len(sigmas) != n:
+            raise ValueError(f"kpt_oks_sigmas: expected one per keypoint ({n}), got {len(sigmas)}")
         expected = project(K, dist, T_cam_from_obj, cls.keypoints_obj)
         d2 = ((kp - expected) ** 2).sum(axis=1).tolist()
         scale = 2 * max(area_e, 1.0)

@@ -51,12 +51,12 @@ def _unit3(v: np.ndarray, name: str) -> tuple[float, float, float]:
     return a / n, b / n, c / n
 
 
-def tangent_basis(normal: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Two unit tangents t1, t2 (3,) with (t1, t2, n) right-handed, for a unit normal n (3,)."""
-    n = _unit(normal, "normal")
-    a = np.array([1.0, 0.0, 0.0]) if abs(n[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
-    t1 = a - (a @ n) * n
-    t1 /= math.sqrt(t1.dot(t1))  # np.linalg.norm of a vector, without its dispatch
+def _tangent_bases(n: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Unit tangents t1, t2 (..., 3) with (t1, t2, n) right-handed, for unit normals n (..., 3):
+    t1 from the x axis (the y axis for normals within 26 degrees of x) made orthogonal to n."""
+    a = np.where((np.abs(n[..., 0]) < 0.9)[..., None], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0])
+    t1 = a - np.sum(a * n, axis=-1, keepdims=True) * n
+    t1 /= np.sqrt(np.sum(t1 * t1, axis=-1, keepdims=True))
     return t1, transforms.cross(n, t1)
 
 
@@ -78,14 +78,6 @@ def _cos_sin(cone_edges: int) -> tuple[np.ndarray, np.ndarray]:
     c, s = np.cos(a)[:, None], np.sin(a)[:, None]
     c.flags.writeable = s.flags.writeable = False
     return c, s
-
-
-def _cone_dirs(normal: np.ndarray, cone_edges: int, basis: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
-    """(cone_edges, 3) unit tangent directions evenly spaced around the normal; basis: its
-    tangent_basis, when already known."""
-    t1, t2 = basis if basis is not None else tangent_basis(normal)
-    c, s = _cos_sin(int(cone_edges))
-    return c * t1 + s * t2
 
 
 def wrench_matrix(contacts_m: np.ndarray, normals: np.ndarray, centre_m: np.ndarray, friction_mu: float,
@@ -121,15 +113,8 @@ def wrench_matrices(contacts_m: np.ndarray, normals: np.ndarray, centre_m: np.nd
     if c.ndim != 3 or c.shape[-1] != 3 or nv.shape != c.shape:
         raise ValueError(f"contacts_m, normals: expected (k, n, 3) arrays of one shape, got {c.shape}, {nv.shape}")
     k, nc = c.shape[:2]
-    norm = np.sqrt(np.sum(nv * nv, axis=2, keepdims=True))
-    if not np.all(np.isfinite(norm) & (norm > 0)):
-        raise ValueError("normals: expected non-zero finite vectors")
-    n = nv / norm
-    # tangent_basis of each normal, the cone's edges about it
-    a = np.where((np.abs(n[..., 0]) < 0.9)[..., None], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0])
-    t1 = a - np.sum(a * n, axis=2, keepdims=True) * n
-    t1 /= np.sqrt(np.sum(t1 * t1, axis=2, keepdims=True))
-    t2 = transforms.cross(n, t1)
+    n = _unit(nv, "normals") if nv.size else nv
+    t1, t2 = _tangent_bases(n)  # the cone's edges lie about each normal in its tangent plane
     m = int(cone_edges)
     cs, sn = _cos_sin(m)
     W = np.zeros((k, nc, m + 2, 6))  # per contact: its m force edges, then the two torsion wrenches
@@ -172,16 +157,9 @@ def suction_wrench_matrices(contacts_m: np.ndarray, normals_into: np.ndarray, ce
     if not (np.isfinite(cup_radius_m) and cup_radius_m > 0):
         raise ValueError("cup_radius_m: expected a radius > 0 in metres")
     n = np.asarray(normals_into, dtype=np.float64).reshape(-1, 3)
-    norm = np.sqrt(np.sum(n * n, axis=1, keepdims=True))
-    if not np.all(np.isfinite(norm) & (norm > 0)):
-        raise ValueError("normal_into: expected non-zero finite vectors")
-    n = n / norm
+    n = _unit(n, "normal_into") if len(n) else n
     r = np.asarray(contacts_m, dtype=np.float64).reshape(-1, 3) - np.asarray(centre_m, dtype=np.float64).reshape(3)
-    # tangent_basis of each normal
-    a = np.where((np.abs(n[:, 0]) < 0.9)[:, None], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0])
-    t1 = a - np.sum(a * n, axis=1, keepdims=True) * n
-    t1 /= np.sqrt(np.sum(t1 * t1, axis=1, keepdims=True))
-    t2 = transforms.cross(n, t1)
+    t1, t2 = _tangent_bases(n)
     m = int(cone_edges)
     c, s = _cos_sin(m)
     W = np.zeros((len(n), m + 7, 6))  # one wrench a row: the vacuum pull, the friction edges, the six moments

@@ -8,7 +8,6 @@ import dataclasses
 import numba
 import numpy as np
 
-from binpick_cli.geometry import camera, transforms
 from binpick_cli.pose.observation import View, depth_points
 
 BACKGROUND = 0  # depth pixels in no instance mask (bin floor, unlabelled parts)

@@ -322,8 +322,8 @@ def _unit_or_zero(v0, v1, v2):  # pragma: no cover - compiled
 
 @numba.njit(cache=True)
 def _tangent_x(z0, z1, z2):  # pragma: no cover - compiled
-    """The unit tangent _frames_from_z starts from: x or y (whichever is further from z)
-    made orthogonal to the unit z."""
+    """The unit tangent a sampled frame's roll starts from: the x axis (the y axis for z within
+    26 degrees of x) made orthogonal to the unit z."""
     a0, a1 = (1.0, 0.0) if abs(z0) < 0.9 else (0.0, 1.0)
     dot = a0 * z0 + a1 * z1 + 0.0 * z2
     return _unit_or_zero(a0 - dot * z0, a1 - dot * z1, 0.0 - dot * z2)
@@ -659,6 +659,21 @@ def _seals(grid, Ts, r, reach, rim_band, sectors, f, bounds):  # pragma: no cove
     return n, coverage, spread, tilt, normal, contact
 
 
+@numba.njit(cache=True)
+def _sector(x, y, sectors, bounds):  # pragma: no cover - compiled
+    """The rim sector of the point (x, y) of the cup's plane: floor((atan2(y, x) + π) / 2π ·
+    sectors), by comparing pseudo-angles with the sector bounds (no trigonometry; a point within
+    round-off of a bound may land in the sector beside). bounds: _sector_bounds(sectors)."""
+    if x == 0.0 and y == 0.0:
+        return sectors // 2  # atan2(0, 0) = 0: half a turn from the sectors' start
+    # atan2(y, x) + π is the angle of (-x, -y) from +x
+    a = _pseudo_angle(-x, -y)
+    s = 0
+    while s < sectors - 1 and a >= bounds[s]:
+        s += 1
+    return s
+
+
 @functools.lru_cache(maxsize=8)
 def _sector_bounds(sectors: int) -> np.ndarray:
     """The pseudo-angles (_pseudo_angle) of the bounds 2πk / sectors, k = 1..sectors - 1, between
@@ -700,15 +715,7 @@ def _seal(grid, T, r, reach, rim_band, sectors, f, bounds):  # pragma: no cover 
         d2 = x * x + y * y
         if d2 > r2:
             continue
-        if d2 == 0.0:
-            s = sectors // 2  # atan2(0, 0) = 0: half a turn from the sectors' start
-        else:
-            # sector floor((atan2(y, x) + π) / 2π · sectors): atan2(y, x) + π is the angle of
-            # (-x, -y) from +x, compared with the sector bounds as pseudo-angles
-            a = _pseudo_angle(-x, -y)
-            s = 0
-            while s < sectors - 1 and a >= bounds[s]:
-                s += 1
+        s = _sector(x, y, sectors, bounds)
         if d2 >= rim2:
             rim_hit[s] = True
         cell[n] = s * 2 + (1 if d2 >= ring2 else 0)

@@ -58,8 +58,10 @@ def instance_points(view: View, mask: np.ndarray, box: tuple[int, int, int, int]
     mask = np.asarray(mask, dtype=bool)
     if mask.shape != depth.shape:
         raise ValueError(f"mask shape {mask.shape} does not match depth shape {depth.shape}")
-    r0, r1, c0, c1 = box if box is not None else (0, mask.shape[0], 0, mask.shape[1])
-    return _points_of(view, mask, (int(r0), int(r1), int(c0), int(c1)), 1)
+    h, w = mask.shape
+    r0, r1, c0, c1 = box if box is not None else (0, h, 0, w)
+    # a box reaching past the image is clipped to it (as slicing would)
+    return _points_of(view, mask, (max(int(r0), 0), min(int(r1), h), max(int(c0), 0), min(int(c1), w)), 1)
 
 
 def depth_points(view: View, step: int = 1) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
