@@ -718,3 +718,26 @@ def test_label_grid_holds_the_labels_points_in_scene_order():
     sc = GraspScene(pts, labels, np.array([0.0, 0.0, 1.0]))
     for lab in (5, -1, 0, 11, 40, 3):  # 40: no such label
         np.testing.assert_array_equal(sc.label_grid(lab).points, pts[labels == lab].reshape(-1, 3))
+
+
+def test_check_results_do_not_alias_the_callers_frames():
+    """A caller that reuses its frame buffer does not change the results it already holds."""
+    sc = box_scene()
+    T = frame([0.0, 0.0, 0.77])
+    res = collision.check_suction_many(sc, CUP, T[None], CUP.seal_tolerance_m, P, 1)[0]
+    jaw = collision.check_parallel_many(sc, JAW, T[None], 1, P)[0]
+    kept = res.T_cam_from_grasp.copy(), jaw.T_cam_from_grasp.copy()
+    T[:3, 3] = 99.0
+    np.testing.assert_array_equal(res.T_cam_from_grasp, kept[0])
+    np.testing.assert_array_equal(jaw.T_cam_from_grasp, kept[1])
+
+
+def test_instance_points_clip_a_box_past_the_image():
+    from binpick_cli.pose.observation import View, instance_points
+
+    depth = np.full((20, 30), 0.5, np.float32)
+    mask = np.zeros((20, 30), bool)
+    mask[15:, 25:] = True
+    view = View(np.array([[50.0, 0, 15], [0, 50.0, 10], [0, 0, 1]]), np.zeros(5), depth)
+    for a, b in zip(instance_points(view, mask, (10, 40, 20, 60)), instance_points(view, mask)):
+        np.testing.assert_array_equal(a, b)

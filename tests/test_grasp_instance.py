@@ -209,3 +209,14 @@ def test_keypoints_inside_are_read_off_the_dilated_mask(r):
         want = np.zeros(30, bool)
         want[inb] = grown[ij[inb, 1], ij[inb, 0]] > 0
         np.testing.assert_array_equal(instance._near_mask(mask, ij, instance._ellipse_offsets(r)), want)
+
+
+def test_oks_sigmas_must_match_the_keypoints(pack):
+    import dataclasses
+
+    T = pose()
+    mask, kp = whole(pack, T)
+    cls = dataclasses.replace(pack.classes[0], kpt_oks_sigmas=[0.05, 0.05, 0.05])
+    bad = dataclasses.replace(pack, classes=[cls, *pack.classes[1:]])
+    with pytest.raises(ValueError, match="kpt_oks_sigmas"):
+        instance.scores(mask, kp, np.ones(4), np.ones(4, bool), bad, 0, T, K, DIST, P)
