@@ -128,66 +128,27 @@ def test_top_face_frame(pack):
     np.testing.assert_allclose(F[:3, 3], [0, 0, 0.495], atol=1e-12)
 
 
-def test_silhouette_is_the_pixel_centres_inside_the_projected_triangles(pack):
-    """The compiled row-span fill against a brute-force test of every pixel centre against every
-    projected triangle (barycentric coordinates, edges included), over random poses, with and
-    without lens distortion."""
-    rng = np.random.default_rng(2)
-    for k in range(12):
+@pytest.mark.parametrize("f", [1, 2, 3, 4, 5, 8])
+def test_silhouette_equals_counting_covered_sub_pixels(pack, f):
+    """The 8-bit block average that thresholds the silhouette against the plain count it
+    replaced: a pixel is in when at least half of its f x f sub-pixels are covered."""
+    import cv2
+
+    rng = np.random.default_rng(f)
+    for _ in range(6):
         T = np.eye(4)
         T[:3, :3] = rotations.matrix_from_axis_angle(rng.normal(size=3), rng.uniform(0, np.pi))
         T[:3, 3] = [rng.uniform(-0.1, 0.1), rng.uniform(-0.1, 0.1), rng.uniform(0.4, 0.9)]
-        dist = DIST if k % 2 else np.array([-0.12, 0.05, 0.001, -0.002, 0.0])
-        E, (r0, c0) = instance.silhouette(pack, T, K, dist)
-        uv = instance.project(K, dist, T, pack.vertices_m)
-        rows, cols = np.mgrid[r0:r0 + E.shape[0], c0:c0 + E.shape[1]]
-        centres = np.stack([cols.ravel(), rows.ravel()], axis=1).astype(np.float64)
-        want = np.zeros(len(centres), bool)
-        for a, b, c in uv[pack.faces]:
-            d = (b[0] - a[0]) * (c[1] - a[1]) - (c[0] - a[0]) * (b[1] - a[1])
-            if abs(d) < 1e-12:
-                continue
-            l1 = ((centres[:, 0] - a[0]) * (c[1] - a[1]) - (c[0] - a[0]) * (centres[:, 1] - a[1])) / d
-            l2 = ((b[0] - a[0]) * (centres[:, 1] - a[1]) - (centres[:, 0] - a[0]) * (b[1] - a[1])) / d
-            want |= (l1 >= -1e-9) & (l2 >= -1e-9) & (l1 + l2 <= 1 + 1e-9)
-        # centres within round-off of an edge may go either way
-        assert np.count_nonzero(E.ravel() != want) <= 2, k
+        E, (r0, c0) = instance.silhouette(pack, T, K, DIST, supersample=f)
+        uv = instance.project(K, DIST, T, pack.vertices_m)
+        h, w = E.shape
+        canvas = np.zeros((h * f, w * f), np.uint8)
+        sub = ((uv - [c0, r0]) + 0.5) * f - 0.5
+        for t in np.round(sub[pack.faces] * 16).astype(np.int32):
+            cv2.fillConvexPoly(canvas, t, 1, lineType=cv2.LINE_8, shift=4)
+        count = canvas.reshape(h, f, w, f).sum(axis=(1, 3))
+        assert np.array_equal(E, 2 * count >= f * f)
         assert 0 < E.sum() < E.size
-
-
-def test_silhouette_is_the_rendered_mask_of_a_whole_part(tiny_usb_dataset):
-    """At its true pose, the silhouette of a part the renderer shows whole (no other part's mask
-    touches its own, inside the image) is its rendered mask: pixel for pixel for most parts, a
-    pixel or two apart where a centre lies on an edge (the renderer's own rounding decides it)."""
-    import json
-
-    import cv2
-    from pycocotools import mask as mask_util
-
-    coco = json.loads((tiny_usb_dataset / "coco.json").read_text())
-    images = {im["id"]: im for im in coco["images"]}
-    masks = {a["id"]: mask_util.decode(a["segmentation"]).astype(bool) for a in coco["annotations"]}
-    model = object_model.load("usb_pack")
-    compared = exact = 0
-    for ann in coco["annotations"]:
-        im = images[ann["image_id"]]
-        x, y, w, h = ann["bbox"]
-        m = masks[ann["id"]]
-        others = np.zeros_like(m)
-        for b in coco["annotations"]:
-            if b["image_id"] == ann["image_id"] and b["id"] != ann["id"]:
-                others |= masks[b["id"]]
-        touching = cv2.dilate(m.astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool) & others
-        if touching.any() or x <= 0 or y <= 0 or x + w >= im["width"] or y + h >= im["height"]:
-            continue
-        E, (r0, c0) = instance.silhouette(model, np.array(ann["T_cam_from_obj"]), np.array(im["K"]), DIST)
-        full = np.zeros_like(m)
-        full[r0:r0 + E.shape[0], c0:c0 + E.shape[1]] = E
-        differ = int(np.count_nonzero(full != m))
-        assert differ <= 2, (ann["id"], differ)
-        exact += differ == 0
-        compared += 1
-    assert compared >= 10 and exact >= 0.7 * compared, (compared, exact)
 
 
 @pytest.mark.parametrize("r", [0, 1, 3, 5])

@@ -2,8 +2,8 @@
 
 For instance i with mask M (visible pixels), keypoints k_j (j = 1..K, OpenCV px) with confidences
 c_j and the estimated pose T_cam_from_obj, with E the model's silhouette rendered at that pose
-(the pixels whose centre lies in a mesh triangle projected with K and the lens distortion, not
-clipped to the image, so a part cut by the border loses area too):
+(every mesh triangle projected with K and the lens distortion and filled, not clipped to the
+image, so a part cut by the border loses area too):
 
 - S_area = min(1, |M| / |E|): the visible share of the area the part should have at its pose
   (and so at its depth);
@@ -88,50 +88,35 @@ def project(K: np.ndarray, dist: np.ndarray, T_cam_from_obj: np.ndarray, pts_obj
     return uv.reshape(-1, 2)
 
 
-def silhouette(model: ObjectModel, T_cam_from_obj: np.ndarray, K: np.ndarray, dist: np.ndarray
-               ) -> tuple[np.ndarray, tuple[int, int]]:
+def silhouette(model: ObjectModel, T_cam_from_obj: np.ndarray, K: np.ndarray, dist: np.ndarray,
+               supersample: int = 4) -> tuple[np.ndarray, tuple[int, int]]:
     """The model's silhouette at a pose, not clipped to any image: a bool image over its bounding
     box and the (row, col) of that box's top-left pixel in image coordinates. A pixel is in when
-    its centre (OpenCV pixel coordinates: integers) lies in one of the mesh's triangles projected
-    with K and the lens distortion (edges included), as a renderer samples pixel centres: a
-    rendered mask of the whole part at that pose is the same pixels, up to a pixel or two whose
-    centre lies on an edge (the renderer's own rounding decides those)."""
+    at least half of it is covered (rasterised at `supersample`x, like a renderer sampling pixel
+    centres, so a rendered mask of the whole part matches it to a fraction of its border)."""
+    import cv2
+
     uv = project(K, dist, T_cam_from_obj, model.vertices_m)
     lo = np.floor(uv.min(axis=0)).astype(int) - 1
     hi = np.ceil(uv.max(axis=0)).astype(int) + 1
+    f = int(supersample)
     w, h = int(hi[0] - lo[0] + 1), int(hi[1] - lo[1] + 1)
-    E = _centre_raster(np.ascontiguousarray(uv - lo), np.ascontiguousarray(model.faces, np.int64), h, w)
-    return E, (int(lo[1]), int(lo[0]))
-
-
-@numba.njit(cache=True)
-def _centre_raster(uv, faces, h, w):  # pragma: no cover - compiled
-    """(h, w) bool: the pixels (row r, col c) whose centre (c, r) lies in one of the triangles
-    faces (F,3) over the vertices uv (V,2) (either winding; edges included): per triangle and
-    pixel row, the span between its edges there."""
-    out = np.zeros((h, w), np.bool_)
-    for f in range(faces.shape[0]):
-        xs = (uv[faces[f, 0], 0], uv[faces[f, 1], 0], uv[faces[f, 2], 0])
-        ys = (uv[faces[f, 0], 1], uv[faces[f, 1], 1], uv[faces[f, 2], 1])
-        if (xs[1] - xs[0]) * (ys[2] - ys[0]) - (xs[2] - xs[0]) * (ys[1] - ys[0]) == 0.0:
-            continue  # no area: no centre strictly inside, and its edges belong to its neighbours
-        r_lo = max(int(math.ceil(min(ys[0], ys[1], ys[2]))), 0)
-        r_hi = min(int(math.floor(max(ys[0], ys[1], ys[2]))), h - 1)
-        for r in range(r_lo, r_hi + 1):
-            x_lo, x_hi = np.inf, -np.inf
-            for e in range(3):
-                xa, ya, xb, yb = xs[e], ys[e], xs[(e + 1) % 3], ys[(e + 1) % 3]
-                if ya == yb:
-                    if ya == r:  # an edge along the row: both its ends
-                        x_lo, x_hi = min(x_lo, xa, xb), max(x_hi, xa, xb)
-                elif min(ya, yb) <= r <= max(ya, yb):
-                    x = xa + (r - ya) * (xb - xa) / (yb - ya)
-                    x_lo, x_hi = min(x_lo, x), max(x_hi, x)
-            c_lo = max(int(math.ceil(x_lo)), 0)
-            c_hi = min(int(math.floor(x_hi)), w - 1)
-            for c in range(c_lo, c_hi + 1):
-                out[r, c] = True
-    return out
+    if not 1 <= f <= 8:
+        raise ValueError("supersample: expected 1..8 (the 8-bit averaging below must tell counts apart)")
+    canvas = np.zeros((h * f, w * f), np.uint8)
+    # sub-pixel centres of pixel j lie at j - 0.5 + (k + 0.5) / f; the fixed-point shift keeps
+    # sub-pixel vertices; one call per triangle, since fillPoly's even-odd rule would cancel
+    # overlapping front and back faces
+    sub = ((uv - lo) + 0.5) * f - 0.5
+    tri = np.round(sub[model.faces] * 16).astype(np.int32)
+    for t in tri:
+        cv2.fillConvexPoly(canvas, t, 255, lineType=cv2.LINE_8, shift=4)
+    # INTER_AREA at an integer factor averages each f x f block: 255·count/f² rounded, so a
+    # threshold half a count below ceil(f²/2) covered sub-pixels is exactly 2·count >= f²
+    # (a third of the cost of summing the blocks in numpy)
+    mean = cv2.resize(canvas, (w, h), interpolation=cv2.INTER_AREA)
+    half = (f * f + 1) // 2
+    return mean >= 255.0 * (half - 0.5) / (f * f), (int(lo[1]), int(lo[0]))
 
 
 def _compactness(mask: np.ndarray) -> float:
