@@ -13,6 +13,10 @@ to whatever the part lies on) is a collision; the target's own points are tested
 un-inflated fingers, since the jaws are meant to touch it. Depth sensors scatter single points by
 millimetres, so a part collides only when at least `min_collision_points` points are inside it,
 and the free depth under a finger is the `min_collision_points`-th shallowest point's.
+
+`check_parallel_many` / `check_suction_many` check a batch of candidates in one compiled call,
+its candidates on every core (each writes only its own outputs: the results are those of one
+call each, whatever the thread count); `check_parallel` / `check_suction` are a batch of one.
 """
 
 from __future__ import annotations
