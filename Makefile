@@ -39,6 +39,8 @@ $(VENV)/.installed: pyproject.toml
 	$(BIN)/python -m pip install -q --upgrade pip
 	$(BIN)/python -m pip install -q "$(TORCH_PIN)"
 	$(BIN)/python -m pip install -q -e ".[test,onnx]"
+	@# numba's on-disk cache: the first rank-grasps would otherwise compile its kernels (about a minute)
+	$(BIN)/python -m binpick_cli.grasp.warmup
 	touch $@
 
 test: setup
