@@ -15,6 +15,9 @@ under a fixed camera). Writes benchmarks/results/handeye.json.
     same function with the generator's full noise model (board-pose prior at the board noise, corner
     sigma max(pixel noise, 0.05 px)) -- not the stage default; row "ref_pose_ml" (bench-only
     reference): weighted least squares on the per-pose chain closure, the ML estimate for pose noise.
+    Also the Cramer-Rao bound of each data set (crlb_errors: the inverse Fisher information of the
+    pose-noise model at the truth, drawn as error samples and pooled like the rows): the median error
+    of an efficient unbiased estimator, so a goal below it is out of any method's reach.
     Goal: refined median <= 0.8 x the best OpenCV method's median, rotation and translation, both
     setups (the best method taken separately for each figure, over all seven: a selection that
     favours OpenCV); for context also the ratio against the best single method (the lowest sum of
@@ -87,37 +90,65 @@ def _adjoint(T: np.ndarray) -> np.ndarray:
     return A
 
 
-def ref_pose_ml(setup, X0, Y0, F, C, rot_deg, trans_m, board_rot_deg, board_trans_m):
-    """Weighted least squares on the chain's closure error per pose, log((F X C)^-1 Z) (eye_in_hand)
-    or log(Y^-1 F^-1 X C) (eye_to_hand), each whitened by its first-order covariance from the
-    generator's true pose noise (robot and board): the ML estimate for pose-level noise."""
-    from scipy.optimize import least_squares
-
+def _closure_whiteners(setup, X, Y, C, rot_deg, trans_m, board_rot_deg, board_trans_m):
+    """Per pose, the inverse Cholesky factor (6,6) of the chain closure error's first-order covariance
+    under the generator's pose noise: robot poses (rot_deg / trans_m per axis, right perturbation)
+    and board poses (board_*)."""
     inv = np.linalg.inv
     S_r = np.diag([np.deg2rad(rot_deg) ** 2] * 3 + [trans_m ** 2] * 3)
     S_b = np.diag([np.deg2rad(board_rot_deg) ** 2] * 3 + [board_trans_m ** 2] * 3) + 1e-18 * np.eye(6)
+    out = []
+    for c in C:
+        A = _adjoint(inv(c) @ inv(X)) if setup == "eye_in_hand" else _adjoint(inv(Y))
+        out.append(np.linalg.cholesky(inv(A @ S_r @ A.T + S_b)).T)
+    return out
 
-    def whiteners(X, Y):
-        out = []
-        for c in C:
-            A = _adjoint(inv(c) @ inv(X)) if setup == "eye_in_hand" else _adjoint(inv(Y))
-            out.append(np.linalg.cholesky(inv(A @ S_r @ A.T + S_b)).T)
-        return out
+
+def _closure_residuals(setup, X, Y, F, C, L):
+    """The whitened closure errors (6n,): log((F X C)^-1 Y) per pose (eye_in_hand, Y = T_base_from_target)
+    or log(Y^-1 F^-1 X C) (eye_to_hand, Y = T_flange_from_target); L: _closure_whiteners."""
+    inv = np.linalg.inv
+    E = [inv(f @ X @ c) @ Y if setup == "eye_in_hand" else inv(Y) @ inv(f) @ X @ c for f, c in zip(F, C)]
+    return np.concatenate([w @ _log(e) for w, e in zip(L, E)])
+
+
+def ref_pose_ml(setup, X0, Y0, F, C, rot_deg, trans_m, board_rot_deg, board_trans_m):
+    """Weighted least squares on the chain's closure error per pose (_closure_residuals), each
+    whitened by its first-order covariance from the generator's true pose noise (robot and board):
+    the ML estimate for pose-level noise."""
+    from scipy.optimize import least_squares
 
     def unpack(p):
         return _exps(p[:6])[0] @ X0, _exps(p[6:])[0] @ Y0
 
     x = np.zeros(12)
     for _ in range(2):
-        L = whiteners(*unpack(x))
-
-        def fun(p):
-            X, Y = unpack(p)
-            E = [inv(f @ X @ c) @ Y if setup == "eye_in_hand" else inv(Y) @ inv(f) @ X @ c for f, c in zip(F, C)]
-            return np.concatenate([w @ _log(e) for w, e in zip(L, E)])
-
-        x = least_squares(fun, x, method="lm").x
+        L = _closure_whiteners(setup, *unpack(x), C, rot_deg, trans_m, board_rot_deg, board_trans_m)
+        x = least_squares(lambda p: _closure_residuals(setup, *unpack(p), F, C, L), x, method="lm").x
     return unpack(x)
+
+
+def crlb_errors(setup, X, Y, F, C, rot_deg, trans_m, board_rot_deg, board_trans_m, rng, draws: int = 400):
+    """The Cramér-Rao bound of one data set, as error samples: the first-order covariance of any unbiased
+    estimate of X (inverse Fisher information of X and Y from the whitened closure errors of the
+    noise-free poses F, C at the true X, Y: the information of the generator's pose noise model,
+    the nuisance true poses eliminated), drawn `draws` times. Returns (rotation errors (draws,) deg,
+    translation errors (draws,) m) of X = exp(dX) X_true, whose translation error is w x t + v."""
+    L = _closure_whiteners(setup, X, Y, C, rot_deg, trans_m, board_rot_deg, board_trans_m)
+    h = 1e-6
+    J = np.empty((6 * len(F), 12))
+    for k in range(12):
+        d = np.zeros(12)
+        d[k] = h
+        plus = _closure_residuals(setup, _exps(d[:6])[0] @ X, _exps(d[6:])[0] @ Y, F, C, L)
+        minus = _closure_residuals(setup, _exps(-d[:6])[0] @ X, _exps(-d[6:])[0] @ Y, F, C, L)
+        J[:, k] = (plus - minus) / (2 * h)
+    cov = np.linalg.inv(J.T @ J)[:6, :6]
+    t = X[:3, 3]
+    tx = np.array([[0, -t[2], t[1]], [t[2], 0, -t[0]], [-t[1], t[0], 0]])
+    lin = np.hstack([-tx, np.eye(3)])  # translation error of exp(dX) X: w x t + v = -[t]x w + v
+    dx = rng.multivariate_normal(np.zeros(6), cov, size=draws)
+    return np.degrees(np.linalg.norm(dx[:, :3], axis=1)), np.linalg.norm(dx @ lin.T, axis=1)
 
 
 def _stats(rows: list[tuple[float, float]], failures: int) -> dict:
@@ -139,9 +170,17 @@ def synthetic(setup: str, sets: int, poses: int, rot_deg: float, trans_m: float,
     fails = {m: 0 for m in errs}
     init_counts: dict[str, int] = {}
     t_refine = []
+    # the bound holds for the pose-noise model alone (corner noise has no pose covariance here)
+    bound = pixel_px == 0 and b_rot > 0 and b_trans > 0
+    bound_rot, bound_trans = [], []
     for k in range(sets):
         d = S.synthetic_pairs(setup, poses, np.random.default_rng(seed + k), rot_deg, trans_m, pixel_px,
                               board_rot_noise_deg=b_rot, board_trans_noise_m=b_trans)
+        if bound:
+            r_deg, t_m = crlb_errors(setup, d["T_handeye"], d["T_other"], d["T_base_from_flange"], d["T_cam_from_target"],
+                                     rot_deg, trans_m, b_rot, b_trans, np.random.default_rng(seed + k + 500))
+            bound_rot.append(r_deg)
+            bound_trans.append(t_m)
         F, C, K, dist = d["T_base_from_flange_noisy"], d["T_cam_from_target_noisy"], d["K"], d["dist"]
         obj, img = d["object_points_list"], d["image_points_list"]
         sols, rms = {}, {}
@@ -178,6 +217,14 @@ def synthetic(setup: str, sets: int, poses: int, rot_deg: float, trans_m: float,
     ms = out["methods"]
     best_r = min(OPENCV, key=lambda m: ms[m]["rot_median_deg"])
     best_t = min(OPENCV, key=lambda m: ms[m]["trans_median_m"])
+    if bound:
+        # the errors an efficient unbiased estimator would make on these data sets, pooled like the rows
+        r_all, t_all = np.concatenate(bound_rot), np.concatenate(bound_trans)
+        out["crlb"] = {"rot_median_deg": float(np.median(r_all)), "rot_p90_deg": float(np.percentile(r_all, 90)),
+                       "trans_median_m": float(np.median(t_all)), "trans_p90_m": float(np.percentile(t_all, 90)),
+                       "draws_per_set": len(bound_rot[0])}
+        out["ratio_rotation_crlb_over_best"] = out["crlb"]["rot_median_deg"] / ms[best_r]["rot_median_deg"]
+        out["ratio_translation_crlb_over_best"] = out["crlb"]["trans_median_m"] / ms[best_t]["trans_median_m"]
     out["best_opencv_rotation"] = best_r
     out["best_opencv_translation"] = best_t
     out["ratio_rotation_refined_over_best"] = ms["refined"]["rot_median_deg"] / ms[best_r]["rot_median_deg"]
@@ -204,6 +251,12 @@ def print_synthetic(title: str, s: dict) -> None:
     print(f"  refined / best OpenCV: rotation {s['ratio_rotation_refined_over_best']:.3f} (vs {s['best_opencv_rotation']}), "
           f"translation {s['ratio_translation_refined_over_best']:.3f} (vs {s['best_opencv_translation']}); "
           f"refine init {s['refine_init_method_counts']}")
+    if "crlb" in s:
+        b = s["crlb"]
+        print(f"  {'Cramer-Rao bound':22s} {b['rot_median_deg']:7.4f}°  {b['rot_p90_deg']:7.4f}°  "
+              f"{1000 * b['trans_median_m']:7.3f} mm {1000 * b['trans_p90_m']:7.3f} mm  (an unbiased estimator's floor; "
+              f"/ best OpenCV: rotation {s['ratio_rotation_crlb_over_best']:.3f}, "
+              f"translation {s['ratio_translation_crlb_over_best']:.3f})")
     for name in ("refined",) + REFS:
         print(f"  {name:24s} / best OpenCV per metric: rotation {s[f'ratio_rotation_{name}_over_best']:.3f}, "
               f"translation {s[f'ratio_translation_{name}_over_best']:.3f};  / best single ({s['best_single_opencv']}): "
