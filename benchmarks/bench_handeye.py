@@ -15,9 +15,10 @@ under a fixed camera). Writes benchmarks/results/handeye.json.
     same function with the generator's full noise model (board-pose prior at the board noise, corner
     sigma max(pixel noise, 0.05 px)) -- not the stage default; row "ref_pose_ml" (bench-only
     reference): weighted least squares on the per-pose chain closure, the ML estimate for pose noise.
-    Also the Cramer-Rao bound of each data set (crlb_errors: the inverse Fisher information of the
-    pose-noise model at the truth, drawn as error samples and pooled like the rows): the median error
-    of an efficient unbiased estimator, so a goal below it is out of any method's reach.
+    Also the Cramer-Rao bound of each data set (crlb_errors; crlb_corner_errors for the corner-noise
+    variant: the inverse Fisher information of the generator's noise model at the truth, drawn as
+    error samples and pooled like the rows): the median error of an efficient unbiased estimator,
+    so a goal below it is out of any method's reach.
     Goal: refined median <= 0.8 x the best OpenCV method's median, rotation and translation, both
     setups (the best method taken separately for each figure, over all seven: a selection that
     favours OpenCV); for context also the ratio against the best single method (the lowest sum of
@@ -128,6 +129,46 @@ def ref_pose_ml(setup, X0, Y0, F, C, rot_deg, trans_m, board_rot_deg, board_tran
     return unpack(x)
 
 
+def _draw_errors(cov_x: np.ndarray, X: np.ndarray, rng, draws: int) -> tuple[np.ndarray, np.ndarray]:
+    """Error samples (rotation (draws,) deg, translation (draws,) m) of X = exp(dX) X_true, dX ~ N(0,
+    cov_x (6,6)) (rotation vector, then translation); the translation error is w x t + v."""
+    t = X[:3, 3]
+    tx = np.array([[0, -t[2], t[1]], [t[2], 0, -t[0]], [-t[1], t[0], 0]])
+    lin = np.hstack([-tx, np.eye(3)])  # -[t]x w + v
+    dx = rng.multivariate_normal(np.zeros(6), cov_x, size=draws)
+    return np.degrees(np.linalg.norm(dx[:, :3], axis=1)), np.linalg.norm(dx @ lin.T, axis=1)
+
+
+def crlb_corner_errors(setup, X, Y, F, K, obj, rot_deg, trans_m, pixel_px, rng, draws: int = 400):
+    """The Cramér-Rao bound when the board is seen through its corners (Gaussian pixel noise pixel_px
+    per coordinate, no board-pose noise) and the robot poses carry rot_deg / trans_m (right
+    perturbation): the Fisher information of X, Y and the 6 true-pose corrections of every robot
+    pose (their prior from the robot's noise), the corrections eliminated (Schur complement), at
+    the truth F (n,4,4). Error samples as crlb_errors."""
+    from binpick_cli.calib.synthetic import project
+
+    inv = np.linalg.inv
+
+    def corners(Xp, Yp, f):
+        Cp = inv(f @ Xp) @ Yp if setup == "eye_in_hand" else inv(Xp) @ f @ Yp
+        return project(K, Cp, obj)[0].ravel() / pixel_px
+
+    h = 1e-6
+    info_tt = np.zeros((12, 12))
+    prior = np.linalg.inv(np.diag([np.deg2rad(rot_deg) ** 2] * 3 + [trans_m ** 2] * 3))
+    for f in F:
+        J = np.empty((2 * len(obj), 18))  # X (6), Y (6), this pose's correction (6)
+        for k in range(18):
+            d = np.zeros(18)
+            d[k] = h
+            args = [(_exps(e[:6])[0] @ X, _exps(e[6:12])[0] @ Y, f @ _exps(e[12:])[0]) for e in (d, -d)]
+            J[:, k] = (corners(*args[0]) - corners(*args[1])) / (2 * h)
+        I = J.T @ J
+        I[12:, 12:] += prior
+        info_tt += I[:12, :12] - I[:12, 12:] @ np.linalg.solve(I[12:, 12:], I[12:, :12])
+    return _draw_errors(np.linalg.inv(info_tt)[:6, :6], X, rng, draws)
+
+
 def crlb_errors(setup, X, Y, F, C, rot_deg, trans_m, board_rot_deg, board_trans_m, rng, draws: int = 400):
     """The Cramér-Rao bound of one data set, as error samples: the first-order covariance of any unbiased
     estimate of X (inverse Fisher information of X and Y from the whitened closure errors of the
@@ -143,12 +184,7 @@ def crlb_errors(setup, X, Y, F, C, rot_deg, trans_m, board_rot_deg, board_trans_
         plus = _closure_residuals(setup, _exps(d[:6])[0] @ X, _exps(d[6:])[0] @ Y, F, C, L)
         minus = _closure_residuals(setup, _exps(-d[:6])[0] @ X, _exps(-d[6:])[0] @ Y, F, C, L)
         J[:, k] = (plus - minus) / (2 * h)
-    cov = np.linalg.inv(J.T @ J)[:6, :6]
-    t = X[:3, 3]
-    tx = np.array([[0, -t[2], t[1]], [t[2], 0, -t[0]], [-t[1], t[0], 0]])
-    lin = np.hstack([-tx, np.eye(3)])  # translation error of exp(dX) X: w x t + v = -[t]x w + v
-    dx = rng.multivariate_normal(np.zeros(6), cov, size=draws)
-    return np.degrees(np.linalg.norm(dx[:, :3], axis=1)), np.linalg.norm(dx @ lin.T, axis=1)
+    return _draw_errors(np.linalg.inv(J.T @ J)[:6, :6], X, rng, draws)
 
 
 def _stats(rows: list[tuple[float, float]], failures: int) -> dict:
@@ -170,15 +206,20 @@ def synthetic(setup: str, sets: int, poses: int, rot_deg: float, trans_m: float,
     fails = {m: 0 for m in errs}
     init_counts: dict[str, int] = {}
     t_refine = []
-    # the bound holds for the pose-noise model alone (corner noise has no pose covariance here)
-    bound = pixel_px == 0 and b_rot > 0 and b_trans > 0
+    # the bound of the generator's noise: board poses perturbed (pose model) or, without board-pose
+    # noise, corners with pixel noise (corner model); both together have no bound here
+    bound = "pose" if pixel_px == 0 and b_rot > 0 and b_trans > 0 else \
+        "corners" if pixel_px > 0 and b_rot == 0 and b_trans == 0 else None
     bound_rot, bound_trans = [], []
     for k in range(sets):
         d = S.synthetic_pairs(setup, poses, np.random.default_rng(seed + k), rot_deg, trans_m, pixel_px,
                               board_rot_noise_deg=b_rot, board_trans_noise_m=b_trans)
         if bound:
+            b_rng = np.random.default_rng(seed + k + 500)
             r_deg, t_m = crlb_errors(setup, d["T_handeye"], d["T_other"], d["T_base_from_flange"], d["T_cam_from_target"],
-                                     rot_deg, trans_m, b_rot, b_trans, np.random.default_rng(seed + k + 500))
+                                     rot_deg, trans_m, b_rot, b_trans, b_rng) if bound == "pose" else \
+                crlb_corner_errors(setup, d["T_handeye"], d["T_other"], d["T_base_from_flange"], d["K"],
+                                   d["object_points"], rot_deg, trans_m, pixel_px, b_rng)
             bound_rot.append(r_deg)
             bound_trans.append(t_m)
         F, C, K, dist = d["T_base_from_flange_noisy"], d["T_cam_from_target_noisy"], d["K"], d["dist"]
@@ -222,7 +263,7 @@ def synthetic(setup: str, sets: int, poses: int, rot_deg: float, trans_m: float,
         r_all, t_all = np.concatenate(bound_rot), np.concatenate(bound_trans)
         out["crlb"] = {"rot_median_deg": float(np.median(r_all)), "rot_p90_deg": float(np.percentile(r_all, 90)),
                        "trans_median_m": float(np.median(t_all)), "trans_p90_m": float(np.percentile(t_all, 90)),
-                       "draws_per_set": len(bound_rot[0])}
+                       "draws_per_set": len(bound_rot[0]), "noise_model": bound}
         out["ratio_rotation_crlb_over_best"] = out["crlb"]["rot_median_deg"] / ms[best_r]["rot_median_deg"]
         out["ratio_translation_crlb_over_best"] = out["crlb"]["trans_median_m"] / ms[best_t]["trans_median_m"]
     out["best_opencv_rotation"] = best_r

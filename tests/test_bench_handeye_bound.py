@@ -45,3 +45,19 @@ def test_bound_predicts_the_ml_estimators_error(bench, setup):
     r2, t2 = bench.crlb_errors(setup, X, Y, F, C, 2 * rot_deg, 2 * trans_m, 2 * rot_deg, 2 * trans_m,
                                np.random.default_rng(1), draws=4000)
     np.testing.assert_allclose([np.median(r2), np.median(t2)], [2 * np.median(r_b), 2 * np.median(t_b)], rtol=1e-6)
+
+
+@pytest.mark.parametrize("setup", S.SETUPS)
+def test_corner_bound_scales_with_the_noise_and_falls_with_more_poses(bench, setup):
+    d = S.synthetic_pairs(setup, 20, np.random.default_rng(9000), 0.1, 0.0005, 0.3, board_rot_noise_deg=0.0,
+                          board_trans_noise_m=0.0)
+    X, Y, F, K, obj = d["T_handeye"], d["T_other"], d["T_base_from_flange"], d["K"], d["object_points"]
+
+    def medians(F_, rot_deg, trans_m, px):
+        r, t = bench.crlb_corner_errors(setup, X, Y, F_, K, obj, rot_deg, trans_m, px, np.random.default_rng(1),
+                                        draws=4000)
+        return np.array([np.median(r), np.median(t)])
+
+    base = medians(F, 0.1, 0.0005, 0.3)
+    np.testing.assert_allclose(medians(F, 0.2, 0.001, 0.6), 2 * base, rtol=1e-5)
+    assert np.all(medians(F[:10], 0.1, 0.0005, 0.3) > base)  # half the poses: less information
