@@ -697,6 +697,45 @@ def test_batched_checks_equal_one_at_a_time():
     assert collision.check_parallel_many(sc, JAW, np.zeros((0, 4, 4)), 1, P) == []
 
 
+def test_kernels_give_the_same_results_on_one_thread_as_on_every_core():
+    """The prange kernels (jaw and cup checks, seals, normals) write only their own iteration's
+    outputs: one numba thread and all of them give identical results."""
+    import numba
+
+    from binpick_cli.geometry import rotations
+    from binpick_cli.grasp import surface
+
+    rng = np.random.default_rng(11)
+    sc = _cluttered_scene(rng)
+    Ts = []
+    for _ in range(80):
+        T = frame([*rng.uniform(-0.06, 0.06, size=2), rng.uniform(0.765, 0.775)])
+        T[:3, :3] = rotations.matrix_from_axis_angle(np.array([0.0, 0.0, 1.0]), rng.uniform(0, np.pi))
+        Ts.append(T)
+    Ts = np.array(Ts)
+
+    def run():
+        jaws = collision.check_parallel_many(sc, JAW, Ts, 1, P, with_points=True)
+        cups = collision.check_suction_many(sc, CUP, Ts, CUP.seal_tolerance_m, P, 1)
+        seals = surface.suction_seals(sc.points_cam, Ts, 0.015, 0.004, 30.0)
+        normals = surface.point_normals(sc.points_cam, 0.012)
+        return ([(r.ok, r.reason, r.detail, r.clearance_m, None if r.T_cam_from_grasp is None else r.T_cam_from_grasp.tolist())
+                 for r in jaws + cups],
+                [(s.ok, s.reason, s.max_deviation_m, s.tilt_deg, s.normal_cam.tolist(), s.coverage) for s in seals],
+                normals)
+
+    n = numba.get_num_threads()
+    try:
+        numba.set_num_threads(1)
+        one = run()
+    finally:
+        numba.set_num_threads(n)
+    every = run()
+    assert one[0] == every[0] and one[1] == every[1]
+    np.testing.assert_array_equal(one[2], every[2])
+    assert sum(ok for ok, *_ in one[0]) >= 5
+
+
 def test_nth_point_by_depth_then_scene_index():
     """The free depth's blocking point: the nth by depth, ties by scene index, as the stable sort
     of the scene-ordered points it replaced picks it (many ties included)."""
