@@ -39,8 +39,9 @@ $(VENV)/.installed: pyproject.toml
 	$(BIN)/python -m pip install -q --upgrade pip
 	$(BIN)/python -m pip install -q "$(TORCH_PIN)"
 	$(BIN)/python -m pip install -q -e ".[test,onnx]"
-	@# numba's on-disk cache: the first rank-grasps would otherwise compile its kernels (about a minute)
-	$(BIN)/python -m binpick_cli.grasp.warmup
+	@# numba's on-disk cache: the first rank-grasps would otherwise compile its kernels (about a minute);
+	@# a failed warm-up costs only that minute later, so it does not fail the setup
+	$(BIN)/python -m binpick_cli.grasp.warmup || echo "warning: the kernel warm-up failed; rank-grasps compiles them on first use"
 	touch $@
 
 test: setup
