@@ -659,19 +659,25 @@ def test_a_target_without_points_is_an_empty_grasp():
     assert not res.ok and res.reason == "empty_grasp"
 
 
-def test_batched_checks_equal_one_at_a_time():
-    """check_parallel_many / check_suction_many over a batch give, candidate for candidate, what
-    one call each gives (the batch runs on every core into shared output arrays)."""
+def _top_down_frames(rng, n):
+    """n (n,4,4) top-down surface frames over _cluttered_scene's parts, each turned about its
+    approach by a random angle."""
     from binpick_cli.geometry import rotations
 
-    rng = np.random.default_rng(7)
-    plain = _cluttered_scene(rng)
     Ts = []
-    for _ in range(120):
+    for _ in range(n):
         T = frame([*rng.uniform(-0.06, 0.06, size=2), rng.uniform(0.765, 0.775)])
         T[:3, :3] = rotations.matrix_from_axis_angle(np.array([0.0, 0.0, 1.0]), rng.uniform(0, np.pi))
         Ts.append(T)
-    Ts = np.array(Ts)
+    return np.array(Ts)
+
+
+def test_batched_checks_equal_one_at_a_time():
+    """check_parallel_many / check_suction_many over a batch give, candidate for candidate, what
+    one call each gives (the batch runs on every core into shared output arrays)."""
+    rng = np.random.default_rng(7)
+    plain = _cluttered_scene(rng)
+    Ts = _top_down_frames(rng, 120)
     feasible = 0
     for sc, target in ((plain, 1), (plain, None), (_cut_by_the_image(plain, right_only=True), 1)):
         many = collision.check_parallel_many(sc, JAW, Ts, target, P, with_points=True)
@@ -702,17 +708,11 @@ def test_kernels_give_the_same_results_on_one_thread_as_on_every_core():
     outputs: one numba thread and all of them give identical results."""
     import numba
 
-    from binpick_cli.geometry import rotations
     from binpick_cli.grasp import surface
 
     rng = np.random.default_rng(11)
     sc = _cluttered_scene(rng)
-    Ts = []
-    for _ in range(80):
-        T = frame([*rng.uniform(-0.06, 0.06, size=2), rng.uniform(0.765, 0.775)])
-        T[:3, :3] = rotations.matrix_from_axis_angle(np.array([0.0, 0.0, 1.0]), rng.uniform(0, np.pi))
-        Ts.append(T)
-    Ts = np.array(Ts)
+    Ts = _top_down_frames(rng, 80)
 
     def run():
         jaws = collision.check_parallel_many(sc, JAW, Ts, 1, P, with_points=True)
