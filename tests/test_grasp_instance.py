@@ -128,27 +128,99 @@ def test_top_face_frame(pack):
     np.testing.assert_allclose(F[:3, 3], [0, 0, 0.495], atol=1e-12)
 
 
-@pytest.mark.parametrize("f", [1, 2, 3, 4, 5, 8])
-def test_silhouette_equals_counting_covered_sub_pixels(pack, f):
-    """The 8-bit block average that thresholds the silhouette against the plain count it
-    replaced: a pixel is in when at least half of its f x f sub-pixels are covered."""
-    import cv2
+def _centres_in_triangles(tri, h, w):
+    """(h,w) bool by brute force: pixel centres (x = col, y = row) inside or on some triangle (T,3,2)."""
+    y, x = np.mgrid[0:h, 0:w].astype(np.float64)
+    out = np.zeros((h, w), bool)
+    for a, b, c in tri:
+        def side(p, q):
+            return (q[0] - p[0]) * (y - p[1]) - (q[1] - p[1]) * (x - p[0])
+        s1, s2, s3 = side(a, b), side(b, c), side(c, a)
+        if abs((b[0] - a[0]) * (c[1] - a[1]) - (c[0] - a[0]) * (b[1] - a[1])) == 0:
+            continue
+        out |= ((s1 >= 0) & (s2 >= 0) & (s3 >= 0)) | ((s1 <= 0) & (s2 <= 0) & (s3 <= 0))
+    return out
 
-    rng = np.random.default_rng(f)
-    for _ in range(6):
+
+def test_silhouette_is_the_pixels_whose_centres_a_triangle_covers(pack):
+    """Against a brute-force point-in-triangle test of every pixel centre, for random poses (edge
+    ties aside: a centre within 1e-9 px of an edge may fall either way)."""
+    rng = np.random.default_rng(3)
+    for _ in range(12):
         T = np.eye(4)
         T[:3, :3] = rotations.matrix_from_axis_angle(rng.normal(size=3), rng.uniform(0, np.pi))
         T[:3, 3] = [rng.uniform(-0.1, 0.1), rng.uniform(-0.1, 0.1), rng.uniform(0.4, 0.9)]
-        E, (r0, c0) = instance.silhouette(pack, T, K, DIST, supersample=f)
+        E, (r0, c0) = instance.silhouette(pack, T, K, DIST)
         uv = instance.project(K, DIST, T, pack.vertices_m)
-        h, w = E.shape
-        canvas = np.zeros((h * f, w * f), np.uint8)
-        sub = ((uv - [c0, r0]) + 0.5) * f - 0.5
-        for t in np.round(sub[pack.faces] * 16).astype(np.int32):
-            cv2.fillConvexPoly(canvas, t, 1, lineType=cv2.LINE_8, shift=4)
-        count = canvas.reshape(h, f, w, f).sum(axis=(1, 3))
-        assert np.array_equal(E, 2 * count >= f * f)
-        assert 0 < E.sum() < E.size
+        assert (r0, c0) == (int(np.floor(uv[:, 1].min())) - 1, int(np.floor(uv[:, 0].min())) - 1)
+        expect = _centres_in_triangles((uv - [c0, r0])[pack.faces], *E.shape)
+        assert np.array_equal(E, expect)
+        # the one-pixel margin: no covered pixel on the box's border
+        assert not (E[0].any() or E[-1].any() or E[:, 0].any() or E[:, -1].any())
+
+
+def test_silhouette_area_counts_the_centres_inside_the_outline(pack):
+    """A face-on pack: its outline is its near (top) face, a rectangle of 100 x 60 mm at 0.495 m;
+    the silhouette holds exactly the pixel centres inside it."""
+    T = pose()
+    T[:3, 3] = [0.0013, -0.0007, 0.5]
+    E, _ = instance.silhouette(pack, T, K, DIST)
+    u = 319.5 + 600.0 * (np.array([-0.05, 0.05]) + T[0, 3]) / 0.495
+    v = 239.5 + 600.0 * (np.array([-0.03, 0.03]) + T[1, 3]) / 0.495
+    cols = np.floor(u[1]) - np.ceil(u[0]) + 1
+    rows = np.floor(v[1]) - np.ceil(v[0]) + 1
+    assert np.count_nonzero(E) == cols * rows
+    assert abs(cols - 121.2) < 1 and abs(rows - 72.7) < 1
+
+
+def test_fill_clips_to_the_image_and_skips_degenerate_triangles():
+    from binpick_cli.geometry import raster
+
+    tri = np.array([[[-5.0, -5.0], [20.0, -5.0], [-5.0, 20.0]],  # over the top-left corner
+                    [[3.0, 3.0], [6.0, 6.0], [9.0, 9.0]]])  # a line: no area
+    got = raster.fill_triangles(tri, 8, 10)
+    assert np.array_equal(got, _centres_in_triangles(tri[:1], 8, 10))
+    assert raster.fill_triangles(tri[1:], 8, 10).sum() == 0
+    with pytest.raises(ValueError, match="tri_xy"):
+        raster.fill_triangles(np.full((1, 3, 2), np.nan), 4, 4)
+
+
+def test_hull_points_are_the_convex_hull_of_the_mask():
+    """Against cv2.convexHull of every pixel centre and minAreaRect of cv2's outer contours (what
+    the compactness used before), on masks with holes, several parts, single pixels and rows."""
+    import cv2
+
+    from binpick_cli.geometry import raster
+
+    rng = np.random.default_rng(7)
+    masks = [np.zeros((5, 6), bool), np.eye(1, dtype=bool), np.ones((1, 7), bool), np.ones((4, 1), bool)]
+    for _ in range(30):
+        m = np.zeros((60, 80), np.uint8)
+        for _ in range(rng.integers(1, 4)):
+            box = ((float(rng.uniform(10, 70)), float(rng.uniform(10, 50))), (float(rng.uniform(1, 40)), float(rng.uniform(1, 30))),
+                   float(rng.uniform(0, 180)))
+            cv2.fillConvexPoly(m, np.round(cv2.boxPoints(box)).astype(np.int32), 1)
+        m[rng.integers(0, 60, 30), rng.integers(0, 80, 30)] = 0  # holes
+        masks.append(m.astype(bool))
+    for m in masks:
+        hull = raster.hull_points(m)
+        rows, cols = np.nonzero(m)
+        if len(rows) == 0:
+            assert hull.shape == (0, 2)
+            continue
+        every = np.stack([cols, rows], axis=1).astype(np.float32)
+        assert cv2.contourArea(hull) == pytest.approx(cv2.contourArea(cv2.convexHull(every)), abs=1e-6)
+        # every vertex a pixel of the mask, no three in a row
+        assert m[hull[:, 1].astype(int), hull[:, 0].astype(int)].all()
+        if len(hull) >= 3:
+            a, b, c = hull, np.roll(hull, -1, axis=0), np.roll(hull, -2, axis=0)
+            cross = (b[:, 0] - a[:, 0]) * (c[:, 1] - a[:, 1]) - (b[:, 1] - a[:, 1]) * (c[:, 0] - a[:, 0])
+            assert np.all(cross > 0) or np.all(cross < 0)
+        contours, _ = cv2.findContours(m.astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
+        ref = cv2.minAreaRect(np.concatenate(contours).reshape(-1, 2).astype(np.float32))
+        got = cv2.minAreaRect(hull)
+        assert got[1][0] * got[1][1] == pytest.approx(ref[1][0] * ref[1][1], rel=1e-6, abs=1e-9)
+        assert sorted(got[1]) == pytest.approx(sorted(ref[1]), abs=1e-3)
 
 
 @pytest.mark.parametrize("r", [0, 1, 3, 5])
@@ -181,3 +253,18 @@ def test_oks_sigmas_must_match_the_keypoints(pack):
     bad = dataclasses.replace(pack, classes=[cls, *pack.classes[1:]])
     with pytest.raises(ValueError, match="kpt_oks_sigmas"):
         instance.scores(mask, kp, np.ones(4), np.ones(4, bool), bad, 0, T, K, DIST, P)
+
+
+def test_fill_mesh_hull_is_the_hull_of_its_mask(pack):
+    from binpick_cli.geometry import raster
+
+    rng = np.random.default_rng(11)
+    for _ in range(6):
+        T = np.eye(4)
+        T[:3, :3] = rotations.matrix_from_axis_angle(rng.normal(size=3), rng.uniform(0, np.pi))
+        T[:3, 3] = [rng.uniform(-0.1, 0.1), rng.uniform(-0.1, 0.1), rng.uniform(0.4, 0.9)]
+        uv = instance.project(K, DIST, T, pack.vertices_m)
+        E, origin, hull = raster.fill_mesh(uv, pack.faces)
+        assert np.array_equal(hull, raster.hull_points(E))
+        E2, origin2 = instance.silhouette(pack, T, K, DIST)
+        assert origin == origin2 and np.array_equal(E, E2)

@@ -7,6 +7,7 @@ import pytest
 
 from binpick_cli.formats import object_model
 from binpick_cli.geometry import camera, rotations, transforms
+from binpick_cli.grasp import instance
 from binpick_cli.render import annotate, gl_camera
 
 
@@ -73,6 +74,12 @@ def test_rendered_part_matches_projection(name, tmp_path):
         assert abs(c1.mean() - c2.mean()) < 0.25 and abs(r1.mean() - r2.mean()) < 0.25
         assert (visible & ~sil).sum() <= 0.003 * visible.sum()
         assert (sil & ~visible).sum() <= 0.015 * visible.sum()
+        # rank-grasps' silhouette samples the pixel centres as the renderer does: the very same pixels
+        E, (e0, f0) = instance.silhouette(m, T_cam_from_obj, K, np.zeros(5))
+        exact = np.zeros((480 + 2 * E.shape[0], 640 + 2 * E.shape[1]), bool)  # room for a crop over the border
+        exact[E.shape[0] + e0:E.shape[0] + e0 + E.shape[0], E.shape[1] + f0:E.shape[1] + f0 + E.shape[1]] = E
+        exact = exact[E.shape[0]:E.shape[0] + 480, E.shape[1]:E.shape[1] + 640]
+        assert np.array_equal(exact, visible)
 
 
 @pytest.mark.parametrize("name", object_model.builtin_names())

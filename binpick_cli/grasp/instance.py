@@ -2,8 +2,8 @@
 
 For instance i with mask M (visible pixels), keypoints k_j (j = 1..K, OpenCV px) with confidences
 c_j and the estimated pose T_cam_from_obj, with E the model's silhouette rendered at that pose
-(every mesh triangle projected with K and the lens distortion and filled, not clipped to the
-image, so a part cut by the border loses area too):
+(every mesh triangle projected with K and the lens distortion, a pixel in when its centre is
+covered, not clipped to the image, so a part cut by the border loses area too):
 
 - S_area = min(1, |M| / |E|): the visible share of the area the part should have at its pose
   (and so at its depth);
@@ -40,7 +40,7 @@ import numba
 import numpy as np
 
 from binpick_cli.formats.object_model import ObjectModel
-from binpick_cli.geometry import transforms
+from binpick_cli.geometry import raster, transforms
 from binpick_cli.pose.observation import mask_box
 
 
@@ -88,47 +88,25 @@ def project(K: np.ndarray, dist: np.ndarray, T_cam_from_obj: np.ndarray, pts_obj
     return uv.reshape(-1, 2)
 
 
-def silhouette(model: ObjectModel, T_cam_from_obj: np.ndarray, K: np.ndarray, dist: np.ndarray,
-               supersample: int = 4) -> tuple[np.ndarray, tuple[int, int]]:
+def silhouette(model: ObjectModel, T_cam_from_obj: np.ndarray, K: np.ndarray, dist: np.ndarray
+               ) -> tuple[np.ndarray, tuple[int, int]]:
     """The model's silhouette at a pose, not clipped to any image: a bool image over its bounding
     box and the (row, col) of that box's top-left pixel in image coordinates. A pixel is in when
-    at least half of it is covered (rasterised at `supersample`x, like a renderer sampling pixel
-    centres, so a rendered mask of the whole part matches it to a fraction of its border)."""
-    import cv2
-
+    its centre lies in one of the projected triangles, the sample a renderer takes (the rendered
+    mask of the whole part has the very same pixels)."""
     uv = project(K, dist, T_cam_from_obj, model.vertices_m)
-    lo = np.floor(uv.min(axis=0)).astype(int) - 1
-    hi = np.ceil(uv.max(axis=0)).astype(int) + 1
-    f = int(supersample)
-    w, h = int(hi[0] - lo[0] + 1), int(hi[1] - lo[1] + 1)
-    if not 1 <= f <= 8:
-        raise ValueError("supersample: expected 1..8 (the 8-bit averaging below must tell counts apart)")
-    canvas = np.zeros((h * f, w * f), np.uint8)
-    # sub-pixel centres of pixel j lie at j - 0.5 + (k + 0.5) / f; the fixed-point shift keeps
-    # sub-pixel vertices; one call per triangle, since fillPoly's even-odd rule would cancel
-    # overlapping front and back faces
-    sub = ((uv - lo) + 0.5) * f - 0.5
-    tri = np.round(sub[model.faces] * 16).astype(np.int32)
-    for t in tri:
-        cv2.fillConvexPoly(canvas, t, 255, lineType=cv2.LINE_8, shift=4)
-    # INTER_AREA at an integer factor averages each f x f block: 255·count/f² rounded, so a
-    # threshold half a count below ceil(f²/2) covered sub-pixels is exactly 2·count >= f²
-    # (a third of the cost of summing the blocks in numpy)
-    mean = cv2.resize(canvas, (w, h), interpolation=cv2.INTER_AREA)
-    half = (f * f + 1) // 2
-    return mean >= 255.0 * (half - 0.5) / (f * f), (int(lo[1]), int(lo[0]))
+    # every triangle, front or back: a user's mesh need be neither closed nor consistently wound
+    E, origin, _ = raster.fill_mesh(uv, model.faces, margin_px=1)
+    return E, origin
 
 
-def _compactness(mask: np.ndarray) -> float:
+def _compactness(hull_xy: np.ndarray, n: int) -> float:
+    """C(X) of a mask with n pixels and the convex hull hull_xy (raster.hull_points) of them."""
     import cv2
 
-    m = np.asarray(mask, np.uint8)
-    n = int(np.count_nonzero(m))
     if n < 3:
         return 0.0
-    # the outer contours hold the hull of all the mask's pixels, which is all minAreaRect uses
-    contours, _ = cv2.findContours(m, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
-    (_, _), (rw, rh), _ = cv2.minAreaRect(np.concatenate(contours).reshape(-1, 2).astype(np.float32))
+    (_, _), (rw, rh), _ = cv2.minAreaRect(hull_xy)
     # pixel centres: the rectangle through them is one pixel short per side
     return float(n / max((rw + 1.0) * (rh + 1.0), 1.0))
 
@@ -150,14 +128,18 @@ def scores(mask: np.ndarray, keypoints_px: np.ndarray, conf: np.ndarray, visible
         mask = mask[r0:r1, c0:c1]
     else:
         r0 = c0 = 0
-    E, _ = silhouette(model, T_cam_from_obj, K, dist)
+    kp = np.asarray(keypoints_px, np.float64).reshape(-1, 2)
+    n = len(kp)
+    cls = model.classes[class_index]
+    # the vertices and the model's keypoints in one projection
+    uv = project(K, dist, T_cam_from_obj, np.concatenate([model.vertices_m, np.asarray(cls.keypoints_obj, np.float64).reshape(-1, 3)]))
+    nv = len(model.vertices_m)
+    E, _, hull_e = raster.fill_mesh(uv[:nv], model.faces, margin_px=1)  # silhouette()'s
     area_e = float(np.count_nonzero(E))
     area_m = float(np.count_nonzero(mask))
     s_area = min(1.0, area_m / area_e) if area_e > 0 else 0.0
-    c_e = _compactness(E)
-    s_compact = min(1.0, _compactness(mask) / c_e) if c_e > 0 else 0.0
-    kp = np.asarray(keypoints_px, np.float64).reshape(-1, 2)
-    n = len(kp)
+    c_e = _compactness(hull_e, int(area_e))
+    s_compact = min(1.0, _compactness(raster.hull_points(mask), int(area_m)) / c_e) if c_e > 0 else 0.0
     if n == 0:
         s_vis = s_inside = s_geo = s_conf = 0.0
     else:
@@ -167,11 +149,12 @@ def scores(mask: np.ndarray, keypoints_px: np.ndarray, conf: np.ndarray, visible
         ij = np.round(kp).astype(np.int64) - [c0, r0]
         # inside the mask dilated by the elliptic structuring element of radius r (cv2.dilate's)
         s_inside = float(np.count_nonzero(_near_mask(np.ascontiguousarray(mask), ij, _ellipse_offsets(r)))) / n
-        cls = model.classes[class_index]
         sigmas = cls.kpt_oks_sigmas if cls.kpt_oks_sigmas else [p.default_oks_sigma] * n
         if len(sigmas) != n:
             raise ValueError(f"kpt_oks_sigmas: expected one per keypoint ({n}), got {len(sigmas)}")
-        expected = project(K, dist, T_cam_from_obj, cls.keypoints_obj)
+        expected = uv[nv:]
+        if len(expected) != n:
+            raise ValueError(f"keypoints_px: expected one per model keypoint ({len(expected)}), got {n}")
         d2 = ((kp - expected) ** 2).sum(axis=1).tolist()
         scale = 2 * max(area_e, 1.0)
         s_geo = sum(math.exp(-d / (scale * (2 * float(sg)) ** 2)) for d, sg in zip(d2, sigmas)) / n
