@@ -53,6 +53,63 @@ def test_point_normals_face_the_camera_and_stay_on_their_side_of_a_step():
     assert s.point_normals(np.zeros((2, 3)), 0.01).shape == (2, 3)
 
 
+def test_point_normals_at_equal_point_normals_whatever_the_cells():
+    """The normals of chosen points through a grid of another cell size (a scene's label grid)."""
+    from binpick_cli.grasp.scene import PointGrid
+
+    rng = np.random.default_rng(4)
+    pts = rng.normal(size=(600, 3)) * [0.03, 0.02, 0.004] + [0.0, 0.0, 0.5]
+    every = s.point_normals(pts, 0.012, 40)
+    idx = rng.choice(len(pts), 50, replace=False)
+    for cell in (0.005, 0.02, 0.1):
+        got = s.point_normals_at(PointGrid(pts, cell), idx, 0.012, 40)
+        np.testing.assert_allclose(got, every[idx], atol=1e-9)
+    with pytest.raises(ValueError, match="idx"):
+        s.point_normals_at(PointGrid(pts), np.array([600]), 0.012)
+
+
+def _grids_with_a_wall(rng):
+    """Two flat patches facing the camera and a patch seen edge-on (no eligible point)."""
+    from binpick_cli.grasp.scene import PointGrid
+
+    flat = [np.column_stack([rng.uniform(-0.02, 0.02, n), rng.uniform(-0.02, 0.02, n), np.full(n, z)])
+            for n, z in ((300, 0.5), (100, 0.52))]
+    side = np.column_stack([np.full(200, 0.1), rng.uniform(-0.02, 0.02, 200), rng.uniform(0.5, 0.54, 200)])
+    return [PointGrid(flat[0]), PointGrid(side), PointGrid(flat[1])]
+
+
+def test_draw_surface_points_is_uniform_over_the_eligible_points_without_replacement():
+    grids = _grids_with_a_wall(np.random.default_rng(0))
+    p = s.SurfaceParams()
+    hits = np.zeros(400)
+    for seed in range(200):
+        drawn = s.draw_surface_points(grids, 100, np.random.default_rng(seed), p)
+        assert len(drawn[1][0]) == 0  # the edge-on patch: no normal faces the camera
+        for (idx, nrm), grid in zip(drawn, grids):
+            assert len(np.unique(idx)) == len(idx)
+            np.testing.assert_allclose(nrm, s.point_normals(grid.points, p.normal_radius_m)[idx], atol=1e-9)
+        assert len(drawn[0][0]) + len(drawn[2][0]) == 100
+        hits[drawn[0][0]] += 1
+        hits[300 + drawn[2][0]] += 1
+    # each of the 400 eligible points drawn with probability 1/4: 50 of 200 times, binomial sd 6.1
+    assert abs(hits.mean() - 50) < 1e-9 and hits.min() > 25 and hits.max() < 75
+    # the first patch holds 3/4 of the eligible surface: its share of the draws (hypergeometric, the
+    # mean of 200 has sd 0.0027)
+    assert abs(hits[:300].sum() / hits.sum() - 0.75) < 0.01
+    again = s.draw_surface_points(grids, 100, np.random.default_rng(5), p)
+    for (a, _), (b, _) in zip(again, s.draw_surface_points(grids, 100, np.random.default_rng(5), p)):
+        assert np.array_equal(a, b)
+
+
+def test_draw_surface_points_repeats_points_once_all_are_drawn():
+    grids = _grids_with_a_wall(np.random.default_rng(1))
+    drawn = s.draw_surface_points(grids, 1000, np.random.default_rng(2), s.SurfaceParams())
+    assert sum(len(i) for i, _ in drawn) == 1000
+    assert len(np.unique(drawn[0][0])) == 300 and len(np.unique(drawn[2][0])) == 100
+    assert all(len(i) == 0 for i, _ in s.draw_surface_points(grids, 0, np.random.default_rng(2), s.SurfaceParams()))
+    assert all(len(i) == 0 for i, _ in s.draw_surface_points(grids[1:2], 50, np.random.default_rng(2), s.SurfaceParams()))
+
+
 def _open3d_normals(pts: np.ndarray, radius_m: float, max_nn: int) -> np.ndarray:
     """The open3d call point_normals replaced (hybrid search, then turned to the camera)."""
     import open3d as o3d

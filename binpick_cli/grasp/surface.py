@@ -6,7 +6,8 @@ Eq. 14's g = [p_g, q_g, w_g] is a grasp frame T_cam_from_grasp (grasp/gripper.py
 into the part; x = closing direction of a parallel jaw; origin = the tool centre point) and, for a
 parallel jaw, the width between the contacts that `antipodal_contacts` finds on the model at its
 estimated pose. Eq. 15 R_g = Align(z, n_s)·Rot_{n_s}(δα) at a visible surface point s with
-normal n_s: `sample_grasps` (see there for how the Gaussian δ is split between tilt and roll).
+normal n_s: `sample_grasps` (see there for how the Gaussian δ is split between tilt and roll), at
+the points `draw_surface_points` draws uniformly over the visible surface of the parts.
 
 Frames: camera frame (OpenCV: x right, y down, z forward), metres, radians inside (degrees only in
 parameter names that say so).
@@ -105,7 +106,20 @@ def point_normals(points_cam: np.ndarray, radius_m: float, max_nn: int = 80) -> 
         raise ValueError("radius_m: expected a length > 0 in metres (max_nn: at least 3)")
     # cells of half the radius: a point's neighbours lie in the 5 x 5 x 5 cells around its own
     grid = PointGrid(pts, cell_m=float(radius_m) / 2)
-    return _pca_normals(grid.arrays, float(radius_m), int(max_nn))
+    return _pca_normals(grid.arrays, np.arange(len(pts)), float(radius_m), int(max_nn))
+
+
+def point_normals_at(grid: PointGrid, idx: np.ndarray, radius_m: float, max_nn: int = 80) -> np.ndarray:
+    """point_normals of the grid's points idx (k,) among all of its points (the same fit, the
+    neighbours found through the grid's cells whatever their size): (k,3)."""
+    idx = np.ascontiguousarray(idx, np.int64).reshape(-1)
+    if len(grid.points) < 3:
+        return np.zeros((len(idx), 3))
+    if not (np.isfinite(radius_m) and radius_m > 0) or max_nn < 3:
+        raise ValueError("radius_m: expected a length > 0 in metres (max_nn: at least 3)")
+    if len(idx) and (idx.min() < 0 or idx.max() >= len(grid.points)):
+        raise ValueError(f"idx: expected indices of the grid's {len(grid.points)} points")
+    return _pca_normals(grid.arrays, idx, float(radius_m), int(max_nn))
 
 
 @numba.njit(cache=True)
@@ -191,27 +205,28 @@ def _diagonal_axis(a00, a11, a22):  # pragma: no cover - compiled
 
 
 @numba.njit(cache=True, parallel=True)
-def _pca_normals(grid, radius_m, max_nn):  # pragma: no cover - compiled
+def _pca_normals(grid, query, radius_m, max_nn):  # pragma: no cover - compiled
     """point_normals' kernel over a PointGrid's arrays (any cell size: the cells within
-    ceil(radius_m / cell) of a point's own are searched); the points in chunks on every core."""
-    points = grid[0]
-    n = points.shape[0]
+    ceil(radius_m / cell) of a point's own are searched), at its points query (k,): (k,3); the
+    points in chunks on every core."""
+    n = query.shape[0]
     normals = np.zeros((n, 3))
     chunks = min(n, 64)
     for k in numba.prange(chunks):
-        _pca_normals_of(grid, radius_m, max_nn, k * n // chunks, (k + 1) * n // chunks, normals)
+        _pca_normals_of(grid, query, radius_m, max_nn, k * n // chunks, (k + 1) * n // chunks, normals)
     return normals
 
 
 @numba.njit(cache=True)
-def _pca_normals_of(grid, radius_m, max_nn, m0, m1, normals):  # pragma: no cover - compiled
-    """_pca_normals of the points m0..m1 - 1, into normals (N,3)."""
+def _pca_normals_of(grid, query, radius_m, max_nn, m0, m1, normals):  # pragma: no cover - compiled
+    """_pca_normals of the points query[m0..m1 - 1], into normals[m0..m1 - 1]."""
     points, by_cell, order, starts, g_lo, dims, cell_m = grid
     r2 = radius_m * radius_m
     reach = int(math.ceil(radius_m / cell_m))
     near = np.empty((256, 3))  # the neighbours' offsets d = q - p of one point (grown when full)
     for m in range(m0, m1):
-        px, py, pz = points[m, 0], points[m, 1], points[m, 2]
+        qm = query[m]
+        px, py, pz = points[qm, 0], points[qm, 1], points[qm, 2]
         ci = min(int(math.floor((px - g_lo[0]) / cell_m)), dims[0] - 1)
         cj = min(int(math.floor((py - g_lo[1]) / cell_m)), dims[1] - 1)
         ck = min(int(math.floor((pz - g_lo[2]) / cell_m)), dims[2] - 1)
@@ -309,6 +324,53 @@ def sample_grasps(points_cam: np.ndarray, normals_cam: np.ndarray, n: int, rng: 
     # the draws above keep their order (a seeded run reproduces); the frames are compiled
     T = _sample_frames(np.ascontiguousarray(pts), np.ascontiguousarray(unit), idx, d, roll, ref, roll_noise, shift)
     return T, idx.astype(np.int64)
+
+
+def draw_surface_points(grids: list[PointGrid], n: int, rng: np.random.Generator, p: SurfaceParams = SurfaceParams(),
+                        max_nn: int = 80) -> list[tuple[np.ndarray, np.ndarray]]:
+    """n points drawn uniformly from the eligible points of all the grids together (a normal, by
+    point_normals with p.normal_radius_m among the grid's own points, whose line-of-sight cosine
+    −n·p/|p| is >= p.min_normal_z), without replacement, and with replacement for the rest once all
+    eligible points are drawn. Per grid: (indices of its points (k,), their unit normals (k,3)),
+    in draw order.
+
+    The points are visited in one random order and taken while eligible, so normals are fitted
+    only for about the points drawn, not for every point (most of the cost of the family)."""
+    if isinstance(n, bool) or int(n) != n or n < 0:
+        raise ValueError("n: expected an integer >= 0")
+    sizes = np.array([len(g.points) for g in grids], np.int64)
+    starts = np.concatenate([[0], np.cumsum(sizes)])
+    total, n = int(starts[-1]), int(n)
+    picked_grid, picked_idx, picked_nrm = [], [], []
+    if n > 0 and total > 0:
+        order = rng.permutation(total)
+        pos, taken = 0, 0
+        while taken < n and pos < total:
+            # a quarter more than still needed, as most points are eligible
+            chunk = order[pos:pos + (5 * (n - taken)) // 4 + 16]
+            pos += len(chunk)
+            which = np.searchsorted(starts, chunk, side="right") - 1
+            local = chunk - starts[which]
+            pts = np.zeros((len(chunk), 3))
+            nrm = np.zeros((len(chunk), 3))
+            for j in np.unique(which).tolist():
+                at = np.flatnonzero(which == j)
+                pts[at] = grids[j].points[local[at]]
+                nrm[at] = point_normals_at(grids[j], local[at], p.normal_radius_m, max_nn)
+            sight = -np.sum(nrm * pts, axis=1) / np.maximum(np.linalg.norm(pts, axis=1), 1e-9)
+            ok = np.flatnonzero((np.linalg.norm(nrm, axis=1) > 0.5) & (sight >= p.min_normal_z))[:n - taken]
+            picked_grid.append(which[ok])
+            picked_idx.append(local[ok])
+            picked_nrm.append(nrm[ok])
+            taken += len(ok)
+    g_all = np.concatenate(picked_grid) if picked_grid else np.zeros(0, np.int64)
+    i_all = np.concatenate(picked_idx) if picked_idx else np.zeros(0, np.int64)
+    n_all = np.concatenate(picked_nrm) if picked_nrm else np.zeros((0, 3))
+    if 0 < len(g_all) < n:
+        # every eligible point is drawn: the rest again, with replacement
+        more = rng.integers(0, len(g_all), size=n - len(g_all))
+        g_all, i_all, n_all = (np.concatenate([a, a[more]]) for a in (g_all, i_all, n_all))
+    return [(i_all[g_all == j], n_all[g_all == j]) for j in range(len(grids))]
 
 
 @numba.njit(cache=True)

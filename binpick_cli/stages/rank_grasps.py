@@ -406,36 +406,24 @@ def _closing_refs(inst: InstanceInput, normals_cam: np.ndarray, rng: np.random.G
 def _surface_family(fr: FrameInput, sc, gripper, p: Any, scorer: _Scorer, rng: np.random.Generator) -> list[Candidate]:
     cp, sp = group(p, "check_"), group(p, "surface_")
     posed = [inst for inst in fr.instances if inst.T_cam_from_obj is not None]
-    per_inst = []
     suction = isinstance(gripper, Suction)
-    for inst in posed:
+    kind = "suction" if suction else "parallel_jaw"
+    # the frame's samples, drawn from the scene's voxel points of the posed instances together
+    # (uniform density, so each instance gets its share by its usable surface); normals fitted to
+    # the instance's own points (the neighbour behind an edge does not bend them), only for the
+    # points drawn
+    grids = [sc.label_grid(inst.pose_index + 1) for inst in posed]
+    drawn = surface.draw_surface_points(grids, sp.num_samples, rng, sp)
+    sampled = []  # (instance, its cloud, normals, frames, their source points)
+    for inst, grid, (idx, nrm) in zip(posed, grids, drawn):
+        if len(idx) == 0:
+            continue
         # every pixel's point, for the seal fit under the cup (the jaws look at the scene's voxels)
         cloud = _instance_cloud(fr, inst) if suction else None
-        # samples from the scene's voxel points of the instance (uniform density), normals fitted
-        # to the instance's own points: the neighbour behind an edge does not bend them
-        pts = sc.label_grid(inst.pose_index + 1).points
-        n = surface.point_normals(pts, sp.normal_radius_m)
-        good = np.linalg.norm(n, axis=1) > 0.5
-        if len(n):
-            good &= -np.sum(n * pts, axis=1) / np.maximum(np.linalg.norm(pts, axis=1), 1e-9) >= sp.min_normal_z
-        per_inst.append((inst, cloud, pts[good], n[good]))
-    total = sum(len(x[2]) for x in per_inst)
-    out: list[Candidate] = []
-    if total == 0:
-        return out
-    # the frame's sample budget, shared by the instances by their usable surface
-    share = np.array([sp.num_samples * len(x[2]) / total for x in per_inst])
-    counts = np.floor(share).astype(int)
-    # largest remainders first, so the frame gets exactly num_samples
-    for k in np.argsort(-(share - counts), kind="stable")[:sp.num_samples - int(counts.sum())]:
-        counts[k] += 1
-    kind = "suction" if isinstance(gripper, Suction) else "parallel_jaw"
-    sampled = []  # (instance, its cloud, normals, frames, their source points)
-    for (inst, cloud, pts, nrm), n in zip(per_inst, counts):
-        if n == 0 or len(pts) == 0:
-            continue
         ref = _closing_refs(inst, nrm, rng) if kind == "parallel_jaw" else None
-        sampled.append((inst, cloud, nrm, *surface.sample_grasps(pts, nrm, n, rng, sp, kind, closing_ref_cam=ref)))
+        sampled.append((inst, cloud, nrm, *surface.sample_grasps(grid.points[idx], nrm, len(idx), rng, sp, kind,
+                                                                 closing_ref_cam=ref)))
+    out: list[Candidate] = []
     if kind == "parallel_jaw" and sp.wall_lean_deg > 0 and fr.bin_inner is not None and sampled:
         # every instance's samples in one call, every second near a wall counted per instance
         Ts, _ = surface.lean_from_walls(np.concatenate([x[3] for x in sampled]), *fr.bin_inner,
