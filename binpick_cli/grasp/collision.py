@@ -486,8 +486,10 @@ def check_parallel_many(scene: GraspScene, gripper: ParallelJaw, Ts_cam_from_sur
                                   np.ascontiguousarray(vals[reached]))
         objects = {int(i): obj[starts[k]:starts[k + 1]] for k, i in enumerate(reached)}
     out = []
-    for i, v in enumerate(verdict.tolist()):
-        width, opening, _, depth, clearance = vals[i, :5].tolist()
+    # whole-batch conversions: a candidate's own share of the loop below is a few microseconds
+    surface_cam = Tg[:, :3, 3] - Tg[:, :3, 2] * vals[:, 3:4]
+    labels_l, parts_l, approach_l = label.tolist(), part.tolist(), approach.tolist()
+    for i, (v, (width, opening, _, depth, clearance)) in enumerate(zip(verdict.tolist(), vals[:, :5].tolist())):
         if v == _EMPTY:
             out.append(CheckResult(False, "empty_grasp", {"what": "no part points between the open fingers"}))
         elif v == _TOO_WIDE:
@@ -498,7 +500,7 @@ def check_parallel_many(scene: GraspScene, gripper: ParallelJaw, Ts_cam_from_sur
                                    width_m=width))
         elif v == _BLOCKED:
             out.append(CheckResult(False, "fingers_blocked",
-                                   {"with": scene.label_name(int(label[i])), "free_depth_m": max(depth, 0.0),
+                                   {"with": scene.label_name(labels_l[i]), "free_depth_m": max(depth, 0.0),
                                     "min_grasp_depth_m": p.min_grasp_depth_m}, width_m=width))
         elif v == _EMPTY_AT_GRASP:
             # the part seen between the open jaws is not between them once centred and lowered (a
@@ -507,16 +509,16 @@ def check_parallel_many(scene: GraspScene, gripper: ParallelJaw, Ts_cam_from_sur
                                    Tg[i], Tp[i], width, opening))
         else:
             if v == _HIT:
-                res = CheckResult(False, "collision", {"part": _PARTS[part[i]], "with": scene.label_name(int(label[i])),
-                                                       "phase": "approach" if approach[i] else "grasp",
+                res = CheckResult(False, "collision", {"part": _PARTS[parts_l[i]], "with": scene.label_name(labels_l[i]),
+                                                       "phase": "approach" if approach_l[i] else "grasp",
                                                        "point_grasp_m": point[i].tolist()}, Tg[i], Tp[i], width, opening)
             elif v == _OUT_OF_VIEW:
-                res = CheckResult(False, "out_of_view", {"part": _PARTS[part[i]]}, Tg[i], Tp[i], width, opening)
+                res = CheckResult(False, "out_of_view", {"part": _PARTS[parts_l[i]]}, Tg[i], Tp[i], width, opening)
             else:
                 # the surface under the fingertips is held off by tip_margin_m; Q_clear is about
                 # the neighbours and walls beside the jaws and along the approach
                 res = CheckResult(True, None, {}, Tg[i], Tp[i], width, opening, clearance)
-            res.surface_point_cam = Tg[i, :3, 3] - Tg[i, :3, 2] * depth
+            res.surface_point_cam = surface_cam[i]
             res.object_points_grasp = objects.get(i)
             out.append(res)
     return out
