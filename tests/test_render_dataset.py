@@ -165,7 +165,7 @@ def test_visible_fraction_and_low_visibility_flag(rendered):
 
 def test_isolated_part_is_fully_visible_and_classed_by_side(tmp_path):
     """One part alone in a wide, shallow bin: the rasterised silhouette must match the rendered mask
-    (visib ~ 1), and the usb_pack's class must be the side whose normal faces the camera."""
+    (visib 1 up to a pixel), and the usb_pack's class must be the side whose normal faces the camera."""
     frames = list(stage.compute(small_params(objects=("usb_pack",), min_objects=1, max_objects=1, num_images=6,
                                              sequence_length=1, camera_tilt_deg=(0.0, 0.0),
                                              bin_size_m=(0.5, 0.4, 0.02)), seed=5))
@@ -176,7 +176,8 @@ def test_isolated_part_is_fully_visible_and_classed_by_side(tmp_path):
         rows, cols = np.nonzero(f.inst_mask == 1)
         if f.px_count_visib[0] < 300 or rows.min() == 0 or cols.min() == 0 or rows.max() == 239 or cols.max() == 319:
             continue  # cut by the image border: the fraction of a sliver says little
-        assert f.visib_fract[0] > 0.96, f.visib_fract  # boundary pixels only, at 320x240
+        # the silhouette samples the pixel centres as the renderer does: a pixel of its rounding at most
+        assert f.px_count_all[0] - f.px_count_visib[0] <= 1, (f.px_count_visib, f.px_count_all)
         T = f.T_cam_from_obj[0]
         facing_front = float(T[:3, 2] @ -T[:3, 3]) > 0  # object +z towards the camera
         assert f.class_names[0] == ("usb_pack_front" if facing_front else "usb_pack_back")

@@ -42,8 +42,8 @@ def test_depth_from_zbuffer():
 
 @pytest.mark.parametrize("name", ["soap", "usb_pack", "l_bracket"])
 def test_rendered_part_matches_projection(name, tmp_path):
-    """Clean depth back-projects onto the mesh (micrometres), and the rendered mask agrees with the
-    K-projected silhouette (same centroid, boundary-only differences). l_bracket has its centre of
+    """Clean depth back-projects onto the mesh (micrometres), and the rendered mask is the
+    K-projected silhouette, pixel for pixel (annotate's, clipped to the image, and rank-grasps'). l_bracket has its centre of
     mass away from its frame origin, which pins the COM handling of the pose read-back."""
     import open3d as o3d
 
@@ -67,14 +67,9 @@ def test_rendered_part_matches_projection(name, tmp_path):
         pts, _ = camera.depth_to_points(K, depth, visible)
         d = sc.compute_distance(o3d.core.Tensor(transforms.apply(transforms.invert(T_cam_from_obj), pts).astype(np.float32)))
         assert d.numpy().max() < 5e-5
-        sil = annotate.silhouette(m, T_cam_from_obj, K, 640, 480)
-        r1, c1 = np.nonzero(visible)
-        r2, c2 = np.nonzero(sil)
-        # a half-pixel convention error would shift the centroid by 0.5 px and flip ~4 % of the pixels
-        assert abs(c1.mean() - c2.mean()) < 0.25 and abs(r1.mean() - r2.mean()) < 0.25
-        assert (visible & ~sil).sum() <= 0.003 * visible.sum()
-        assert (sil & ~visible).sum() <= 0.015 * visible.sum()
-        # rank-grasps' silhouette samples the pixel centres as the renderer does: the very same pixels
+        # both silhouettes sample the pixel centres as the renderer does: the very same pixels (a
+        # half-pixel convention error would flip ~4 % of them)
+        assert np.array_equal(annotate.silhouette(m, T_cam_from_obj, K, 640, 480), visible)
         E, (e0, f0) = instance.silhouette(m, T_cam_from_obj, K, np.zeros(5))
         exact = np.zeros((480 + 2 * E.shape[0], 640 + 2 * E.shape[1]), bool)  # room for a crop over the border
         exact[E.shape[0] + e0:E.shape[0] + e0 + E.shape[0], E.shape[1] + f0:E.shape[1] + f0 + E.shape[1]] = E

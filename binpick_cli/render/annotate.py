@@ -11,11 +11,10 @@ from __future__ import annotations
 
 import dataclasses
 
-import cv2
 import numpy as np
 
 from binpick_cli.formats.object_model import ObjectModel
-from binpick_cli.geometry import camera
+from binpick_cli.geometry import camera, raster
 
 COCO_FROM_CV_PX = 0.5
 
@@ -35,19 +34,14 @@ def categories(models: list[ObjectModel]) -> tuple[list[dict], dict[tuple[int, i
     return cats, ids
 
 
-SUPERSAMPLE = 4
-
-
 def silhouette_crop(model: ObjectModel, T_cam_from_obj: np.ndarray, K: np.ndarray, width_px: int,
                     height_px: int) -> tuple[np.ndarray, tuple[int, int]]:
     """Unoccluded silhouette of `model` inside the image, as a bool crop (h, w) and the (row, col) of
     its top-left pixel; an empty crop when the part is out of view or behind the camera.
 
-    The renderer marks a pixel when its sample point (the OpenCV pixel centre, see gl_camera) is
-    covered; cv2's polygon fill also marks pixels the outline merely touches, so triangles are filled
-    on a 4x finer grid and each pixel takes the fine cell at its sample point: a pixel then counts
-    when a triangle comes within 1/8 px of its centre, which agrees with the renderer's masks up to
-    a thin boundary."""
+    A pixel is in when its sample point, the OpenCV pixel centre (see gl_camera), lies in one of
+    the projected triangles: what the renderer samples, so the rendered mask of an unoccluded part
+    has the very same pixels (geometry/raster.py)."""
     v_cam = model.vertices_m @ T_cam_from_obj[:3, :3].T + T_cam_from_obj[:3, 3]
     empty = np.zeros((0, 0), bool), (0, 0)
     if np.any(v_cam[:, 2] <= 1e-4):
@@ -57,17 +51,8 @@ def silhouette_crop(model: ObjectModel, T_cam_from_obj: np.ndarray, K: np.ndarra
     hi = np.ceil(np.minimum(uv.max(0), [width_px - 0.5, height_px - 0.5]) + 0.5).astype(int)
     if np.any(hi <= lo):
         return empty
-    s = SUPERSAMPLE
-    # fine-grid coordinate of OpenCV pixel coordinate x inside the crop starting at pixel lo
-    fine = (uv - lo + 0.5) * s - 0.5
-    tri = fine[model.faces]
-    d1, d2 = tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]
-    keep = np.abs(d1[:, 0] * d2[:, 1] - d1[:, 1] * d2[:, 0]) > 1e-9  # either winding: user meshes vary
-    canvas = np.zeros(((hi[1] - lo[1]) * s, (hi[0] - lo[0]) * s), np.uint8)
-    for t in np.round(tri[keep] * 16).astype(np.int32):  # 4 fractional bits (shift=4)
-        cv2.fillConvexPoly(canvas, t, 255, lineType=cv2.LINE_8, shift=4)
-    # pixel j's centre is at fine coordinate 4j + 1.5: fine cell 4j + 2 holds it (to 1/8 px)
-    return canvas[s // 2::s, s // 2::s] > 0, (int(lo[1]), int(lo[0]))
+    # either winding: user meshes vary
+    return raster.fill_triangles((uv - lo)[model.faces], hi[1] - lo[1], hi[0] - lo[0]), (int(lo[1]), int(lo[0]))
 
 
 def silhouette(model: ObjectModel, T_cam_from_obj: np.ndarray, K: np.ndarray, width_px: int, height_px: int) -> np.ndarray:
