@@ -28,7 +28,9 @@ surface with 500 candidates, valley; suction_30mm: instance, surface), inputs bu
 the timing (reading the frame, decoding each instance mask and its bounding box:
 rank_grasps.frame_inputs); median ms per frame (best of --repeats per frame; a frame that has taken 2 s is not
 repeated; the scene build every family shares is also timed alone, and each family's time without
-it reported beside), and one forward pass of the default multi-task network (scale n, the dataset's 2
+it reported beside; so is Algorithm 2 alone, rank_grasps.instance_scores: family instance's scores
+and verdicts without the scene, grasp frames and checks, since the issue names collision checks
+for family surface only), and one forward pass of the default multi-task network (scale n, the dataset's 2
 classes / 4 keypoints, random weights, eval, torch.no_grad, batch 1, 3x320x320, torch's default
 thread count; rank-grasps' compiled kernels use numba's, as many as there are cores), median of
 >= 20 timed passes after warm-up, measured before and after the
@@ -433,6 +435,19 @@ def speed(ds: Path, poses_path: Path, n_frames: int, repeats: int, fwd_repeats: 
             best = min(best, 1e3 * (time.perf_counter() - t0))
         scene_ms.append(best)
     print(f"scene build     median {statistics.median(scene_ms):8.1f} ms/frame", flush=True)
+    # Algorithm 2 alone (family 1's scores and verdicts, paper 000 §2.3), before the grasp frames
+    # and collision checks that rank-grasps adds to it (issue 6 names checks for family 3 only)
+    ip = rank_grasps.group(p0, "instance_")
+    scoring_ms = []
+    for fr in frames:
+        rank_grasps.instance_scores(fr, ip)
+        best = float("inf")
+        for _ in range(max(repeats, 1)):
+            t0 = time.perf_counter()
+            rank_grasps.instance_scores(fr, ip)
+            best = min(best, 1e3 * (time.perf_counter() - t0))
+        scoring_ms.append(best)
+    print(f"instance scores median {statistics.median(scoring_ms):8.1f} ms/frame (Algorithm 2 alone)", flush=True)
     for gname, family in RUNS:
         sets = ["surface_num_samples=500"] if family == "surface" else []
         p = stage_params(gname, family, *sets)
@@ -482,7 +497,12 @@ def speed(ds: Path, poses_path: Path, n_frames: int, repeats: int, fwd_repeats: 
             "forward_net": {"scale": "n", "num_classes": nc, "num_keypoints": k, "weights": "random"},
             "torch_threads": torch.get_num_threads(), "numba_threads": numba.get_num_threads(),
             "numba_threading_layer": _threading_layer(), "frames": len(frames), "repeats_per_frame": repeats,
-            "scene_build_ms": statistics.median(scene_ms), "families": fams}
+            "scene_build_ms": statistics.median(scene_ms),
+            "instance_scoring": {"median_ms": statistics.median(scoring_ms), "per_frame_ms": scoring_ms,
+                                 "ratio_to_forward": statistics.median(scoring_ms) / fwd,
+                                 "what": "Algorithm 2 alone: every instance's eq. 2-4 scores and verdict, without "
+                                         "the scene, the grasp frames and the collision checks"},
+            "families": fams}
 
 
 # -- main ---------------------------------------------------------------------------------------------------
@@ -550,6 +570,9 @@ def main() -> None:
         for key, d in s["families"].items():
             print(f"{key:22s} {d['median_ms']:8.1f} ms  {d['ratio_to_forward']:6.2f}x forward  "
                   f"({d['ratio_to_forward_without_scene']:5.2f}x without the scene)  {d['candidates']:.0f} candidates")
+        sc = s["instance_scoring"]
+        print(f"{'instance scores alone':22s} {sc['median_ms']:8.1f} ms  {sc['ratio_to_forward']:6.2f}x forward  "
+              f"(Algorithm 2: eqs. 2-4 and the thresholds, no scene or checks)")
     print()
     for k, g in goals.items():
         print(f"{k:45s} {g['value']:.3f} (goal {g['goal']}) {'met' if g['met'] else 'NOT met'}")

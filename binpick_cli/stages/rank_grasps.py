@@ -216,21 +216,32 @@ def _model_centre_cam(inst: InstanceInput) -> tuple[np.ndarray, float]:
     return T[:3, :3] @ (0.5 * (lo + hi)) + T[:3, 3], float(0.5 * np.linalg.norm(hi - lo))
 
 
+def instance_scores(fr: FrameInput, ip: instance.InstanceParams) -> list[tuple[dict[str, float], str | None, dict]]:
+    """Algorithm 2 on the frame's instances (paper 000 §2.3): per instance its eq. 2-4 terms
+    (instance.scores) and verdict (instance.decide); ({}, "no_pose", {}) for one without a pose."""
+    out = []
+    for inst in fr.instances:
+        if inst.T_cam_from_obj is None:
+            out.append(({}, "no_pose", {}))
+            continue
+        s = instance.scores(inst.mask, inst.keypoints_px, inst.conf, inst.visible, inst.model, inst.class_index,
+                            inst.T_cam_from_obj, fr.view.K, fr.view.dist, ip, box=inst.mask_box)
+        out.append((s, *instance.decide(s, ip)))
+    return out
+
+
 def _instance_family(fr: FrameInput, sc: scene_mod.GraspScene, gripper, p: Any, scorer: _Scorer) -> list[Candidate]:
     ip, cp, sp = group(p, "instance_"), group(p, "check_"), group(p, "surface_")
     out = []
-    for inst in fr.instances:
+    for inst, (s, reason, detail) in zip(fr.instances, instance_scores(fr, ip)):
         c = Candidate("instance", gripper.name, np.eye(4), instance=inst.pose_index)
         out.append(c)
         if inst.T_cam_from_obj is None:
             c.reject("no_pose", failure=inst.failure)
             continue
-        s = instance.scores(inst.mask, inst.keypoints_px, inst.conf, inst.visible, inst.model, inst.class_index,
-                            inst.T_cam_from_obj, fr.view.K, fr.view.dist, ip, box=inst.mask_box)
         c.sub_scores = {k: float(v) for k, v in s.items() if k.startswith("S_")}
         c.score = float(s["S"])
         c.extra.update(expected_area_px=s["expected_area_px"], mask_area_px=s["mask_area_px"])
-        reason, detail = instance.decide(s, ip)
         if reason is not None:
             c.reject(reason, **detail)
             continue
