@@ -74,11 +74,12 @@ class GraspScene:
         grids = self._label_grids  # type: ignore[attr-defined]
         if label not in grids:
             if not hasattr(self, "_by_label"):
-                # one stable sort by label serves every label (a mask over all points each costs as much)
-                order = np.argsort(self.labels, kind="stable")
-                object.__setattr__(self, "_by_label", (order, self.labels[order]))
-            order, sorted_labels = self._by_label  # type: ignore[attr-defined]
-            lo, hi = np.searchsorted(sorted_labels, [label, label + 1])
+                # one stable counting sort by label serves every label (a mask over all points each
+                # costs as much)
+                object.__setattr__(self, "_by_label", _label_order(np.ascontiguousarray(self.labels, np.int64)))
+            order, starts, first = self._by_label  # type: ignore[attr-defined]
+            k = label - first
+            lo, hi = (starts[k], starts[k + 1]) if 0 <= k < len(starts) - 1 else (0, 0)
             grids[label] = PointGrid(self.points_cam[order[lo:hi]], self.cell_m)
         return grids[label]
 
@@ -94,6 +95,30 @@ class GraspScene:
         if label == BACKGROUND:
             return "scene"
         return f"instance {label - 1}"
+
+
+@numba.njit(cache=True)
+def _label_order(labels):  # pragma: no cover - compiled
+    """The stable argsort of integer labels (N,) by counting: (order (N,), starts (L + 1,), the
+    smallest label); label first + k holds order[starts[k]:starts[k + 1]]."""
+    n = labels.shape[0]
+    if n == 0:
+        return np.zeros(0, np.int64), np.zeros(1, np.int64), 0
+    first, last = labels[0], labels[0]
+    for m in range(n):
+        first, last = min(first, labels[m]), max(last, labels[m])
+    starts = np.zeros(last - first + 2, np.int64)
+    for m in range(n):
+        starts[labels[m] - first + 1] += 1
+    for k in range(1, starts.shape[0]):
+        starts[k] += starts[k - 1]
+    fill = starts[:-1].copy()
+    order = np.empty(n, np.int64)
+    for m in range(n):
+        k = labels[m] - first
+        order[fill[k]] = m
+        fill[k] += 1
+    return order, starts, first
 
 
 @numba.njit(cache=True)
