@@ -293,6 +293,34 @@ def test_box_outward_faces():
     assert np.all(np.sum(c * v[f].mean(axis=1), axis=1) > 0)
 
 
+def test_posed_object_scene_finds_the_contacts_object_scene_finds():
+    """The model's own scene, shared by its instances, with the rays mapped into the object frame:
+    the same contacts as a scene of the posed mesh (both re-intersected in float64)."""
+    from binpick_cli.formats import object_model
+
+    model = object_model.load("usb_pack")
+    rng = np.random.default_rng(9)
+    for _ in range(5):
+        T = np.eye(4)
+        T[:3, :3] = random_rotation(rng)
+        T[:3, 3] = [rng.uniform(-0.1, 0.1), rng.uniform(-0.1, 0.1), rng.uniform(0.4, 0.7)]
+        grasps = np.array([_grasp(T, [rng.uniform(-0.04, 0.04), rng.uniform(-0.02, 0.02), 0.0]) for _ in range(20)])
+        # across the pack's 60 mm side (its 100 mm do not fit the opening): closing x = object y
+        grasps[:, :3, :3] = T[:3, :3] @ np.array([[0.0, 1, 0], [1, 0, 0], [0, 0, -1]])
+        posed = s.posed_object_scene(model, T)
+        assert posed.raycasting is s.posed_object_scene(model, np.eye(4)).raycasting  # built once per model
+        ref = s.object_scene(model.vertices_m @ T[:3, :3].T + T[:3, 3], model.faces)
+        np.testing.assert_array_equal(posed.vertices_cam, ref.vertices_cam)
+        got = s.antipodal_contacts_many(posed, grasps, 0.085, (0.0, 0.002))
+        want = s.antipodal_contacts_many(ref, grasps, 0.085, (0.0, 0.002))
+        assert [g is None for g in got] == [w is None for w in want] and any(w is not None for w in want)
+        for g, w in zip(got, want):
+            if w is not None:
+                np.testing.assert_allclose(g.contacts_cam, w.contacts_cam, atol=1e-12)
+                np.testing.assert_allclose(g.normals_into, w.normals_into, atol=1e-12)
+                assert g.width_m == pytest.approx(w.width_m, abs=1e-12)
+
+
 def test_antipodal_contacts_through_the_box_centre():
     T_obj, scene = _posed_box(np.random.default_rng(4))
     res = s.antipodal_contacts(scene, _grasp(T_obj, [0, 0, 0]), 0.085)

@@ -18,6 +18,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import math
+import weakref
 from typing import Any
 
 import numba
@@ -479,27 +480,50 @@ def lean_from_walls(T_cam_from_grasp: np.ndarray, T_cam_from_bin: np.ndarray, in
 @dataclasses.dataclass(frozen=True, eq=False)
 class ObjectScene:
     """One object's mesh at its estimated pose in the camera frame: the open3d RaycastingScene
-    (float32, Embree) to find the triangles, and the float64 vertices (V,3) / faces (F,3) to
+    (float32, Embree) to find the triangles, holding the mesh in frame `mesh` (rays are taken there
+    by T_mesh_from_cam (4,4)), and the float64 vertices (V,3) in the camera frame / faces (F,3) to
     re-intersect the hit triangles exactly."""
 
     raycasting: Any
     vertices_cam: np.ndarray
     faces: np.ndarray
+    T_mesh_from_cam: np.ndarray = dataclasses.field(default_factory=lambda: np.eye(4))
+
+
+def _raycasting(vertices: np.ndarray, faces: np.ndarray) -> Any:
+    import open3d as o3d
+
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(o3d.t.geometry.TriangleMesh(o3d.core.Tensor(vertices.astype(np.float32)),
+                                                    o3d.core.Tensor(faces.astype(np.int32))))
+    return scene
 
 
 def object_scene(vertices_cam: np.ndarray, faces: np.ndarray) -> ObjectScene:
     """Build the ray-casting scene of a mesh (vertices (V,3) metres in the camera frame, i.e. the
     model's vertices_m at T_cam_from_obj; faces (F,3) int) once per object instance."""
-    import open3d as o3d
-
     v = np.asarray(vertices_cam, dtype=np.float64).reshape(-1, 3)
     f = np.asarray(faces, dtype=np.int64).reshape(-1, 3)
     if len(f) and (f.min() < 0 or f.max() >= len(v)):
         raise ValueError("faces: expected vertex indices in [0, V)")
-    scene = o3d.t.geometry.RaycastingScene()
-    scene.add_triangles(o3d.t.geometry.TriangleMesh(o3d.core.Tensor(v.astype(np.float32)),
-                                                    o3d.core.Tensor(f.astype(np.int32))))
-    return ObjectScene(scene, v, f)
+    return ObjectScene(_raycasting(v, f), v, f)
+
+
+# one ray-casting scene per object model, in its own frame: every instance of it shares it
+_MODEL_SCENES: "weakref.WeakKeyDictionary[Any, Any]" = weakref.WeakKeyDictionary()
+
+
+def posed_object_scene(model: Any, T_cam_from_obj: np.ndarray) -> ObjectScene:
+    """object_scene of an ObjectModel at T_cam_from_obj (4,4), the rays cast on the model's own
+    scene (built once per model) after mapping them into the object frame. Embree only picks the
+    triangle each ray meets: the contact is then re-intersected with it in the camera frame."""
+    T = np.asarray(T_cam_from_obj, dtype=np.float64)
+    v_obj = np.asarray(model.vertices_m, dtype=np.float64).reshape(-1, 3)
+    f = np.asarray(model.faces, dtype=np.int64).reshape(-1, 3)
+    scene = _MODEL_SCENES.get(model)
+    if scene is None:
+        scene = _MODEL_SCENES[model] = _raycasting(v_obj, f)
+    return ObjectScene(scene, v_obj @ T[:3, :3].T + T[:3, 3], f, transforms.invert(T))
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -555,7 +579,8 @@ def antipodal_contacts_many(mesh_scene: ObjectScene, T_cam_from_grasp: np.ndarra
     # per grasp: finger 1 rows, then finger 2 rows
     origins = np.concatenate([centres - h * xk, centres + h * xk], axis=1).reshape(-1, 3)
     dirs = np.concatenate([xk, -xk], axis=1).reshape(-1, 3)
-    rays = np.concatenate([origins, dirs], axis=1).astype(np.float32)
+    M = mesh_scene.T_mesh_from_cam
+    rays = np.concatenate([origins @ M[:3, :3].T + M[:3, 3], dirs @ M[:3, :3].T], axis=1).astype(np.float32)
     hit = mesh_scene.raycasting.cast_rays(o3d.core.Tensor(rays))
     t_hit = hit["t_hit"].numpy().astype(np.float64)
     prim = hit["primitive_ids"].numpy().astype(np.int64)

@@ -456,8 +456,7 @@ def _surface_family(fr: FrameInput, sc, gripper, p: Any, scorer: _Scorer, rng: n
                 checked.append((c, res, k))
         if kind == "parallel_jaw" and checked:
             # the jaws' contacts on the model at its pose, every checked grasp's rays in one cast
-            T = inst.T_cam_from_obj
-            mesh = surface.object_scene(inst.model.vertices_m @ T[:3, :3].T + T[:3, 3], inst.model.faces)
+            mesh = surface.posed_object_scene(inst.model, inst.T_cam_from_obj)
             contacts = surface.antipodal_contacts_many(mesh, np.array([c.T_cam_from_grasp for c, _, _ in checked]),
                                                        gripper.max_opening_m)
         if kind == "suction" and checked:
