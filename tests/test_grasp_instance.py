@@ -142,29 +142,36 @@ def _centres_in_triangles(tri, h, w):
     return out
 
 
-def test_silhouette_is_the_pixels_whose_centres_a_triangle_covers(pack):
+def test_fill_triangles_is_the_pixels_whose_centres_a_triangle_covers(pack):
     """Against a brute-force point-in-triangle test of every pixel centre, for random poses (edge
     ties aside: a centre within 1e-9 px of an edge may fall either way)."""
+    from binpick_cli.geometry import raster
+
     rng = np.random.default_rng(3)
     for _ in range(12):
         T = np.eye(4)
         T[:3, :3] = rotations.matrix_from_axis_angle(rng.normal(size=3), rng.uniform(0, np.pi))
         T[:3, 3] = [rng.uniform(-0.1, 0.1), rng.uniform(-0.1, 0.1), rng.uniform(0.4, 0.9)]
-        E, (r0, c0) = instance.silhouette(pack, T, K, DIST)
         uv = instance.project(K, DIST, T, pack.vertices_m)
-        assert (r0, c0) == (int(np.floor(uv[:, 1].min())) - 1, int(np.floor(uv[:, 0].min())) - 1)
-        expect = _centres_in_triangles((uv - [c0, r0])[pack.faces], *E.shape)
-        assert np.array_equal(E, expect)
-        # the one-pixel margin: no covered pixel on the box's border
+        # over instance.silhouette's box (the bounding box of the vertices, a pixel wider)
+        S, (r0, c0) = instance.silhouette(pack, T, K, DIST)
+        E = raster.fill_triangles((uv - [c0, r0])[pack.faces], *S.shape)
+        assert np.array_equal(E, _centres_in_triangles((uv - [c0, r0])[pack.faces], *E.shape))
         assert not (E[0].any() or E[-1].any() or E[:, 0].any() or E[:, -1].any())
+        # the cv2 rule of instance.silhouette holds every one of them, and a thin band more
+        assert not (E & ~S).any()
+        assert 0 < (S & ~E).sum() < 0.05 * E.sum()
 
 
-def test_silhouette_area_counts_the_centres_inside_the_outline(pack):
+def test_fill_triangles_area_counts_the_centres_inside_the_outline(pack):
     """A face-on pack: its outline is its near (top) face, a rectangle of 100 x 60 mm at 0.495 m;
-    the silhouette holds exactly the pixel centres inside it."""
+    the exact silhouette holds exactly the pixel centres inside it."""
     T = pose()
     T[:3, 3] = [0.0013, -0.0007, 0.5]
-    E, _ = instance.silhouette(pack, T, K, DIST)
+    from binpick_cli.geometry import raster
+
+    uv = instance.project(K, DIST, T, pack.vertices_m)
+    E = raster.fill_triangles(uv[pack.faces], *SHAPE)
     u = 319.5 + 600.0 * (np.array([-0.05, 0.05]) + T[0, 3]) / 0.495
     v = 239.5 + 600.0 * (np.array([-0.03, 0.03]) + T[1, 3]) / 0.495
     cols = np.floor(u[1]) - np.ceil(u[0]) + 1
@@ -223,6 +230,29 @@ def test_hull_points_are_the_convex_hull_of_the_mask():
         assert sorted(got[1]) == pytest.approx(sorted(ref[1]), abs=1e-3)
 
 
+@pytest.mark.parametrize("f", [1, 2, 3, 4, 5, 8])
+def test_silhouette_equals_counting_covered_sub_pixels(pack, f):
+    """The 8-bit block average that thresholds the silhouette against the plain count it
+    replaced: a pixel is in when at least half of its f x f sub-pixels are covered."""
+    import cv2
+
+    rng = np.random.default_rng(f)
+    for _ in range(6):
+        T = np.eye(4)
+        T[:3, :3] = rotations.matrix_from_axis_angle(rng.normal(size=3), rng.uniform(0, np.pi))
+        T[:3, 3] = [rng.uniform(-0.1, 0.1), rng.uniform(-0.1, 0.1), rng.uniform(0.4, 0.9)]
+        E, (r0, c0) = instance.silhouette(pack, T, K, DIST, supersample=f)
+        uv = instance.project(K, DIST, T, pack.vertices_m)
+        h, w = E.shape
+        canvas = np.zeros((h * f, w * f), np.uint8)
+        sub = ((uv - [c0, r0]) + 0.5) * f - 0.5
+        for t in np.round(sub[pack.faces] * 16).astype(np.int32):
+            cv2.fillConvexPoly(canvas, t, 1, lineType=cv2.LINE_8, shift=4)
+        count = canvas.reshape(h, f, w, f).sum(axis=(1, 3))
+        assert np.array_equal(E, 2 * count >= f * f)
+        assert 0 < E.sum() < E.size
+
+
 @pytest.mark.parametrize("r", [0, 1, 3, 5])
 def test_keypoints_inside_are_read_off_the_dilated_mask(r):
     """S_inside's test (the mask's pixels at the structuring element's offsets) against cv2.dilate
@@ -253,18 +283,3 @@ def test_oks_sigmas_must_match_the_keypoints(pack):
     bad = dataclasses.replace(pack, classes=[cls, *pack.classes[1:]])
     with pytest.raises(ValueError, match="kpt_oks_sigmas"):
         instance.scores(mask, kp, np.ones(4), np.ones(4, bool), bad, 0, T, K, DIST, P)
-
-
-def test_fill_mesh_hull_is_the_hull_of_its_mask(pack):
-    from binpick_cli.geometry import raster
-
-    rng = np.random.default_rng(11)
-    for _ in range(6):
-        T = np.eye(4)
-        T[:3, :3] = rotations.matrix_from_axis_angle(rng.normal(size=3), rng.uniform(0, np.pi))
-        T[:3, 3] = [rng.uniform(-0.1, 0.1), rng.uniform(-0.1, 0.1), rng.uniform(0.4, 0.9)]
-        uv = instance.project(K, DIST, T, pack.vertices_m)
-        E, origin, hull = raster.fill_mesh(uv, pack.faces)
-        assert np.array_equal(hull, raster.hull_points(E))
-        E2, origin2 = instance.silhouette(pack, T, K, DIST)
-        assert origin == origin2 and np.array_equal(E, E2)

@@ -6,8 +6,7 @@ import numpy as np
 import pytest
 
 from binpick_cli.formats import object_model
-from binpick_cli.geometry import camera, rotations, transforms
-from binpick_cli.grasp import instance
+from binpick_cli.geometry import camera, raster, rotations, transforms
 from binpick_cli.render import annotate, gl_camera
 
 
@@ -43,7 +42,7 @@ def test_depth_from_zbuffer():
 @pytest.mark.parametrize("name", ["soap", "usb_pack", "l_bracket"])
 def test_rendered_part_matches_projection(name, tmp_path):
     """Clean depth back-projects onto the mesh (micrometres), and the rendered mask is the
-    K-projected silhouette, pixel for pixel (annotate's, clipped to the image, and rank-grasps'). l_bracket has its centre of
+    K-projected silhouette, pixel for pixel (annotate's crop, and geometry.raster's over the frame). l_bracket has its centre of
     mass away from its frame origin, which pins the COM handling of the pose read-back."""
     import open3d as o3d
 
@@ -70,11 +69,9 @@ def test_rendered_part_matches_projection(name, tmp_path):
         # both silhouettes sample the pixel centres as the renderer does: the very same pixels (a
         # half-pixel convention error would flip ~4 % of them)
         assert np.array_equal(annotate.silhouette(m, T_cam_from_obj, K, 640, 480), visible)
-        E, (e0, f0) = instance.silhouette(m, T_cam_from_obj, K, np.zeros(5))
-        exact = np.zeros((480 + 2 * E.shape[0], 640 + 2 * E.shape[1]), bool)  # room for a crop over the border
-        exact[E.shape[0] + e0:E.shape[0] + e0 + E.shape[0], E.shape[1] + f0:E.shape[1] + f0 + E.shape[1]] = E
-        exact = exact[E.shape[0]:E.shape[0] + 480, E.shape[1]:E.shape[1] + 640]
-        assert np.array_equal(exact, visible)
+        # and over the whole frame, unclipped triangles
+        uv = camera.project_T(K, T_cam_from_obj, m.vertices_m)[0]
+        assert np.array_equal(raster.fill_triangles(uv[m.faces], 480, 640), visible)
 
 
 @pytest.mark.parametrize("name", object_model.builtin_names())

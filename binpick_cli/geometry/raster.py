@@ -17,44 +17,12 @@ def fill_triangles(tri_xy: np.ndarray, height_px: int, width_px: int) -> np.ndar
     tri = np.ascontiguousarray(tri_xy, np.float64).reshape(-1, 3, 2)
     if not np.all(np.isfinite(tri)):
         raise ValueError("tri_xy: expected finite pixel coordinates")
-    return _fill(tri, int(height_px), int(width_px))[0]
-
-
-def fill_mesh(uv: np.ndarray, faces: np.ndarray, margin_px: int = 1
-              ) -> tuple[np.ndarray, tuple[int, int], np.ndarray]:
-    """fill_triangles of a projected mesh (uv (N,2) pixel coordinates of its vertices, faces (T,3)
-    vertex indices) over its bounding box widened by margin_px: the bool crop, the (row, col) of
-    its top-left pixel in image coordinates (the crop is not clipped to any image), and the crop's
-    hull_points (found while filling)."""
-    uv = np.ascontiguousarray(uv, np.float64).reshape(-1, 2)
-    if len(uv) == 0 or not np.all(np.isfinite(uv)):
-        raise ValueError("uv: expected finite pixel coordinates of at least one vertex")
-    out, r0, c0, hull = _fill_mesh(uv, np.ascontiguousarray(faces, np.int64).reshape(-1, 3), int(margin_px))
-    return out, (r0, c0), hull
-
-
-@numba.njit(cache=True)
-def _fill_mesh(uv, faces, margin):  # pragma: no cover - compiled
-    lo_x, lo_y, hi_x, hi_y = uv[0, 0], uv[0, 1], uv[0, 0], uv[0, 1]
-    for m in range(1, uv.shape[0]):
-        lo_x, hi_x = min(lo_x, uv[m, 0]), max(hi_x, uv[m, 0])
-        lo_y, hi_y = min(lo_y, uv[m, 1]), max(hi_y, uv[m, 1])
-    c0, r0 = int(np.floor(lo_x)) - margin, int(np.floor(lo_y)) - margin
-    w, h = int(np.ceil(hi_x)) + margin - c0 + 1, int(np.ceil(hi_y)) + margin - r0 + 1
-    tri = np.empty((faces.shape[0], 3, 2))
-    for t in range(faces.shape[0]):
-        for k in range(3):
-            tri[t, k, 0] = uv[faces[t, k], 0] - c0
-            tri[t, k, 1] = uv[faces[t, k], 1] - r0
-    out, first, last = _fill(tri, h, w)
-    return out, r0, c0, _hull_of_row_ends(first, last)
+    return _fill(tri, int(height_px), int(width_px))
 
 
 @numba.njit(cache=True)
 def _fill(tri, h, w):  # pragma: no cover - compiled
     out = np.zeros((h, w), np.bool_)
-    first = np.full(h, w, np.int64)  # each row's first and last pixel filled (w, -1: none)
-    last = np.full(h, -1, np.int64)
     for t in range(tri.shape[0]):
         x0, y0, x1, y1, x2, y2 = tri[t, 0, 0], tri[t, 0, 1], tri[t, 1, 0], tri[t, 1, 1], tri[t, 2, 0], tri[t, 2, 1]
         if (x1 - x0) * (y2 - y0) - (x2 - x0) * (y1 - y0) == 0.0:
@@ -79,10 +47,7 @@ def _fill(tri, h, w):  # pragma: no cover - compiled
             c1 = min(int(np.floor(xr)), w - 1) if xl <= xr else -1
             for c in range(c0, c1 + 1):
                 out[r, c] = True
-            if c0 <= c1:
-                first[r] = min(first[r], c0)
-                last[r] = max(last[r], c1)
-    return out, first, last
+    return out
 
 
 def hull_points(mask: np.ndarray) -> np.ndarray:

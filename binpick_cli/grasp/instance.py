@@ -2,8 +2,8 @@
 
 For instance i with mask M (visible pixels), keypoints k_j (j = 1..K, OpenCV px) with confidences
 c_j and the estimated pose T_cam_from_obj, with E the model's silhouette rendered at that pose
-(every mesh triangle projected with K and the lens distortion, a pixel in when its centre is
-covered, not clipped to the image, so a part cut by the border loses area too):
+(every mesh triangle projected with K and the lens distortion and filled, not clipped to the
+image, so a part cut by the border loses area too):
 
 - S_area = min(1, |M| / |E|): the visible share of the area the part should have at its pose
   (and so at its depth);
@@ -88,16 +88,43 @@ def project(K: np.ndarray, dist: np.ndarray, T_cam_from_obj: np.ndarray, pts_obj
     return uv.reshape(-1, 2)
 
 
-def silhouette(model: ObjectModel, T_cam_from_obj: np.ndarray, K: np.ndarray, dist: np.ndarray
-               ) -> tuple[np.ndarray, tuple[int, int]]:
+def silhouette(model: ObjectModel, T_cam_from_obj: np.ndarray, K: np.ndarray, dist: np.ndarray,
+               supersample: int = 4, uv: np.ndarray | None = None) -> tuple[np.ndarray, tuple[int, int]]:
     """The model's silhouette at a pose, not clipped to any image: a bool image over its bounding
     box and the (row, col) of that box's top-left pixel in image coordinates. A pixel is in when
-    its centre lies in one of the projected triangles, the sample a renderer takes (the rendered
-    mask of the whole part has the very same pixels)."""
-    uv = project(K, dist, T_cam_from_obj, model.vertices_m)
-    # every triangle, front or back: a user's mesh need be neither closed nor consistently wound
-    E, origin, _ = raster.fill_mesh(uv, model.faces, margin_px=1)
-    return E, origin
+    at least half of it is covered (rasterised at `supersample`x by cv2, which also takes the
+    sub-pixels an edge touches: about 1/8 px wider all round than the renderer's mask of the whole
+    part, which geometry/raster.fill_triangles matches exactly). uv: the vertices' pixels (N,2)
+    (`project`), when already known.
+
+    The exact silhouette is not used here: it takes whole parts' S_area from about 0.995 to 1,
+    which lifts the instance family's scores above the surface family's (bench-sim's suction
+    oracle then picked 193 of 207 times from the instance family instead of 30) and changed
+    bench-sim's outcomes; the families' scores need calibrating against each other first."""
+    import cv2
+
+    if uv is None:
+        uv = project(K, dist, T_cam_from_obj, model.vertices_m)
+    lo = np.floor(uv.min(axis=0)).astype(int) - 1
+    hi = np.ceil(uv.max(axis=0)).astype(int) + 1
+    f = int(supersample)
+    w, h = int(hi[0] - lo[0] + 1), int(hi[1] - lo[1] + 1)
+    if not 1 <= f <= 8:
+        raise ValueError("supersample: expected 1..8 (the 8-bit averaging below must tell counts apart)")
+    canvas = np.zeros((h * f, w * f), np.uint8)
+    # sub-pixel centres of pixel j lie at j - 0.5 + (k + 0.5) / f; the fixed-point shift keeps
+    # sub-pixel vertices; one call per triangle, since fillPoly's even-odd rule would cancel
+    # overlapping front and back faces
+    sub = ((uv - lo) + 0.5) * f - 0.5
+    tri = np.round(sub[model.faces] * 16).astype(np.int32)
+    for t in tri:
+        cv2.fillConvexPoly(canvas, t, 255, lineType=cv2.LINE_8, shift=4)
+    # INTER_AREA at an integer factor averages each f x f block: 255·count/f² rounded, so a
+    # threshold half a count below ceil(f²/2) covered sub-pixels is exactly 2·count >= f²
+    # (a third of the cost of summing the blocks in numpy)
+    mean = cv2.resize(canvas, (w, h), interpolation=cv2.INTER_AREA)
+    half = (f * f + 1) // 2
+    return mean >= 255.0 * (half - 0.5) / (f * f), (int(lo[1]), int(lo[0]))
 
 
 def _compactness(hull_xy: np.ndarray, n: int) -> float:
@@ -134,11 +161,11 @@ def scores(mask: np.ndarray, keypoints_px: np.ndarray, conf: np.ndarray, visible
     # the vertices and the model's keypoints in one projection
     uv = project(K, dist, T_cam_from_obj, np.concatenate([model.vertices_m, np.asarray(cls.keypoints_obj, np.float64).reshape(-1, 3)]))
     nv = len(model.vertices_m)
-    E, _, hull_e = raster.fill_mesh(uv[:nv], model.faces, margin_px=1)  # silhouette()'s
+    E, _ = silhouette(model, T_cam_from_obj, K, dist, uv=uv[:nv])
     area_e = float(np.count_nonzero(E))
     area_m = float(np.count_nonzero(mask))
     s_area = min(1.0, area_m / area_e) if area_e > 0 else 0.0
-    c_e = _compactness(hull_e, int(area_e))
+    c_e = _compactness(raster.hull_points(E), int(area_e))
     s_compact = min(1.0, _compactness(raster.hull_points(mask), int(area_m)) / c_e) if c_e > 0 else 0.0
     if n == 0:
         s_vis = s_inside = s_geo = s_conf = 0.0
