@@ -409,6 +409,18 @@ def forward_samples(nc: int, k: int, repeats: int, warmup: int = 5) -> list[floa
     return ts
 
 
+def _best_ms(run, repeats: int, warm: bool = False) -> float:
+    """The best of max(repeats, 1) timed calls of run(), ms (after one untimed call when warm)."""
+    if warm:
+        run()
+    best = float("inf")
+    for _ in range(max(repeats, 1)):
+        t0 = time.perf_counter()
+        run()
+        best = min(best, 1e3 * (time.perf_counter() - t0))
+    return best
+
+
 def speed(ds: Path, poses_path: Path, n_frames: int, repeats: int, fwd_repeats: int) -> dict:
     import torch
 
@@ -426,27 +438,12 @@ def speed(ds: Path, poses_path: Path, n_frames: int, repeats: int, fwd_repeats: 
     fams: dict = {}
     # the scene every family checks against (labels, de-projection, crop, voxels, bin points): built
     # once per frame whichever families run; reported so a family's own cost can be read apart
-    scene_ms = []
-    for fr in frames:
-        best = float("inf")
-        for _ in range(max(repeats, 1)):
-            t0 = time.perf_counter()
-            rank_grasps.frame_scene(fr, p0)
-            best = min(best, 1e3 * (time.perf_counter() - t0))
-        scene_ms.append(best)
+    scene_ms = [_best_ms(lambda: rank_grasps.frame_scene(fr, p0), repeats) for fr in frames]
     print(f"scene build     median {statistics.median(scene_ms):8.1f} ms/frame", flush=True)
     # Algorithm 2 alone (family 1's scores and verdicts, paper 000 §2.3), before the grasp frames
     # and collision checks that rank-grasps adds to it (issue 6 names checks for family 3 only)
     ip = rank_grasps.group(p0, "instance_")
-    scoring_ms = []
-    for fr in frames:
-        rank_grasps.instance_scores(fr, ip)
-        best = float("inf")
-        for _ in range(max(repeats, 1)):
-            t0 = time.perf_counter()
-            rank_grasps.instance_scores(fr, ip)
-            best = min(best, 1e3 * (time.perf_counter() - t0))
-        scoring_ms.append(best)
+    scoring_ms = [_best_ms(lambda: rank_grasps.instance_scores(fr, ip), repeats, warm=True) for fr in frames]
     print(f"instance scores median {statistics.median(scoring_ms):8.1f} ms/frame (Algorithm 2 alone)", flush=True)
     for gname, family in RUNS:
         sets = ["surface_num_samples=500"] if family == "surface" else []

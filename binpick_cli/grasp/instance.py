@@ -110,7 +110,7 @@ def silhouette(model: ObjectModel, T_cam_from_obj: np.ndarray, K: np.ndarray, di
     f = int(supersample)
     w, h = int(hi[0] - lo[0] + 1), int(hi[1] - lo[1] + 1)
     if not 1 <= f <= 8:
-        raise ValueError("supersample: expected 1..8 (the 8-bit averaging below must tell counts apart)")
+        raise ValueError("supersample: expected 1..8")
     canvas = np.zeros((h * f, w * f), np.uint8)
     # sub-pixel centres of pixel j lie at j - 0.5 + (k + 0.5) / f; the fixed-point shift keeps
     # sub-pixel vertices; one call per triangle, since fillPoly's even-odd rule would cancel
@@ -118,13 +118,30 @@ def silhouette(model: ObjectModel, T_cam_from_obj: np.ndarray, K: np.ndarray, di
     sub = ((uv - lo) + 0.5) * f - 0.5
     tri = np.round(sub[model.faces] * 16).astype(np.int32)
     for t in tri:
-        cv2.fillConvexPoly(canvas, t, 255, lineType=cv2.LINE_8, shift=4)
-    # INTER_AREA at an integer factor averages each f x f block: 255·count/f² rounded, so a
-    # threshold half a count below ceil(f²/2) covered sub-pixels is exactly 2·count >= f²
-    # (a third of the cost of summing the blocks in numpy)
-    mean = cv2.resize(canvas, (w, h), interpolation=cv2.INTER_AREA)
-    half = (f * f + 1) // 2
-    return mean >= 255.0 * (half - 0.5) / (f * f), (int(lo[1]), int(lo[0]))
+        cv2.fillConvexPoly(canvas, t, 1, lineType=cv2.LINE_8, shift=4)
+    # in when 2·count >= f², i.e. count >= ceil(f²/2) of its f x f sub-pixels
+    return _half_covered(canvas, f, h, w, (f * f + 1) // 2), (int(lo[1]), int(lo[0]))
+
+
+@numba.njit(cache=True)
+def _half_covered(canvas, f, h, w, need):  # pragma: no cover - compiled
+    """(h,w) bool: the f x f blocks of the 0/1 canvas (h·f, w·f) holding at least `need` ones
+    (a row of blocks summed along the canvas rows first: contiguous, vectorised; a third of the
+    cost of cv2's INTER_AREA average that this replaced)."""
+    out = np.empty((h, w), np.bool_)
+    acc = np.empty(f * w, np.int32)
+    for r in range(h):
+        acc[:] = 0
+        for a in range(f):
+            row = canvas[f * r + a]
+            for x in range(f * w):
+                acc[x] += row[x]
+        for q in range(w):
+            s = 0
+            for b in range(f):
+                s += acc[f * q + b]
+            out[r, q] = s >= need
+    return out
 
 
 def _compactness(hull_xy: np.ndarray, n: int) -> float:
