@@ -126,8 +126,8 @@ def silhouette(model: ObjectModel, T_cam_from_obj: np.ndarray, K: np.ndarray, di
 @numba.njit(cache=True)
 def _half_covered(canvas, f, h, w, need):  # pragma: no cover - compiled
     """(h,w) bool: the f x f blocks of the 0/1 canvas (h·f, w·f) holding at least `need` ones
-    (a row of blocks summed along the canvas rows first: contiguous, vectorised; a third of the
-    cost of cv2's INTER_AREA average that this replaced)."""
+    (a row of blocks summed along the canvas rows first: contiguous, vectorised; 40 % of the cost
+    of cv2's INTER_AREA average that this replaced)."""
     out = np.empty((h, w), np.bool_)
     acc = np.empty(f * w, np.int32)
     for r in range(h):
@@ -176,7 +176,8 @@ def scores(mask: np.ndarray, keypoints_px: np.ndarray, conf: np.ndarray, visible
     n = len(kp)
     cls = model.classes[class_index]
     # the vertices and the model's keypoints in one projection
-    uv = project(K, dist, T_cam_from_obj, np.concatenate([model.vertices_m, np.asarray(cls.keypoints_obj, np.float64).reshape(-1, 3)]))
+    uv = project(K, dist, T_cam_from_obj,
+                 np.concatenate([model.vertices_m, np.asarray(cls.keypoints_obj, np.float64).reshape(-1, 3)]))
     nv = len(model.vertices_m)
     E, _ = silhouette(model, T_cam_from_obj, K, dist, uv=uv[:nv])
     area_e = float(np.count_nonzero(E))
