@@ -190,6 +190,17 @@ def test_fill_clips_to_the_image_and_skips_degenerate_triangles():
     assert raster.fill_triangles(tri[1:], 8, 10).sum() == 0
     with pytest.raises(ValueError, match="tri_xy"):
         raster.fill_triangles(np.full((1, 3, 2), np.nan), 4, 4)
+    # a vertex on a pixel centre is inside (its edges' formula rounds past it in x)
+    apex = np.array([[[3.0, 7.0], [-8.5192996417886, -46.58390133348453], [-31.89965849927835, -21.221771861394124]]])
+    assert raster.fill_triangles(apex, 8, 8)[7, 3]
+    assert np.array_equal(raster.fill_triangles(apex, 8, 8), _centres_in_triangles(apex[0:1], 8, 8))
+    # far-off vertices clip, not wrap around
+    far = np.array([[[0.0, 0.0], [5.0, 1e19], [5.0, -1e19]]])
+    assert np.array_equal(raster.fill_triangles(far, 4, 8), _centres_in_triangles(far, 4, 8))
+    # row 0 from column 0 (the vertex), the rows below from column 1 (the edges leave x = 0 there)
+    assert raster.fill_triangles(far, 4, 8).sum() == 6 + 3 * 5
+    # collinear up to round-off: nothing
+    assert raster.fill_triangles(np.array([[[0.0, 0.0], [0.1 + 0.2, 0.3], [3.0, 3.0]]]), 5, 5).sum() == 0
 
 
 def test_hull_points_are_the_convex_hull_of_the_mask():

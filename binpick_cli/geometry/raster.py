@@ -13,7 +13,7 @@ import numpy as np
 def fill_triangles(tri_xy: np.ndarray, height_px: int, width_px: int) -> np.ndarray:
     """(H,W) bool: the pixels whose centres lie in at least one of the triangles (T,3,2) (x, y
     pixel coordinates of the image's own grid, anywhere: the parts outside it are clipped);
-    degenerate triangles cover nothing."""
+    degenerate triangles (under 1e-9 px², collinear up to round-off) cover nothing."""
     tri = np.ascontiguousarray(tri_xy, np.float64).reshape(-1, 3, 2)
     if not np.all(np.isfinite(tri)):
         raise ValueError("tri_xy: expected finite pixel coordinates")
@@ -25,10 +25,12 @@ def _fill(tri, h, w):  # pragma: no cover - compiled
     out = np.zeros((h, w), np.bool_)
     for t in range(tri.shape[0]):
         x0, y0, x1, y1, x2, y2 = tri[t, 0, 0], tri[t, 0, 1], tri[t, 1, 0], tri[t, 1, 1], tri[t, 2, 0], tri[t, 2, 1]
-        if (x1 - x0) * (y2 - y0) - (x2 - x0) * (y1 - y0) == 0.0:
-            continue
-        r0 = max(int(np.ceil(min(y0, y1, y2))), 0)
-        r1 = min(int(np.floor(max(y0, y1, y2))), h - 1)
+        if abs((x1 - x0) * (y2 - y0) - (x2 - x0) * (y1 - y0)) <= 1e-9:
+            continue  # under 1e-9 px² (collinear up to round-off): no centre lies inside, only on it
+        # clamped before the integer conversion: far-off vertices must not wrap around
+        r0 = int(np.ceil(max(min(y0, y1, y2), -1.0)))
+        r1 = int(np.floor(min(max(y0, y1, y2), float(h))))
+        r0, r1 = max(r0, 0), min(r1, h - 1)
         for r in range(r0, r1 + 1):
             y = float(r)
             xl, xr = np.inf, -np.inf
@@ -40,11 +42,12 @@ def _fill(tri, h, w):  # pragma: no cover - compiled
                     ax, ay, bx, by = bx, by, ax, ay
                 if ay == by or y < ay or y > by:
                     continue  # a horizontal edge's ends are the other two edges' ends
-                x = ax + (y - ay) * (bx - ax) / (by - ay)
+                # an end's row takes the end itself (the formula can round past it)
+                x = ax if y == ay else (bx if y == by else ax + (y - ay) * (bx - ax) / (by - ay))
                 xl = min(xl, x)
                 xr = max(xr, x)
-            c0 = max(int(np.ceil(xl)), 0) if xl <= xr else w
-            c1 = min(int(np.floor(xr)), w - 1) if xl <= xr else -1
+            c0 = max(int(np.ceil(max(xl, -1.0))), 0) if xl <= xr else w
+            c1 = min(int(np.floor(min(xr, float(w)))), w - 1) if xl <= xr else -1
             for c in range(c0, c1 + 1):
                 out[r, c] = True
     return out

@@ -7,7 +7,8 @@ image, so a part cut by the border loses area too):
 
 - S_area = min(1, |M| / |E|): the visible share of the area the part should have at its pose
   (and so at its depth);
-- S_compact = min(1, C(M) / C(E)) with C(X) = |X| / area(minAreaRect(X)): how much of its minimum
+- S_compact = min(1, C(M) / C(E)) with C(X) = |X| / area(minAreaRect(X)) (the rectangle through the
+  pixel centres, a pixel wider each way, so it covers the pixels' squares): how much of its minimum
   rectangle the mask fills, relative to what the part's own outline fills (1 for a rectangular
   part seen whole, whatever its shape; bites taken out by occluders lower it);
 - S_mask = w_a·S_area + w_c·S_compact (eq. 2);

@@ -41,7 +41,7 @@ def silhouette_crop(model: ObjectModel, T_cam_from_obj: np.ndarray, K: np.ndarra
 
     A pixel is in when its sample point, the OpenCV pixel centre (see gl_camera), lies in one of
     the projected triangles: what the renderer samples, so the rendered mask of an unoccluded part
-    has the very same pixels (geometry/raster.py)."""
+    has the very same pixels, up to centres within round-off of an edge (geometry/raster.py)."""
     v_cam = model.vertices_m @ T_cam_from_obj[:3, :3].T + T_cam_from_obj[:3, 3]
     empty = np.zeros((0, 0), bool), (0, 0)
     if np.any(v_cam[:, 2] <= 1e-4):
