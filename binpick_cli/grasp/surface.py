@@ -305,10 +305,8 @@ def sample_grasps(points_cam: np.ndarray, normals_cam: np.ndarray, n: int, rng: 
     nrm = np.asarray(normals_cam, dtype=np.float64).reshape(-1, 3)
     if len(pts) != len(nrm):
         raise ValueError(f"normals_cam: expected one per point ({len(pts)}), got {len(nrm)}")
-    nn = np.linalg.norm(nrm, axis=1)
-    unit = _normalized(nrm)
-    sight = -np.sum(unit * _normalized(pts), axis=1)
-    eligible = np.flatnonzero((nn > 0.5) & np.all(np.isfinite(pts), axis=1) & (sight >= p.min_normal_z))
+    ok, unit = _eligible(pts, nrm, p.min_normal_z)
+    eligible = np.flatnonzero(ok)
     n = int(n)
     if n == 0 or len(eligible) == 0:
         return np.zeros((0, 4, 4)), np.zeros(0, dtype=np.int64)
@@ -358,8 +356,8 @@ def draw_surface_points(grids: list[PointGrid], n: int, rng: np.random.Generator
                 at = np.flatnonzero(which == j)
                 pts[at] = grids[j].points[local[at]]
                 nrm[at] = point_normals_at(grids[j], local[at], p.normal_radius_m, max_nn)
-            sight = -np.sum(nrm * pts, axis=1) / np.maximum(np.linalg.norm(pts, axis=1), 1e-9)
-            ok = np.flatnonzero((np.linalg.norm(nrm, axis=1) > 0.5) & (sight >= p.min_normal_z))[:n - taken]
+            # sample_grasps' own test, so it takes every point drawn here
+            ok = np.flatnonzero(_eligible(pts, nrm, p.min_normal_z)[0])[:n - taken]
             picked_grid.append(which[ok])
             picked_idx.append(local[ok])
             picked_nrm.append(nrm[ok])
@@ -372,6 +370,15 @@ def draw_surface_points(grids: list[PointGrid], n: int, rng: np.random.Generator
         more = rng.integers(0, len(g_all), size=n - len(g_all))
         g_all, i_all, n_all = (np.concatenate([a, a[more]]) for a in (g_all, i_all, n_all))
     return [(i_all[g_all == j], n_all[g_all == j]) for j in range(len(grids))]
+
+
+def _eligible(points_cam: np.ndarray, normals_cam: np.ndarray, min_normal_z: float) -> tuple[np.ndarray, np.ndarray]:
+    """(N,) bool: the points (N,3) a grasp may be sampled at, with a normal (N,3) (norm > 0.5) whose
+    line-of-sight cosine −n·p/|p| is >= min_normal_z; and the unit normals (N,3)."""
+    unit = _normalized(normals_cam)
+    sight = -np.sum(unit * _normalized(points_cam), axis=1)
+    ok = (np.linalg.norm(normals_cam, axis=1) > 0.5) & np.all(np.isfinite(points_cam), axis=1) & (sight >= min_normal_z)
+    return ok, unit
 
 
 @numba.njit(cache=True)
