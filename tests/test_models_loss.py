@@ -247,6 +247,37 @@ def test_symmetric_loss_is_the_minimum_over_permutations():
     assert sym <= plain(out, tg)[1]["kpt"] and sym <= plain(out, t)[1]["kpt"]
 
 
+def test_fine_sigma_term_mixes_two_oks_losses():
+    """kpt with fine sigmas = (1 - w) kpt at the wide sigmas + w kpt at the fine ones, per anchor
+    under one permutation choice; every other part is unchanged; w = 0 is the plain loss."""
+    cfg = _cfg()
+    out, tg = _random_out(cfg, seed=11), _targets()
+    wide, fine = torch.full((2, 4), 0.25), torch.full((2, 4), 0.05)
+    base = MultiTaskLoss(cfg, kpt_sigmas=wide)(out, tg)[1]
+    only_fine = MultiTaskLoss(cfg, kpt_sigmas=fine)(out, tg)[1]
+    for w in (0.0, 0.3, 1.0):
+        mixed = MultiTaskLoss(cfg, kpt_sigmas=wide, kpt_sigmas_fine=fine, kpt_fine_weight=w)(out, tg)[1]
+        # identity permutation only: the mean of the mix is the mix of the means
+        assert mixed["kpt"].item() == pytest.approx((1 - w) * base["kpt"].item() + w * only_fine["kpt"].item(),
+                                                    rel=1e-6)
+        assert all(torch.equal(mixed[k], base[k]) for k in ("box", "cls", "dfl", "kobj", "seg"))
+    # near the target the tight term pulls harder: 3 px off a 40 x 40 px box
+    gt = torch.tensor([[[20.0, 20.0, 2.0]]])
+    pred = torch.tensor([[[23.0, 20.0]]], requires_grad=True)
+    area = torch.tensor([1600.0])
+    grads = []
+    for s in (0.25, 0.05):
+        g, = torch.autograd.grad(keypoint_oks_loss(pred, gt, torch.tensor([[s]]), area).sum(), pred)
+        grads.append(g[0, 0, 0].item())
+    assert grads[1] > 10 * grads[0] > 0
+    with pytest.raises(ValueError, match="kpt_fine_weight"):
+        MultiTaskLoss(cfg, kpt_sigmas_fine=fine, kpt_fine_weight=1.5)
+    with pytest.raises(ValueError, match="kpt_sigmas_fine"):
+        MultiTaskLoss(cfg, kpt_fine_weight=0.5)
+    with pytest.raises(ValueError, match="kpt_sigmas"):
+        MultiTaskLoss(cfg, kpt_sigmas_fine=torch.ones(2, 3), kpt_fine_weight=0.5)
+
+
 def _perfect_out(cfg: NetConfig, box, kpts, mask) -> dict:
     """Hand-built predictions that match one GT (class 0) at every anchor inside its box."""
     anchors, strides = make_anchors(SIZES, (8, 16, 32))

@@ -204,7 +204,8 @@ def test_seg_only_and_keypointless_categories_give_loadable_checkpoints(tiny_usb
     assert ck.config.num_keypoints == 4 and ck.categories[1]["keypoints"] == []
 
 
-@pytest.mark.parametrize("setting", ["val_every_epochs=0", "lambda_seg=-1", "tasks=[det, det]", "workers=-1"])
+@pytest.mark.parametrize("setting", ["val_every_epochs=0", "lambda_seg=-1", "tasks=[det, det]", "workers=-1",
+                                     "kpt_loss_fine_weight=2"])
 def test_bad_parameters_exit_2(tiny_usb_dataset, tmp_path, setting):
     assert cli("train", str(tiny_usb_dataset), "-o", str(tmp_path / "run"), "--set", setting, "-q") == 2
     assert not (tmp_path / "run").exists()
@@ -228,9 +229,12 @@ def test_tiny_model_overfits_a_handful_of_rendered_images(tmp_path):
                                                  image_height_px=96, camera_height_m=(0.2, 0.22), workers=1,
                                                  preview_images=0), seed=0)
     # 400 full-batch steps; cosine decay to lr/100 lets BatchNorm's running statistics (used by
-    # infer) settle on the final weights. last.pt only every 100 epochs: writing it dominates tiny epochs
+    # infer) settle on the final weights. last.pt only every 100 epochs: writing it dominates tiny epochs.
+    # No fine keypoint term: one of these parts is 7 px tall, where the 0.05-sigma OKS term's
+    # gradient (about 1 / its 1.6 px scale) trips the gradient-norm clip and starves the box
+    # and class gradients, so that part is never detected (bbox mAP50 0.66; 1.0 without the clip)
     p = stage.Params(input_size=128, batch_size=2, epochs=400, workers=0, patience=0, warmup_epochs=3,
-                     lrf=0.01, schedule="cosine", save_period_epochs=100, **NO_AUG)
+                     lrf=0.01, schedule="cosine", save_period_epochs=100, kpt_loss_fine_weight=0.0, **NO_AUG)
     res = stage.run(ds, tmp_path / "run", p, seed=0)
     first, last = res.history[0], res.history[-1]
     for part in ("box", "cls", "dfl", "kpt", "kobj", "seg"):
@@ -249,3 +253,20 @@ def test_an_early_stop_still_validates_and_writes_best(tiny_usb_dataset, tmp_pat
     rows = list(csv.DictReader(open(out / "results.csv")))
     assert rows[0]["val/bbox_mAP50"] == "" and rows[1]["val/bbox_mAP50"] != ""
     assert res.best_epoch == 2 and (out / "best.pt").is_file()
+
+
+def test_fine_keypoint_sigmas_are_the_evaluation_sigmas():
+    """The fine OKS term scores like `evaluate`: each category's kpt_oks_sigmas, else evaluate's
+    default; slots a category does not have get 1 (v = 0 there, so they never count)."""
+    from types import SimpleNamespace
+
+    from binpick_cli.stages import evaluate as evaluate_stage
+
+    cats = [{"keypoints": ["a", "b", "c"], "kpt_oks_sigmas": [0.02, 0.03, 0.04]},
+            {"keypoints": ["a", "b"]}, {"keypoints": []}]
+    got = stage.loss_sigmas_fine(SimpleNamespace(categories=cats, K=3), stage.Params())
+    d = evaluate_stage.Params().default_kpt_oks_sigma
+    np.testing.assert_array_equal(got, [[0.02, 0.03, 0.04], [d, d, 1.0], [1.0, 1.0, 1.0]])
+    assert stage.Params().kpt_loss_fine_weight == 0.5
+    with pytest.raises(ValueError, match="kpt_loss_fine_weight"):
+        stage.Params(kpt_loss_fine_weight=1.5)

@@ -7,7 +7,8 @@ but not multiplied by the batch size:
   box   CIoU loss of fg anchors, weighted by target score, / sum of target scores
   cls   BCE over all anchors and classes / sum of target scores
   dfl   distribution focal loss of fg anchors, weighted like box
-  kpt   OKS keypoint loss, mean over fg anchors (and keypoints)
+  kpt   OKS keypoint loss, mean over fg anchors (and keypoints); with fine sigmas, the mix
+        (1 - w) OKS loss at the wide sigmas + w OKS loss at the fine ones
   kobj  BCE of the visibility logits vs "labelled" (v > 0), mean over fg anchors and keypoints
   seg   BCE of coef @ proto vs the GT mask inside the GT box, / box area, mean over fg anchors
 Symmetric objects: kpt takes, per fg anchor, the minimum over the GT class's keypoint
@@ -94,21 +95,33 @@ class MultiTaskLoss:
     """Loss of MultiTaskNet outputs against targets (see the module docstring for the terms).
 
     kpt_sigmas (C, K): OKS sigma per class and keypoint (default 1/K, Ultralytics' choice for
-    non-human keypoints). kpt_perms: per class a (P_c, K) permutation table, identity first
-    (default identity only); row p maps predicted slot k to GT keypoint perms[p][k]."""
+    non-human keypoints). kpt_sigmas_fine (C, K) with kpt_fine_weight w in [0, 1]: a second OKS
+    term at tighter sigmas (the evaluation's), mixed in with weight w. The wide term gives a
+    gradient far from the target, where the tight one saturates; the tight one keeps pulling a few
+    pixels off, where the wide one is nearly flat. kpt_perms: per class a (P_c, K) permutation
+    table, identity first (default identity only); row p maps predicted slot k to GT keypoint
+    perms[p][k]."""
 
     def __init__(self, cfg: NetConfig, weights: LossWeights = LossWeights(),
                  kpt_sigmas: torch.Tensor | None = None, kpt_perms: Sequence | None = None,
-                 topk: int = 10, alpha: float = 0.5, beta: float = 6.0):
+                 topk: int = 10, alpha: float = 0.5, beta: float = 6.0,
+                 kpt_sigmas_fine: torch.Tensor | None = None, kpt_fine_weight: float = 0.0):
         self.cfg, self.weights = cfg, weights
         self.nc, self.reg_max = cfg.num_classes, cfg.reg_max
         self.assigner = TaskAlignedAssigner(topk=topk, num_classes=self.nc, alpha=alpha, beta=beta)
         self.proj = torch.arange(self.reg_max, dtype=torch.float32)
-        self.sigmas = self.perm_table = None
+        self.sigmas = self.perm_table = self.sigmas_fine = None
+        if not 0.0 <= kpt_fine_weight <= 1.0:
+            raise ValueError(f"kpt_fine_weight: expected a number in [0, 1], got {kpt_fine_weight!r}")
+        if kpt_fine_weight > 0 and kpt_sigmas_fine is None:
+            raise ValueError("kpt_fine_weight > 0 needs kpt_sigmas_fine")
+        self.fine_weight = float(kpt_fine_weight)
         if cfg.has_kpt:
             k = cfg.num_keypoints
             self.sigmas = self._check_sigmas(kpt_sigmas, self.nc, k)
             self.perm_table = self._check_perms(kpt_perms, self.nc, k)
+            if self.fine_weight > 0:
+                self.sigmas_fine = self._check_sigmas(kpt_sigmas_fine, self.nc, k)
 
     @staticmethod
     def _check_sigmas(sigmas, nc: int, k: int) -> torch.Tensor:
@@ -146,6 +159,8 @@ class MultiTaskLoss:
             self.proj = self.proj.to(device)
             if self.sigmas is not None:
                 self.sigmas, self.perm_table = self.sigmas.to(device), self.perm_table.to(device)
+            if self.sigmas_fine is not None:
+                self.sigmas_fine = self.sigmas_fine.to(device)
 
     def _pad_targets(self, targets: dict, bs: int, device):
         """Targets (M rows) -> per-image padded gt_rows (B, Mmax) (row index, -1 = padding),
@@ -243,6 +258,9 @@ class MultiTaskLoss:
         area = (tb[:, 2] - tb[:, 0]) * (tb[:, 3] - tb[:, 1])  # GT box area, px^2
         sig = self.sigmas[cls]  # (N, K)
         per_perm = keypoint_oks_loss(xy[:, None], gt_p, sig[:, None], area[:, None])  # (N, P)
+        if self.sigmas_fine is not None:
+            fine = keypoint_oks_loss(xy[:, None], gt_p, self.sigmas_fine[cls][:, None], area[:, None])
+            per_perm = (1.0 - self.fine_weight) * per_perm + self.fine_weight * fine
         best = per_perm.argmin(1)
         kpt = per_perm[n, best].mean()
         vis = (gt_p[n, best, :, 2] > 0).float()  # (N, K) visibility under the chosen permutation

@@ -5,7 +5,8 @@ stop when the epoch's mean L_all falls below `loss_threshold` (Algorithm 1) or a
 early when the validation fitness has not improved for `patience` epochs, or at `max_steps` /
 `max_time_s` (checked at epoch ends). Linear warm-up then a linear (or cosine) decay to lr * lrf,
 EMA weights, AMP on CUDA only, gradient-norm clipping. The keypoint loss uses Ultralytics' OKS
-sigma 1/K (see loss_sigmas), not the tighter evaluation sigmas of the object model.
+sigma 1/K (see loss_sigmas), mixed with a share `kpt_loss_fine_weight` of the same loss at the
+dataset's evaluation sigmas (loss_sigmas_fine).
 
 Determinism and resume: the sample order of epoch e is a permutation drawn from (seed, e) and every
 sample's augmentation from (seed, e, position), so no state hides in data-loader workers. `last.pt`
@@ -77,6 +78,7 @@ class Params:
     lambda_seg: float = 7.5
     tal_topk: int = 10
     kpt_loss_sigma: float = 0.0
+    kpt_loss_fine_weight: float = 0.5
     brightness: float = 0.15
     contrast: float = 0.25
     exposure_gamma: tuple[float, float] = (0.7, 1.4)
@@ -120,6 +122,8 @@ class Params:
         for name in ("val_every_epochs", "tal_topk", "save_period_epochs"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name}: expected >= 1, got {getattr(self, name)}")
+        if not 0 <= self.kpt_loss_fine_weight <= 1:
+            raise ValueError(f"kpt_loss_fine_weight: expected a number in [0, 1], got {self.kpt_loss_fine_weight}")
         for name in ("workers", "max_steps", "save_every_steps", "patience", "max_time_s", "loss_threshold",
                      "warmup_epochs", "weight_decay", "kpt_loss_sigma", "lambda_box", "lambda_cls", "lambda_dfl",
                      "lambda_kpt", "lambda_kobj", "lambda_seg"):
@@ -489,6 +493,18 @@ def loss_sigmas(ts: TrainSet, p: Params) -> np.ndarray:
     return np.full((len(ts.categories), ts.K), value)
 
 
+def loss_sigmas_fine(ts: TrainSet, p: Params) -> np.ndarray:
+    """(C, K) sigmas of the fine keypoint term: each category's `kpt_oks_sigmas` (what `evaluate`
+    scores with), else evaluate's default; slots a category does not use get 1 (they have v = 0)."""
+    from binpick_cli.stages.evaluate import Params as EvalParams
+
+    out = np.ones((len(ts.categories), ts.K))
+    for i, c in enumerate(ts.categories):
+        k = len(c.get("keypoints") or [])
+        out[i, :k] = c.get("kpt_oks_sigmas") or EvalParams().default_kpt_oks_sigma
+    return out
+
+
 def _fitness(metrics: dict[str, float], train_total: float) -> float:
     """Higher is better: mean over tasks of 0.1 mAP50 + 0.9 mAP50-95 (Ultralytics' weighting), or
     minus the validation (else training) loss when no metric is available."""
@@ -533,7 +549,9 @@ def compute(train_set: TrainSet, val_set: TrainSet | None, p: Params, work_dir: 
                           kobj=p.lambda_kobj, seg=p.lambda_seg)
     criterion = MultiTaskLoss(cfg, weights, torch.as_tensor(loss_sigmas(train_set, p), dtype=torch.float32, device=dev),
                               [torch.as_tensor(pp, dtype=torch.long, device=dev) for pp in train_set.kpt_perms],
-                              topk=p.tal_topk)
+                              topk=p.tal_topk, kpt_fine_weight=p.kpt_loss_fine_weight,
+                              kpt_sigmas_fine=torch.as_tensor(loss_sigmas_fine(train_set, p), dtype=torch.float32,
+                                                              device=dev))
     optimizer = _make_optimizer(model, p)
     ema = _EMA(model, p.ema_decay, p.ema_tau_steps)
     start_epoch, start_step, history = 0, 0, []
