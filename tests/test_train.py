@@ -264,7 +264,7 @@ def test_fine_keypoint_sigmas_are_the_evaluation_sigmas():
 
     cats = [{"keypoints": ["a", "b", "c"], "kpt_oks_sigmas": [0.02, 0.03, 0.04]},
             {"keypoints": ["a", "b"]}, {"keypoints": []}]
-    got = stage.loss_sigmas_fine(SimpleNamespace(categories=cats, K=3), stage.Params())
+    got = stage.loss_sigmas_fine(SimpleNamespace(categories=cats, K=3))
     d = evaluate_stage.Params().default_kpt_oks_sigma
     np.testing.assert_array_equal(got, [[0.02, 0.03, 0.04], [d, d, 1.0], [1.0, 1.0, 1.0]])
     assert stage.Params().kpt_loss_fine_weight == 0.5

@@ -493,7 +493,7 @@ def loss_sigmas(ts: TrainSet, p: Params) -> np.ndarray:
     return np.full((len(ts.categories), ts.K), value)
 
 
-def loss_sigmas_fine(ts: TrainSet, p: Params) -> np.ndarray:
+def loss_sigmas_fine(ts: TrainSet) -> np.ndarray:
     """(C, K) sigmas of the fine keypoint term: each category's `kpt_oks_sigmas` (what `evaluate`
     scores with), else evaluate's default; slots a category does not use get 1 (they have v = 0)."""
     from binpick_cli.stages.evaluate import Params as EvalParams
@@ -550,8 +550,7 @@ def compute(train_set: TrainSet, val_set: TrainSet | None, p: Params, work_dir: 
     criterion = MultiTaskLoss(cfg, weights, torch.as_tensor(loss_sigmas(train_set, p), dtype=torch.float32, device=dev),
                               [torch.as_tensor(pp, dtype=torch.long, device=dev) for pp in train_set.kpt_perms],
                               topk=p.tal_topk, kpt_fine_weight=p.kpt_loss_fine_weight,
-                              kpt_sigmas_fine=torch.as_tensor(loss_sigmas_fine(train_set, p), dtype=torch.float32,
-                                                              device=dev))
+                              kpt_sigmas_fine=torch.as_tensor(loss_sigmas_fine(train_set), dtype=torch.float32, device=dev))
     optimizer = _make_optimizer(model, p)
     ema = _EMA(model, p.ema_decay, p.ema_tau_steps)
     start_epoch, start_step, history = 0, 0, []
