@@ -255,18 +255,24 @@ def test_an_early_stop_still_validates_and_writes_best(tiny_usb_dataset, tmp_pat
     assert res.best_epoch == 2 and (out / "best.pt").is_file()
 
 
-def test_fine_keypoint_sigmas_are_the_evaluation_sigmas():
+def test_fine_keypoint_sigmas_are_the_evaluation_sigmas(tmp_path):
     """The fine OKS term scores like `evaluate`: each category's kpt_oks_sigmas, else evaluate's
-    default; slots a category does not have get 1 (v = 0 there, so they never count)."""
+    default, COCO's own for its person; slots a category does not have get 1 (v = 0 there, so they
+    never count)."""
     from types import SimpleNamespace
+
+    from pycocotools.cocoeval import Params as CocoParams
 
     from binpick_cli.stages import evaluate as evaluate_stage
 
-    cats = [{"keypoints": ["a", "b", "c"], "kpt_oks_sigmas": [0.02, 0.03, 0.04]},
-            {"keypoints": ["a", "b"]}, {"keypoints": []}]
-    got = stage.loss_sigmas_fine(SimpleNamespace(categories=cats, K=3))
+    cats = [{"id": 1, "name": "a", "keypoints": ["a", "b", "c"], "kpt_oks_sigmas": [0.02, 0.03, 0.04]},
+            {"id": 2, "name": "b", "keypoints": ["a", "b"]}, {"id": 3, "name": "c", "keypoints": []},
+            {"id": 4, "name": "person", "keypoints": list(evaluate_stage.COCO_PERSON_KEYPOINTS)}]
+    got = stage.loss_sigmas_fine(SimpleNamespace(root=tmp_path, categories=cats, K=17))
     d = evaluate_stage.Params().default_kpt_oks_sigma
-    np.testing.assert_array_equal(got, [[0.02, 0.03, 0.04], [d, d, 1.0], [1.0, 1.0, 1.0]])
+    want = np.ones((4, 17))
+    want[0, :3], want[1, :2], want[3] = [0.02, 0.03, 0.04], d, CocoParams(iouType="keypoints").kpt_oks_sigmas
+    np.testing.assert_array_equal(got, want)
     assert stage.Params().kpt_loss_fine_weight == 0.5
     with pytest.raises(ValueError, match="kpt_loss_fine_weight"):
         stage.Params(kpt_loss_fine_weight=1.5)

@@ -494,14 +494,16 @@ def loss_sigmas(ts: TrainSet, p: Params) -> np.ndarray:
 
 
 def loss_sigmas_fine(ts: TrainSet) -> np.ndarray:
-    """(C, K) sigmas of the fine keypoint term: each category's `kpt_oks_sigmas` (what `evaluate`
-    scores with), else evaluate's default; slots a category does not use get 1 (they have v = 0)."""
-    from binpick_cli.stages.evaluate import Params as EvalParams
+    """(C, K) sigmas of the fine keypoint term: the ones `evaluate` scores each category with
+    (evaluate.kpt_sigmas); slots a category does not use get 1 (they have v = 0)."""
+    from binpick_cli.stages import evaluate as evaluate_stage
 
+    by_id = evaluate_stage.kpt_sigmas(ts.categories, evaluate_stage.Params().default_kpt_oks_sigma,
+                                      Path(ts.root) / "coco.json", warn=lambda m: None)
     out = np.ones((len(ts.categories), ts.K))
     for i, c in enumerate(ts.categories):
-        k = len(c.get("keypoints") or [])
-        out[i, :k] = c.get("kpt_oks_sigmas") or EvalParams().default_kpt_oks_sigma
+        if c["id"] in by_id:
+            out[i, :len(by_id[c["id"]])] = by_id[c["id"]]
     return out
 
 
