@@ -70,6 +70,47 @@ def test_augmentation_is_a_function_of_the_rng():
     assert not np.array_equal(a.image, c.image)
 
 
+def test_noise_reaches_every_channel_with_the_drawn_strength():
+    # a uniform grey image: what photometric adds is the noise alone (no other change enabled)
+    p = dataclasses.replace(samples.NO_AUGMENT, noise_std=0.04)
+    img = np.full((128, 128, 3), 128, np.uint8)
+    stds = []
+    for seed in range(40):
+        rng = np.random.default_rng(seed)
+        sigma = np.random.default_rng(seed).uniform(0, 0.04)  # photometric's first draw
+        out = samples.photometric(img, rng, p).astype(np.float64) / 255.0
+        per_channel = out.reshape(-1, 3).std(0)
+        assert np.allclose(per_channel, sigma, rtol=0.1, atol=0.002)
+        stds.append(per_channel.mean())
+    assert abs(np.mean(stds) - 0.02) < 0.004  # sigma ~ U(0, noise_std)
+    rng_a, rng_b = np.random.default_rng(1), np.random.default_rng(1)
+    assert np.array_equal(samples.photometric(img, rng_a, p), samples.photometric(img, rng_b, p))
+
+
+@pytest.mark.parametrize("stride,size", [(4, 64), (1, 64), (4, 66)])
+def test_mask_warp_of_the_box_equals_the_full_canvas_warp(stride, size):
+    import cv2
+
+    rng = np.random.default_rng(stride * 1000 + size)
+    checked = 0
+    for _ in range(60):
+        mask = np.zeros((60, 100), np.uint8)
+        cx, cy = rng.uniform(-5, 105), rng.uniform(-5, 65)
+        cv2.ellipse(mask, (int(cx), int(cy)), (int(rng.integers(1, 30)), int(rng.integers(1, 20))),
+                    float(rng.uniform(0, 180)), 0, 360, 1, -1)
+        M = samples.random_affine(mask.shape, size, rng, samples.AugmentParams(scale=0.6, translate=0.4))
+        A = samples._cv_affine(M)
+        full = cv2.warpAffine(mask.astype(np.float32), A, (size, size), flags=cv2.INTER_LINEAR,
+                              borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+        ms = size // stride
+        want = cv2.resize(full, (ms, ms), interpolation=cv2.INTER_AREA) > 0.5 if stride > 1 else full > 0.5
+        got = np.zeros((ms, ms), np.uint8)
+        samples._warp_mask(mask, A, size, stride, got)
+        assert np.array_equal(got.astype(bool), want)
+        checked += int(want.any())
+    assert checked > 20  # most masks stay (partly) in view
+
+
 def test_instances_pushed_out_of_view_are_dropped():
     p = dataclasses.replace(samples.NO_AUGMENT, translate=0.0)
     s = rect_sample(box=(0.0, 0.0, 4.0, 60.0))

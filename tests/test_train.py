@@ -94,6 +94,25 @@ def test_resume_after_a_kill_mid_epoch_gives_the_same_weights(tiny_usb_dataset, 
                 assert float(x[k]) == pytest.approx(float(y[k]), rel=1e-4), k
 
 
+def test_loader_workers_auto_and_explicit(monkeypatch):
+    monkeypatch.setattr(stage.os, "cpu_count", lambda: 16)
+    assert stage.loader_workers(-1, "cpu") == 0  # the network's threads have the cores
+    assert stage.loader_workers(-1, "cuda") == 8 and stage.loader_workers(-1, "cuda", world=4) == 3
+    assert stage.loader_workers(3, "cpu") == 3 and stage.loader_workers(0, "cuda") == 0
+    monkeypatch.setattr(stage.os, "cpu_count", lambda: 1)
+    assert stage.loader_workers(-1, "cuda") == 1
+    assert stage.Params().workers == -1
+
+
+def test_a_loader_process_changes_no_result(tiny_usb_dataset, tmp_path):
+    # augmentation is keyed by (seed, epoch, position): where a sample is prepared cannot matter
+    stage.run(tiny_usb_dataset, tmp_path / "in_process", tiny(epochs=1, workers=0), seed=1)
+    stage.run(tiny_usb_dataset, tmp_path / "one_worker", tiny(epochs=1, workers=1), seed=1)
+    a, b = weights(tmp_path / "in_process" / "last.pt"), weights(tmp_path / "one_worker" / "last.pt")
+    for k in a:
+        torch.testing.assert_close(a[k], b[k], rtol=0, atol=0, msg=k)
+
+
 def test_resume_refuses_other_parameters(tiny_usb_dataset, tmp_path):
     out = tmp_path / "run"
     with pytest.raises(Kill):
@@ -204,7 +223,7 @@ def test_seg_only_and_keypointless_categories_give_loadable_checkpoints(tiny_usb
     assert ck.config.num_keypoints == 4 and ck.categories[1]["keypoints"] == []
 
 
-@pytest.mark.parametrize("setting", ["val_every_epochs=0", "lambda_seg=-1", "tasks=[det, det]", "workers=-1",
+@pytest.mark.parametrize("setting", ["val_every_epochs=0", "lambda_seg=-1", "tasks=[det, det]", "workers=-2",
                                      "kpt_loss_fine_weight=2"])
 def test_bad_parameters_exit_2(tiny_usb_dataset, tmp_path, setting):
     assert cli("train", str(tiny_usb_dataset), "-o", str(tmp_path / "run"), "--set", setting, "-q") == 2

@@ -69,7 +69,7 @@ class Params:
     val_conf_threshold: float = 0.001
     save_every_steps: int = 0
     save_period_epochs: int = 1
-    workers: int = 1
+    workers: int = -1
     lambda_box: float = 7.5
     lambda_cls: float = 0.5
     lambda_dfl: float = 1.5
@@ -124,7 +124,10 @@ class Params:
                 raise ValueError(f"{name}: expected >= 1, got {getattr(self, name)}")
         if not 0 <= self.kpt_loss_fine_weight <= 1:
             raise ValueError(f"kpt_loss_fine_weight: expected a number in [0, 1], got {self.kpt_loss_fine_weight}")
-        for name in ("workers", "max_steps", "save_every_steps", "patience", "max_time_s", "loss_threshold",
+        if self.workers < -1:
+            raise ValueError(f"workers: expected -1 (auto), 0 (load in the training process) or a count, "
+                             f"got {self.workers}")
+        for name in ("max_steps", "save_every_steps", "patience", "max_time_s", "loss_threshold",
                      "warmup_epochs", "weight_decay", "kpt_loss_sigma", "lambda_box", "lambda_cls", "lambda_dfl",
                      "lambda_kpt", "lambda_kobj", "lambda_seg"):
             if getattr(self, name) < 0:
@@ -320,6 +323,18 @@ class _TorchData:
         else:
             base = read_sample(self.ts, self.ts.images[idx])
         return samples.prepare(base, self.size, rng, self.augment, self.ts.flip_index)
+
+
+def loader_workers(workers: int, device_type: str, world: int = 1) -> int:
+    """Data-loader processes for `workers` (-1: auto). Auto is 0 on the CPU: the network's threads
+    already use every core, and a loader process beside them slowed each step more than loading in
+    the training process costs (2 cores: about 25 % more images/s without it). With an accelerator,
+    one per free core up to 8, shared among the ranks."""
+    if workers >= 0:
+        return workers
+    if device_type == "cpu":
+        return 0
+    return max(1, min(8, (os.cpu_count() or 1) // max(world, 1) - 1))
 
 
 def _collate(batch):
@@ -571,6 +586,7 @@ def compute(train_set: TrainSet, val_set: TrainSet | None, p: Params, work_dir: 
     use_amp = p.amp and dev.type == "cuda"
     scaler = torch.amp.GradScaler("cuda", enabled=use_amp)
     data = _TorchData(train_set, p.input_size, seed, p.augment(), train=True)
+    n_workers = loader_workers(p.workers, dev.type, world)
     n = len(train_set.images)
     per_rank_bs = max(p.batch_size // world, 1)
     per_rank_n = math.ceil(n / world)
@@ -613,7 +629,7 @@ def compute(train_set: TrainSet, val_set: TrainSet | None, p: Params, work_dir: 
                    for b in range(steps_per_epoch)]
         first = start_step if epoch == start_epoch else 0
         loader = torch.utils.data.DataLoader(data, batch_sampler=batches[first:], collate_fn=_collate,
-                                             num_workers=p.workers, persistent_workers=False)
+                                             num_workers=n_workers, persistent_workers=False)
         model.train()
         sums = {k: 0.0 for k in (*LOSS_PARTS, "total")}
         counted = 0
