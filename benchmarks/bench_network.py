@@ -9,7 +9,8 @@
    the fields it has (masks or keypoints). Goal: multi-task <= 0.60x the sequential pair and
    <= 1.15x seg-only. Parameters and GFLOPs of each variant.
 2. Training throughput (images/s) at 320 on CPU: `train` on a rendered usb_pack dataset for a
-   fixed number of steps (batch 16), the first steps excluded.
+   few short epochs (batch 16), the first excluded; with the default data loading and, as the
+   baseline, with one loader process.
 3. Accuracy (--accuracy-run RUN --accuracy-val VAL [NAME]): evaluates a finished training run
    (best.pt) on a held-out rendered set through `infer` + `evaluate`, and reports box, mask and
    keypoint P / R / mAP50 / mAP50-95 next to paper 000 Table 1's numbers.
@@ -158,26 +159,46 @@ def latency(repeats: int, frames: list[np.ndarray], model_path: Path | None) -> 
     return res
 
 
-def throughput(dataset: Path, steps: int, batch: int = 16) -> dict:
-    """Training images/s at 320: the time between consecutive steps of the same epoch (so epoch
-    ends, with their checkpoints and data-loader start-up, are not counted), median over steps."""
+def _throughput_once(dataset: Path, batch: int, workers: int, epochs: int = 3) -> tuple[float, int]:
+    """(images/s, steps timed) over whole epochs after the first: from the last step of epoch 1 to
+    the last of epoch `epochs`, so epoch ends (checkpoints, data-loader start-up) count as they do
+    in a real run, and the first epoch's warm-up does not."""
     from binpick_cli.stages import train as train_stage
 
     n_images = len(json.loads((dataset / "coco.json").read_text())["images"])
     per_epoch = -(-n_images // batch)
-    stamps: list[tuple[int, float]] = []
+    stamps: dict[int, float] = {}
     work = Path(tempfile.mkdtemp(prefix="bench-train-"))
     try:
-        p = train_stage.Params(input_size=320, batch_size=batch, epochs=1000, max_steps=steps + 1, workers=1,
-                               patience=0)
-        train_stage.run(dataset, work / "run", p, seed=0, progress=lambda d, t: stamps.append((d, time.perf_counter())))
+        p = train_stage.Params(input_size=320, batch_size=batch, epochs=epochs, workers=workers, patience=0)
+        train_stage.run(dataset, work / "run", p, seed=0, progress=lambda d, t: stamps.__setitem__(d, time.perf_counter()))
     finally:
         shutil.rmtree(work, ignore_errors=True)
-    dts = [t1 - t0 for (d0, t0), (d1, t1) in zip(stamps, stamps[1:])
-           if (d0 - 1) // per_epoch == (d1 - 1) // per_epoch and d0 > 1]
-    return {"images_per_s_320_batch16": round(batch / statistics.median(dts), 2), "steps_timed": len(dts),
-            "note": "median step time inside one epoch of 640x480 frames with 8-20 parts, the first step "
-                    "excluded; one data-loader worker process, augmentation on"}
+    steps = (epochs - 1) * per_epoch
+    return (epochs - 1) * n_images / (stamps[epochs * per_epoch] - stamps[per_epoch]), steps
+
+
+def throughput(dataset: Path, batch: int = 16) -> dict:
+    """Training images/s at 320 with the default data loading (auto: in the training process on
+    the CPU) and, as the baseline measured in the same run, with one loader process; the two
+    alternate twice so the machine's drift hits both alike."""
+    from binpick_cli.stages import train as train_stage
+
+    auto = train_stage.loader_workers(train_stage.Params().workers, "cpu")
+    runs: dict[int, list[float]] = {auto: [], 1: []}
+    timed = 0
+    for _ in range(2):
+        for w in (auto, 1):
+            ips, n = _throughput_once(dataset, batch, w)
+            runs[w].append(ips)
+            timed = n
+    best = {w: max(v) for w, v in runs.items()}
+    return {"images_per_s_320_batch16": round(best[auto], 2),
+            "images_per_s_320_batch16_one_loader_process": round(best[1], 2),
+            "default_vs_one_loader_process": round(best[auto] / best[1], 3),
+            "default_workers": auto, "steps_timed": timed,
+            "note": "epochs 2-3 of 3, whole (epoch ends included), on 640x480 frames with 8-20 parts, "
+                    "augmentation on; best of two runs each, alternating"}
 
 
 def _with_sigma(val: Path, dst: Path, sigma_of_k) -> Path:
@@ -237,7 +258,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--repeats", type=int, default=20)
     ap.add_argument("--frames", type=int, default=8)
-    ap.add_argument("--train-steps", type=int, default=10)
+    ap.add_argument("--train-steps", type=int, default=10, help="steps (batches of 16) per epoch in the throughput runs")
     ap.add_argument("--model", type=Path, default=REPO / "data" / "models" / "usb_pack.pt")
     ap.add_argument("--accuracy-run", type=Path)
     ap.add_argument("--accuracy-val", type=Path)
@@ -259,13 +280,13 @@ def main() -> None:
         work = Path(tempfile.mkdtemp(prefix="bench-net-"))
         try:
             ds = work / "ds"
-            # enough frames that the timed training steps lie inside one epoch (steady state)
-            render_dataset.run(ds, render_dataset.Params(num_images=max(args.frames, 16 * (args.train_steps + 2)),
+            # train_steps batches an epoch for the throughput runs
+            render_dataset.run(ds, render_dataset.Params(num_images=max(args.frames, 16 * args.train_steps),
                                                          preview_images=0), seed=5)
             frames = [infer_stage.read_image(p) for p in sorted((ds / "rgb").glob("*.png"))[:args.frames]]
             if not args.only_training:
                 res["latency"] = latency(args.repeats, frames, args.model)
-            res["training"] = throughput(ds, args.train_steps)
+            res["training"] = throughput(ds)
         finally:
             shutil.rmtree(work, ignore_errors=True)
         res["goals"] = {"infer_multitask_vs_sequential": 0.60, "infer_multitask_vs_seg_only": 1.15}

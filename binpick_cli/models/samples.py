@@ -77,7 +77,9 @@ def _warp_mask(mask: np.ndarray, A: np.ndarray, size: int, stride: int, out: np.
 
     Only the mask's bounding box is warped, into the stride-aligned window it lands in: outside
     both the result is 0 anyway, and with whole stride blocks INTER_AREA averages the same pixels
-    as on the full canvas. 20 instances on a 640x480 frame cost a tenth of full-canvas warps."""
+    as on the full canvas. Parts are small against the frame, so this is most of the pixels saved."""
+    if mask.dtype != np.uint8:  # boundingRect takes 8-bit images only
+        mask = mask.astype(np.uint8)
     x, y, w, h = cv2.boundingRect(mask)
     if w == 0 or h == 0:
         return

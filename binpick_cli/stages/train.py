@@ -328,7 +328,7 @@ class _TorchData:
 def loader_workers(workers: int, device_type: str, world: int = 1) -> int:
     """Data-loader processes for `workers` (-1: auto). Auto is 0 on the CPU: the network's threads
     already use every core, and a loader process beside them slowed each step more than loading in
-    the training process costs (2 cores: about 25 % more images/s without it). With an accelerator,
+    the training process costs (2 cores: about 15 % fewer images/s with one). With an accelerator,
     one per free core up to 8, shared among the ranks."""
     if workers >= 0:
         return workers
