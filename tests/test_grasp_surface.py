@@ -226,8 +226,10 @@ def _reference_sample_grasps(points_cam, normals_cam, n, rng, p, kind, closing_r
 
 @pytest.mark.parametrize("kind, with_ref", [("parallel_jaw", False), ("parallel_jaw", True), ("suction", False)])
 def test_sample_grasps_equal_the_numpy_reference(kind, with_ref):
-    """The compiled frames against the numpy code they replaced: the same bits, for normals near
-    the x axis too (the other helper axis of the tangent basis)."""
+    """The compiled frames against the numpy code they replaced: the same samples and the same
+    frames to round-off, for normals near the x axis too (the other helper axis of the tangent
+    basis). Round-off, not bits: on some CPUs numba's compiled code and numpy differ in the last
+    bit (4e-16 seen), as fused multiply-adds are used or not."""
     rng = np.random.default_rng(11)
     pts = rng.uniform([-0.1, -0.1, 0.6], [0.1, 0.1, 0.8], size=(300, 3))
     nrm = -pts / np.linalg.norm(pts, axis=1, keepdims=True) + rng.normal(scale=0.3, size=(300, 3))
@@ -238,7 +240,7 @@ def test_sample_grasps_equal_the_numpy_reference(kind, with_ref):
     T, src = s.sample_grasps(pts, nrm, 250, np.random.default_rng(5), p, kind, closing_ref_cam=ref)
     T_ref, src_ref = _reference_sample_grasps(pts, nrm, 250, np.random.default_rng(5), p, kind, ref)
     np.testing.assert_array_equal(src, src_ref)
-    np.testing.assert_array_equal(T, T_ref)
+    np.testing.assert_allclose(T, T_ref, rtol=0, atol=1e-12)
 
 
 def test_sample_grasps_skips_grazing_and_missing_normals():

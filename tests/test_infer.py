@@ -246,13 +246,17 @@ def test_input_size_override(work, tmp_path):
 
 def _match(ra: list[dict], rb: list[dict]) -> float:
     """Largest relative box difference between two result lists, each result paired with the
-    same-image, same-class result of the nearest box (a near-tie may swap ranks, not boxes)."""
+    same-image, same-class result of the nearest box (a near-tie may swap ranks, not boxes).
+    Relative to the coordinate or the box's size, whichever is larger: a box edge 2.65 px from the
+    image border that moved 0.003 px between runtimes is 1e-3 of its coordinate but 3e-5 of its
+    100 px box (seen on one CPU)."""
     worst = 0.0
     for r in ra:
         cand = [s for s in rb if s["image_id"] == r["image_id"] and s["category_id"] == r["category_id"]]
         assert cand, r
         a = np.array(r["bbox"])
-        rel = [np.max(np.abs(a - np.array(s["bbox"])) / np.maximum(np.abs(a), 1.0)) for s in cand]
+        scale = np.maximum(np.abs(a), max(a[2], a[3], 1.0))
+        rel = [np.max(np.abs(a - np.array(s["bbox"])) / scale) for s in cand]
         worst = max(worst, min(rel))
     return worst
 
