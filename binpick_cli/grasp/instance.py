@@ -121,7 +121,10 @@ def silhouette(model: ObjectModel, T_cam_from_obj: np.ndarray, K: np.ndarray, di
     for t in tri:
         cv2.fillConvexPoly(canvas, t, 1, lineType=cv2.LINE_8, shift=4)
     # in when 2·count >= f², i.e. count >= ceil(f²/2) of its f x f sub-pixels
-    return _half_covered(canvas, f, h, w, (f * f + 1) // 2), (int(lo[1]), int(lo[0]))
+    need = (f * f + 1) // 2
+    if f == 4:  # the default: a block row's four sub-pixels read as one 32-bit word
+        return _half_covered4(canvas.view(np.uint32), h, w, need), (int(lo[1]), int(lo[0]))
+    return _half_covered(canvas, f, h, w, need), (int(lo[1]), int(lo[0]))
 
 
 @numba.njit(cache=True)
@@ -142,6 +145,20 @@ def _half_covered(canvas, f, h, w, need):  # pragma: no cover - compiled
             for b in range(f):
                 s += acc[f * q + b]
             out[r, q] = s >= need
+    return out
+
+
+@numba.njit(cache=True)
+def _half_covered4(words, h, w, need):  # pragma: no cover - compiled
+    """_half_covered for f = 4 with the 0/1 canvas (4h, 4w) viewed as 32-bit words (4h, w), one
+    word a block's row: the four rows' words added (each byte then counts at most 4) and the
+    word's bytes summed by one multiplication (the sum lands in bits 24-31, no carries below)."""
+    out = np.empty((h, w), np.bool_)
+    for r in range(h):
+        for q in range(w):
+            v = (np.int64(words[4 * r, q]) + np.int64(words[4 * r + 1, q]) + np.int64(words[4 * r + 2, q])
+                 + np.int64(words[4 * r + 3, q]))
+            out[r, q] = ((v * 0x01010101) >> 24) & 0xFF >= need
     return out
 
 

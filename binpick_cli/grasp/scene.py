@@ -277,29 +277,43 @@ def voxel_downsample(points: np.ndarray, labels: np.ndarray, voxel_size_m: float
 
 @numba.njit(cache=True)
 def _radix_argsort(key):  # pragma: no cover - compiled
-    """The stable argsort of non-negative int64 keys (N,), 11 bits a pass: a few passes over the
-    keys instead of a comparison sort's log N."""
+    """The stable argsort of non-negative int64 keys (N,), 11 bits a pass, and the keys in that
+    order: a few passes over the keys instead of a comparison sort's log N. Every pass's digit
+    counts come from one read of the keys, and the keys travel with the indices, so each pass
+    reads them in a row.""" 
     n = key.shape[0]
-    order = np.arange(n)
     top = 0
     for m in range(n):
         top = max(top, key[m])
-    tmp = np.empty(n, np.int64)
-    count = np.empty(2049, np.int64)
-    shift = 0
-    while (top >> shift) > 0:
-        count[:] = 0
-        for m in range(n):
-            count[((key[order[m]] >> shift) & 2047) + 1] += 1
+    passes = 0
+    while (top >> (11 * passes)) > 0:
+        passes += 1
+    order = np.arange(n)
+    if passes == 0:
+        return order, key.copy()
+    count = np.zeros((passes, 2049), np.int64)
+    for m in range(n):
+        k = key[m]
+        for p in range(passes):
+            count[p, ((k >> (11 * p)) & 2047) + 1] += 1
+    for p in range(passes):
         for b in range(1, 2049):
-            count[b] += count[b - 1]
+            count[p, b] += count[p, b - 1]
+    keys = key.copy()
+    tmp = np.empty(n, np.int64)
+    tmp_keys = np.empty(n, np.int64)
+    for p in range(passes):
+        shift = 11 * p
         for m in range(n):
-            d = (key[order[m]] >> shift) & 2047
-            tmp[count[d]] = order[m]
-            count[d] += 1
+            k = keys[m]
+            d = (k >> shift) & 2047
+            at = count[p, d]
+            tmp[at] = order[m]
+            tmp_keys[at] = k
+            count[p, d] = at + 1
         order, tmp = tmp, order
-        shift += 11
-    return order
+        keys, tmp_keys = tmp_keys, keys
+    return order, keys
 
 
 @numba.njit(cache=True)
@@ -307,16 +321,17 @@ def _voxel_means(points, labels, voxel_size_m):  # pragma: no cover - compiled
     """voxel_downsample's kernel: points (N >= 1, 3), labels (N,) -> means (M,3), labels (M,) int32."""
     n = points.shape[0]
     ijk = np.empty((n, 3), np.int64)
+    lo = np.empty(3, np.int64)
+    hi = np.empty(3, np.int64)
+    for a in range(3):
+        lo[a] = hi[a] = int(np.floor(points[0, a] / voxel_size_m))
+    lab_lo, lab_hi = labels[0], labels[0]
     for m in range(n):
         for a in range(3):
-            ijk[m, a] = int(np.floor(points[m, a] / voxel_size_m))
-    lo = ijk[0].copy()
-    hi = ijk[0].copy()
-    lab_lo, lab_hi = labels[0], labels[0]
-    for m in range(1, n):
-        for a in range(3):
-            lo[a] = min(lo[a], ijk[m, a])
-            hi[a] = max(hi[a], ijk[m, a])
+            v = int(np.floor(points[m, a] / voxel_size_m))
+            ijk[m, a] = v
+            lo[a] = min(lo[a], v)
+            hi[a] = max(hi[a], v)
         lab_lo, lab_hi = min(lab_lo, labels[m]), max(lab_hi, labels[m])
     span1, span2, n_lab = hi[1] - lo[1] + 1, hi[2] - lo[2] + 1, lab_hi - lab_lo + 1
     # one integer key per (voxel, label), so a target's points never merge with a neighbour's
@@ -325,7 +340,7 @@ def _voxel_means(points, labels, voxel_size_m):  # pragma: no cover - compiled
         key[m] = (((ijk[m, 0] - lo[0]) * span1 + ijk[m, 1] - lo[1]) * span2 + ijk[m, 2] - lo[2]) * n_lab \
             + labels[m] - lab_lo
     # stable: a voxel's points are summed in input order, as np.bincount did before this kernel
-    order = _radix_argsort(key)
+    order, sorted_key = _radix_argsort(key)
     means = np.empty((n, 3))
     out_labels = np.empty(n, np.int32)
     g = -1
@@ -333,7 +348,7 @@ def _voxel_means(points, labels, voxel_size_m):  # pragma: no cover - compiled
     sx = sy = sz = 0.0
     for t in range(n):
         m = order[t]
-        if t == 0 or key[m] != key[order[t - 1]]:
+        if t == 0 or sorted_key[t] != sorted_key[t - 1]:
             if g >= 0:
                 means[g, 0], means[g, 1], means[g, 2] = sx / count, sy / count, sz / count
             g += 1
@@ -365,6 +380,38 @@ def _inside_box(pts, T, lo, hi):  # pragma: no cover - compiled
     return out
 
 
+@numba.njit(cache=True)
+def _labels_at(labels_hw, rc):  # pragma: no cover - compiled
+    """(N,) int32: labels_hw (H,W) read at the (row, col) pixels rc (N,2)."""
+    out = np.empty(rc.shape[0], np.int32)
+    for m in range(rc.shape[0]):
+        out[m] = labels_hw[rc[m, 0], rc[m, 1]]
+    return out
+
+
+@numba.njit(cache=True)
+def _kept_with_walls(pts, labels, T, lo, hi, walls):  # pragma: no cover - compiled
+    """The points (N,3) inside the box [lo, hi] of frame T (_inside_box) with their labels (N,),
+    in order, then the wall points (M,3) labelled BIN_WALL: (points, labels int32)."""
+    inside = _inside_box(pts, T, lo, hi)
+    n = 0
+    for m in range(pts.shape[0]):
+        n += inside[m]
+    out = np.empty((n + walls.shape[0], 3))
+    out_labels = np.empty(n + walls.shape[0], np.int32)
+    k = 0
+    for m in range(pts.shape[0]):
+        if inside[m]:
+            out[k, 0], out[k, 1], out[k, 2] = pts[m, 0], pts[m, 1], pts[m, 2]
+            out_labels[k] = labels[m]
+            k += 1
+    for m in range(walls.shape[0]):
+        out[k, 0], out[k, 1], out[k, 2] = walls[m, 0], walls[m, 1], walls[m, 2]
+        out_labels[k] = BIN_WALL
+        k += 1
+    return out, out_labels
+
+
 def build(view: View, labels_hw: np.ndarray, voxel_size_m: float, vertical_cam: np.ndarray,
           wall_points_cam: np.ndarray | None = None,
           roi: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None) -> GraspScene:
@@ -379,16 +426,16 @@ def build(view: View, labels_hw: np.ndarray, voxel_size_m: float, vertical_cam: 
     z_med = float(np.median(coarse[coarse > 0])) if np.any(coarse > 0) else 0.0
     step = max(1, int(round(voxel_size_m * float(view.K[0, 0]) / (2 * z_med)))) if z_med > 0 else 1
     pts, rc, _ = depth_points(view, step)
-    labels = np.asarray(labels_hw, np.int32)[rc[:, 0], rc[:, 1]]
+    labels = _labels_at(np.ascontiguousarray(labels_hw, np.int32), rc)
     pts, labels = voxel_downsample(pts, labels, voxel_size_m)
+    walls = np.zeros((0, 3)) if wall_points_cam is None else np.ascontiguousarray(wall_points_cam, np.float64).reshape(-1, 3)
     if roi is not None:
         T, lo, hi = roi
-        inside = _inside_box(pts, np.ascontiguousarray(T, np.float64), np.asarray(lo, np.float64),
-                             np.asarray(hi, np.float64))
-        pts, labels = pts[inside], labels[inside]
-    if wall_points_cam is not None and len(wall_points_cam):
-        pts = np.concatenate([pts, np.asarray(wall_points_cam, np.float64)])
-        labels = np.concatenate([labels, np.full(len(wall_points_cam), BIN_WALL, np.int32)])
+        pts, labels = _kept_with_walls(pts, labels, np.ascontiguousarray(T, np.float64), np.asarray(lo, np.float64),
+                                       np.asarray(hi, np.float64), walls)
+    elif len(walls):
+        pts = np.concatenate([pts, walls])
+        labels = np.concatenate([labels, np.full(len(walls), BIN_WALL, np.int32)])
     v = np.asarray(vertical_cam, np.float64)
     return GraspScene(pts, labels, v / np.linalg.norm(v), K=np.asarray(view.K, np.float64),
                       image_shape=tuple(int(x) for x in depth.shape))
