@@ -317,3 +317,72 @@ def test_no_depth_at_all():
     c, vm = valley.valley_map(v, WIDTH_M)
     assert np.all(c == -1) and not vm.any()
     assert valley.detect(v, WIDTH_M) == []
+
+
+# -- the compiled passes against the operator and the region growth written with numpy ------------
+def _valley_map_numpy(v, width_m, p):
+    """Eq. 1-3 and the rules with numpy's full-frame gathers (the implementation the compiled
+    pass replaced)."""
+    depth = np.asarray(v.depth_m, dtype=np.float64)
+    H, W = depth.shape
+    valid = np.isfinite(depth) & (depth > 0)
+    s = valley.span_px(v, width_m)
+    si = np.minimum(np.maximum(1.0, np.rint(np.where(valid, s, 1.0))), max(H, W)).astype(np.intp)
+    m = int(si.max())
+    cmp = np.where(valid, depth, -np.inf if p.invalid == "blocked" else np.inf)
+    padded = np.pad(cmp, m, constant_values=-np.inf).ravel()
+    Wp = W + 2 * m
+    base = (np.arange(H, dtype=np.intp)[:, None] + m) * Wp + (np.arange(W, dtype=np.intp) + m)
+    level = np.where(valid, depth + p.depth_level_m, np.inf)
+    deeper = np.stack([padded[base + (int(dr) * Wp + int(dc)) * si] > level for dr, dc in valley.OFFSETS])
+    c = (8 - deeper.sum(axis=0)).astype(np.int8)
+    c[~valid] = -1
+    vm = deeper.all(axis=0) if p.rule == "all" else (deeper[0::2] & deeper[1::2]).any(axis=0)
+    return c, vm & valid
+
+
+def _regions_numpy(v, vm, p):
+    """Eq. 4 with scipy's connected components: per region (pixels row-major, mean depth)."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    depth = np.asarray(v.depth_m, dtype=np.float64)
+    H, W = depth.shape
+    mask = vm & np.isfinite(depth) & (depth > 0)
+    n = int(mask.sum())
+    index = np.full((H, W), -1)
+    index[mask] = np.arange(n)
+    src, dst = [], []
+    for dr, dc in ((0, 1), (1, 0), (1, 1), (1, -1)):
+        c0, c1 = max(0, -dc), W - max(0, dc)
+        a, b = (slice(0, H - dr), slice(c0, c1)), (slice(dr, H), slice(c0 + dc, c1 + dc))
+        join = mask[a] & mask[b] & (np.abs(depth[a] - depth[b]) < p.max_depth_jump_m)
+        src.append(index[a][join])
+        dst.append(index[b][join])
+    i, j = np.concatenate(src), np.concatenate(dst)
+    _, label = connected_components(coo_matrix((np.ones(len(i)), (i, j)), shape=(n, n)), directed=False)
+    rows, cols = np.nonzero(mask)
+    mean = np.bincount(label, weights=depth[rows, cols]) / np.bincount(label)
+    return sorted((tuple(np.flatnonzero(label == k)), mean[k]) for k in range(label.max() + 1))
+
+
+@pytest.mark.parametrize("rule,invalid", [("pair", "blocked"), ("all", "blocked"), ("pair", "open")])
+def test_compiled_operator_and_growth_equal_numpy(rule, invalid):
+    rng = np.random.default_rng(len(rule) + len(invalid))
+    depth = render([box(0.0, 0.0, 0.06, 0.04, 0.74), box(0.08, 0.05, 0.03, 0.12, 0.76, yaw_deg=30),
+                    box(-0.1, -0.06, 0.05, 0.05, 0.70, bottom_m=0.74)]).astype(np.float64)
+    depth += rng.normal(0, 0.0015, depth.shape)  # ties of depth steps are rare, regions ragged
+    depth[rng.random(depth.shape) < 0.03] = 0.0
+    depth[rng.random(depth.shape) < 0.01] = np.nan
+    p = valley.ValleyParams(rule=rule, invalid=invalid, max_depth_jump_m=0.003, min_cluster_px=3)
+    for dist in (None, [-0.2, 0.05, 0.001, -0.001, 0.0]):
+        v = view(depth, dist=dist)
+        c, vm = valley.valley_map(v, WIDTH_M, p)
+        c_ref, vm_ref = _valley_map_numpy(v, WIDTH_M, p)
+        assert np.array_equal(c, c_ref) and np.array_equal(vm, vm_ref)
+        assert 100 < vm.sum() < vm.size / 2
+        rows, cols, d, members, starts, sums, first = valley._grow(np.ascontiguousarray(depth), vm, p.max_depth_jump_m)
+        got = sorted((tuple(members[starts[k]:starts[k + 1]]), sums[k] / (starts[k + 1] - starts[k]))
+                     for k in range(len(starts) - 1))
+        assert got == _regions_numpy(v, vm, p)  # the same pixels, and the same means to the bit
+        assert len(got) > 10

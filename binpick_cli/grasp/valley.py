@@ -45,6 +45,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 
+import numba
 import numpy as np
 
 from binpick_cli.geometry import transforms
@@ -176,34 +177,66 @@ def valley_map(view: View, width_m: float | None = None, p: ValleyParams = Valle
     centre has no depth; valley (H,W) bool by p.rule ("all": c == 0; "pair": both pixels of one
     opposite pair deeper)."""
     w = _resolve_width(width_m, p)
-    depth = np.asarray(view.depth_m, dtype=np.float64)
+    depth = np.ascontiguousarray(view.depth_m, dtype=np.float64)
     H, W = depth.shape
-    s = span_px(view, w)
-    valid = _valid(depth)
-    if not valid.any():
-        return np.full((H, W), -1, dtype=np.int8), np.zeros((H, W), dtype=bool)
-    # per-pixel integer step (1 at pixels without depth, whose result is discarded); offsets past
-    # the image are all alike, so capping them keeps the padding bounded
-    si = np.minimum(np.maximum(1.0, np.rint(np.where(valid, s, 1.0))), max(H, W)).astype(np.intp)
-    m = int(si.max())
-    # one comparison per boundary pixel: outside the image -inf (never deeper), no depth -inf
-    # ("blocked") or +inf ("open"); then a single gather per direction serves every s at once
-    cmp = np.where(valid, depth, -np.inf if p.invalid == "blocked" else np.inf)
-    padded = np.pad(cmp, m, constant_values=-np.inf).ravel()
+    K = np.ascontiguousarray(view.K, dtype=np.float64)
+    dist = np.ascontiguousarray(view.dist, dtype=np.float64).reshape(-1)
+    step = _ray_step(K.tobytes(), dist.tobytes(), H, W)
+    # one compiled pass (numpy's eight full-frame gathers cost ten times as much); the same
+    # arithmetic as span_px and the comparisons of the module docstring
+    return _valley_kernel(depth, step, float(w), float(p.depth_level_m), p.invalid == "blocked", p.rule == "all")
+
+
+@numba.njit(cache=True, parallel=True)
+def _valley_kernel(depth, step, width_m, level_m, blocked, rule_all):  # pragma: no cover - compiled
+    """valley_map's passes (rows on every core): depth (H,W) float64, step (H,W) the ray step
+    (_ray_step). s = min(max(1, rint(w / (d · step))), max(H, W)); a boundary pixel is deeper
+    when its value exceeds the centre's depth plus level_m, its value being its depth, or with no
+    depth -inf when blocked (else +inf), and -inf outside the image (a padding of the largest s:
+    the comparisons then need no branch)."""
+    H, W = depth.shape
+    cap = max(H, W)
+    si = np.ones((H, W), np.int64)
+    row_max = np.ones(H, np.int64)
+    for r in numba.prange(H):
+        top = 1
+        for q in range(W):
+            d = depth[r, q]
+            if np.isfinite(d) and d > 0:
+                s = int(min(max(1.0, np.rint(width_m / (d * step[r, q]))), cap))
+                si[r, q] = s
+                top = max(top, s)
+        row_max[r] = top
+    m = row_max.max()
     Wp = W + 2 * m
-    base = (np.arange(H, dtype=np.intp)[:, None] + m) * Wp + (np.arange(W, dtype=np.intp) + m)
-    level = np.where(valid, depth + p.depth_level_m, np.inf)
-    deeper = np.empty((len(OFFSETS), H, W), dtype=bool)
-    for k, (dr, dc) in enumerate(OFFSETS):
-        np.greater(padded[base + (int(dr) * Wp + int(dc)) * si], level, out=deeper[k])
-    c = len(OFFSETS) - deeper.sum(axis=0, dtype=np.int8)
-    c[~valid] = -1
-    if p.rule == "all":
-        valley = deeper.all(axis=0)
-    else:
-        valley = (deeper[0::2] & deeper[1::2]).any(axis=0)
-    valley &= valid
-    return c.astype(np.int8, copy=False), valley
+    pad = np.full((H + 2 * m) * Wp, -np.inf)
+    no_depth = -np.inf if blocked else np.inf
+    for r in numba.prange(H):
+        for q in range(W):
+            d = depth[r, q]
+            pad[(r + m) * Wp + q + m] = d if (np.isfinite(d) and d > 0) else no_depth
+    c = np.full((H, W), -1, np.int8)
+    valley = np.zeros((H, W), np.bool_)
+    for r in numba.prange(H):
+        row = (r + m) * Wp + m
+        for q in range(W):
+            d = depth[r, q]
+            if not (np.isfinite(d) and d > 0):
+                continue
+            s, o, level = si[r, q], row + q, d + level_m
+            # the opposite pairs of OFFSETS: horizontal, vertical, the two diagonals
+            a0, a1 = pad[o - s] > level, pad[o + s] > level
+            b0, b1 = pad[o - s * Wp] > level, pad[o + s * Wp] > level
+            c0, c1 = pad[o - s * Wp - s] > level, pad[o + s * Wp + s] > level
+            e0, e1 = pad[o - s * Wp + s] > level, pad[o + s * Wp - s] > level
+            n = (np.int64(a0) + np.int64(a1) + np.int64(b0) + np.int64(b1) + np.int64(c0) + np.int64(c1)
+                 + np.int64(e0) + np.int64(e1))
+            c[r, q] = 8 - n
+            if rule_all:
+                valley[r, q] = n == 8
+            else:
+                valley[r, q] = (a0 & a1) | (b0 & b1) | (c0 & c1) | (e0 & e1)
+    return c, valley
 
 
 def clusters(view: View, valley: np.ndarray, p: ValleyParams = ValleyParams()) -> list[ValleyCluster]:
@@ -213,55 +246,97 @@ def clusters(view: View, valley: np.ndarray, p: ValleyParams = ValleyParams()) -
     closest first (eq. 7: ascending mean depth; ties by first pixel in row-major order), at most
     p.max_clusters."""
     import cv2
-    from scipy.sparse import coo_matrix
-    from scipy.sparse.csgraph import connected_components
 
-    depth = np.asarray(view.depth_m, dtype=np.float64)
+    depth = np.ascontiguousarray(view.depth_m, dtype=np.float64)
     valley = np.asarray(valley, dtype=bool)
     if valley.shape != depth.shape:
         raise ValueError(f"valley shape {valley.shape} does not match depth shape {depth.shape}")
-    H, W = depth.shape
-    mask = valley & _valid(depth)
-    n = int(mask.sum())
-    if n == 0:
+    rows, cols, d, members, starts, sums, first = _grow(depth, np.ascontiguousarray(valley), float(p.max_depth_jump_m))
+    if len(rows) == 0:
         return []
-    index = np.full((H, W), -1, dtype=np.int64)
-    index[mask] = np.arange(n)  # row-major: index order = flat pixel order
-    src, dst = [], []
-    for dr, dc in _NEIGHBOURS:
-        # a = pixel (i, j), b = its neighbour (i + dr, j + dc), over the overlap of both
-        c0, c1 = max(0, -dc), W - max(0, dc)
-        a = (slice(0, H - dr), slice(c0, c1))
-        b = (slice(dr, H), slice(c0 + dc, c1 + dc))
-        join = mask[a] & mask[b] & (np.abs(depth[a] - depth[b]) < p.max_depth_jump_m)
-        src.append(index[a][join])
-        dst.append(index[b][join])
-    i, j = np.concatenate(src), np.concatenate(dst)
-    graph = coo_matrix((np.ones(len(i), dtype=np.int8), (i, j)), shape=(n, n))
-    _, label = connected_components(graph, directed=False)
-    size = np.bincount(label)
-    rows, cols = np.nonzero(mask)
-    d = depth[rows, cols]
-    mean_d = np.bincount(label, weights=d) / size
-    first = np.full(len(size), n, dtype=np.int64)
-    np.minimum.at(first, label, np.arange(n))
+    size = np.diff(starts)
+    mean_d = sums / size
     keep = np.nonzero(size >= p.min_cluster_px)[0]
     keep = keep[np.lexsort((first[keep], mean_d[keep]))]
     out: list[ValleyCluster] = []
-    order = np.argsort(label, kind="stable")
-    starts = np.concatenate([[0], np.cumsum(size)])
     for lab in keep:
         if len(out) == p.max_clusters:
             break
-        members = order[starts[lab]:starts[lab + 1]]
-        pix = np.stack([rows[members], cols[members]], axis=1)
+        m = members[starts[lab]:starts[lab + 1]]
+        pix = np.stack([rows[m], cols[m]], axis=1)
         (cx, cy), (rw, rh), ang = cv2.minAreaRect(np.ascontiguousarray(pix[:, ::-1], dtype=np.float32))
         if min(rw, rh) + 1 < p.min_width_px:
             continue
         rect = ((float(cx), float(cy)), (float(rw), float(rh)), float(ang))
-        pts = pixel_rays(view, pix[:, ::-1]) * d[members][:, None]
+        pts = pixel_rays(view, pix[:, ::-1]) * d[m][:, None]
         out.append(ValleyCluster(pix, float(mean_d[lab]), rect, pts))
     return out
+
+
+@numba.njit(cache=True)
+def _find(parent, a):  # pragma: no cover - compiled
+    root = a
+    while parent[root] != root:
+        root = parent[root]
+    while parent[a] != root:  # path compression
+        parent[a], a = root, parent[a]
+    return root
+
+
+@numba.njit(cache=True)
+def _grow(depth, valley, jump_m):  # pragma: no cover - compiled
+    """Eq. 4's regions of the valley pixels with depth (row-major indices 0..n-1): union-find over
+    the 8-neighbour pairs closer in depth than jump_m. Returns rows, cols, depths (n,) of the
+    pixels; members (n,): the pixels region by region, each region's in row-major order, the
+    regions numbered by their first pixel; starts (k + 1,) their slices; per region the sum of
+    its depths in row-major order (np.bincount's order) and its first pixel."""
+    H, W = depth.shape
+    index = np.full((H, W), -1, np.int64)
+    n = 0
+    for r in range(H):
+        for q in range(W):
+            if valley[r, q] and np.isfinite(depth[r, q]) and depth[r, q] > 0:
+                index[r, q] = n
+                n += 1
+    rows = np.empty(n, np.int64)
+    cols = np.empty(n, np.int64)
+    d = np.empty(n)
+    parent = np.arange(n)
+    for r in range(H):
+        for q in range(W):
+            a = index[r, q]
+            if a < 0:
+                continue
+            rows[a], cols[a], d[a] = r, q, depth[r, q]
+            for k in range(4):
+                rr, qq = r + _NEIGHBOURS[k][0], q + _NEIGHBOURS[k][1]
+                if rr < H and 0 <= qq < W and index[rr, qq] >= 0 and abs(depth[r, q] - depth[rr, qq]) < jump_m:
+                    ra, rb = _find(parent, a), _find(parent, index[rr, qq])
+                    if ra != rb:
+                        parent[max(ra, rb)] = min(ra, rb)
+    region = np.full(n, -1, np.int64)
+    k = 0
+    for a in range(n):
+        root = _find(parent, a)
+        if region[root] < 0:
+            region[root] = k
+            k += 1
+        region[a] = region[root]
+    starts = np.zeros(k + 1, np.int64)
+    sums = np.zeros(k)
+    first = np.full(k, n, np.int64)
+    for a in range(n):
+        starts[region[a] + 1] += 1
+        sums[region[a]] += d[a]
+        first[region[a]] = min(first[region[a]], a)
+    for j in range(k):
+        starts[j + 1] += starts[j]
+    fill = starts[:-1].copy()
+    members = np.empty(n, np.int64)
+    for a in range(n):
+        members[fill[region[a]]] = a
+        fill[region[a]] += 1
+    return rows, cols, d, members, starts, sums, first
 
 
 def grasp_frame(cluster: ValleyCluster) -> np.ndarray:

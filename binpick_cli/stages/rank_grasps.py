@@ -245,22 +245,25 @@ def _instance_family(fr: FrameInput, sc: scene_mod.GraspScene, gripper, p: Any, 
         if reason is not None:
             c.reject(reason, **detail)
             continue
-        first, chosen = None, None
-        frames = instance.top_face_frames(inst.model, inst.T_cam_from_obj, ip.offsets)
+        # the centre across the narrow side first, then along the part, then across
+        frames = np.array(instance.top_face_frames(inst.model, inst.T_cam_from_obj, ip.offsets))
         if isinstance(gripper, Suction):
             # the seals of every pickup point in one pass over the instance's points
-            seals = _seals(fr, gripper, np.array(frames), inst, sp, *_instance_cloud(fr, inst))
-        for j, T_surface in enumerate(frames):  # the centre across the narrow side first, then along the part, then across
-            if isinstance(gripper, Suction):
-                res = _suction_many(fr, sc, gripper, T_surface[None], inst, cp, sp, seals[j:j + 1])[0]
-            else:
-                res = collision.check_parallel_many(sc, gripper, T_surface[None], inst.pose_index + 1, cp)[0]
-            first = first or (T_surface, res)
-            if res.ok:
-                chosen = (T_surface, res)
-                break
+            seals = _seals(fr, gripper, frames, inst, sp, *_instance_cloud(fr, inst))
+
+            def check(a: int, b: int) -> list[collision.CheckResult]:
+                return _suction_many(fr, sc, gripper, frames[a:b], inst, cp, sp, seals[a:b])
+        else:
+            def check(a: int, b: int) -> list[collision.CheckResult]:
+                return collision.check_parallel_many(sc, gripper, frames[a:b], inst.pose_index + 1, cp)
+        # the first pickup point alone (it mostly works), then the others in one call; the first
+        # of them that works is taken
+        results = check(0, 1)
+        if not results[0].ok:
+            results += check(1, len(frames))
+        j = next((j for j, res in enumerate(results) if res.ok), 0)
         # a part no pickup point works for is reported by its first (most natural) one
-        c.T_cam_from_grasp, res = chosen or first
+        c.T_cam_from_grasp, res = frames[j], results[j]
         if _apply_check(c, res) is False:
             c.detail["pickup_points_tried"] = len(frames)
     return out
