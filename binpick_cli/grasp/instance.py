@@ -102,16 +102,27 @@ def silhouette(model: ObjectModel, T_cam_from_obj: np.ndarray, K: np.ndarray, di
     which lifts the instance family's scores above the surface family's (bench-sim's suction
     oracle then picked 193 of 207 times from the instance family instead of 30) and changed
     bench-sim's outcomes; the families' scores need calibrating against each other first."""
-    import cv2
-
     if uv is None:
         uv = project(K, dist, T_cam_from_obj, model.vertices_m)
-    lo = np.floor(uv.min(axis=0)).astype(int) - 1
-    hi = np.ceil(uv.max(axis=0)).astype(int) + 1
     f = int(supersample)
-    w, h = int(hi[0] - lo[0] + 1), int(hi[1] - lo[1] + 1)
+    canvas, (h, w), (row0, col0) = _coverage_canvas(model, uv, f)
+    # in when 2·count >= f², i.e. count >= ceil(f²/2) of its f x f sub-pixels
+    need = (f * f + 1) // 2
+    if f == 4:  # the default: a block row's four sub-pixels read as one 32-bit word
+        return _half_covered4(canvas.view(np.uint32), h, w, need), (row0, col0)
+    return _half_covered(canvas, f, h, w, need), (row0, col0)
+
+
+def _coverage_canvas(model: ObjectModel, uv: np.ndarray, f: int) -> tuple[np.ndarray, tuple[int, int], tuple[int, int]]:
+    """silhouette's sub-pixel canvas: (h·f, w·f) uint8, 1 where a triangle covers the sub-pixel,
+    over the (h, w) pixels of the bounding box whose top-left pixel is (row0, col0)."""
+    import cv2
+
     if not 1 <= f <= 8:
         raise ValueError("supersample: expected 1..8")
+    lo = np.floor(uv.min(axis=0)).astype(int) - 1
+    hi = np.ceil(uv.max(axis=0)).astype(int) + 1
+    w, h = int(hi[0] - lo[0] + 1), int(hi[1] - lo[1] + 1)
     canvas = np.zeros((h * f, w * f), np.uint8)
     # sub-pixel centres of pixel j lie at j - 0.5 + (k + 0.5) / f; the fixed-point shift keeps
     # sub-pixel vertices; one call per triangle, since fillPoly's even-odd rule would cancel
@@ -120,11 +131,43 @@ def silhouette(model: ObjectModel, T_cam_from_obj: np.ndarray, K: np.ndarray, di
     tri = np.round(sub[model.faces] * 16).astype(np.int32)
     for t in tri:
         cv2.fillConvexPoly(canvas, t, 1, lineType=cv2.LINE_8, shift=4)
-    # in when 2·count >= f², i.e. count >= ceil(f²/2) of its f x f sub-pixels
-    need = (f * f + 1) // 2
-    if f == 4:  # the default: a block row's four sub-pixels read as one 32-bit word
-        return _half_covered4(canvas.view(np.uint32), h, w, need), (int(lo[1]), int(lo[0]))
-    return _half_covered(canvas, f, h, w, need), (int(lo[1]), int(lo[0]))
+    return canvas, (h, w), (int(lo[1]), int(lo[0]))
+
+
+@numba.njit(cache=True)
+def _area_terms(words, h, w, need, mask, ij, offsets):  # pragma: no cover - compiled
+    """scores' pixel figures in one compiled call: from the f = 4 canvas as words (_half_covered4)
+    the silhouette's area and hull (raster.hull_points of it), from the mask (crop) its area and
+    hull, and how many keypoints ij (K,2) lie near the mask (_near_mask)."""
+    first = np.full(h, w, np.int64)
+    last = np.full(h, -1, np.int64)
+    area_e = 0
+    for r in range(h):
+        for q in range(w):
+            v = (np.int64(words[4 * r, q]) + np.int64(words[4 * r + 1, q]) + np.int64(words[4 * r + 2, q])
+                 + np.int64(words[4 * r + 3, q]))
+            if ((v * 0x01010101) >> 24) & 0xFF >= need:
+                area_e += 1
+                if first[r] == w:
+                    first[r] = q
+                last[r] = q
+    hull_e = raster._hull_of_row_ends(first, last)
+    hm, wm = mask.shape
+    first_m = np.full(hm, wm, np.int64)
+    last_m = np.full(hm, -1, np.int64)
+    area_m = 0
+    for r in range(hm):
+        for q in range(wm):
+            if mask[r, q]:
+                area_m += 1
+                if first_m[r] == wm:
+                    first_m[r] = q
+                last_m[r] = q
+    near = _near_mask(mask, ij, offsets)
+    n_near = 0
+    for k in range(near.shape[0]):
+        n_near += near[k]
+    return area_e, hull_e, area_m, raster._hull_of_row_ends(first_m, last_m), n_near
 
 
 @numba.njit(cache=True)
@@ -197,21 +240,24 @@ def scores(mask: np.ndarray, keypoints_px: np.ndarray, conf: np.ndarray, visible
     uv = project(K, dist, T_cam_from_obj,
                  np.concatenate([model.vertices_m, np.asarray(cls.keypoints_obj, np.float64).reshape(-1, 3)]))
     nv = len(model.vertices_m)
-    E, _ = silhouette(model, T_cam_from_obj, K, dist, uv=uv[:nv])
-    area_e = float(np.count_nonzero(E))
-    area_m = float(np.count_nonzero(mask))
+    # the silhouette (see `silhouette`), both areas and hulls and the keypoints near the mask in
+    # one compiled call: a call each cost more than the work
+    canvas, (h, w), _ = _coverage_canvas(model, uv[:nv], 4)
+    ij = np.round(kp).astype(np.int64) - [c0, r0] if n else np.zeros((0, 2), np.int64)
+    # inside the mask dilated by the elliptic structuring element of radius r (cv2.dilate's)
+    area_e, hull_e, area_m, hull_m, n_near = _area_terms(canvas.view(np.uint32), h, w, (4 * 4 + 1) // 2,
+                                                         np.ascontiguousarray(mask), ij, _ellipse_offsets(r))
+    area_e, area_m = float(area_e), float(area_m)
     s_area = min(1.0, area_m / area_e) if area_e > 0 else 0.0
-    c_e = _compactness(raster.hull_points(E), int(area_e))
-    s_compact = min(1.0, _compactness(raster.hull_points(mask), int(area_m)) / c_e) if c_e > 0 else 0.0
+    c_e = _compactness(hull_e, int(area_e))
+    s_compact = min(1.0, _compactness(hull_m, int(area_m)) / c_e) if c_e > 0 else 0.0
     if n == 0:
         s_vis = s_inside = s_geo = s_conf = 0.0
     else:
         # K is a handful: plain floats (numpy's per-call cost would dominate; np.mean's arithmetic
         # below 8 keypoints, where its pairwise sum starts)
         s_vis = sum(bool(v) for v in np.asarray(visible, bool).tolist()) / n
-        ij = np.round(kp).astype(np.int64) - [c0, r0]
-        # inside the mask dilated by the elliptic structuring element of radius r (cv2.dilate's)
-        s_inside = float(np.count_nonzero(_near_mask(np.ascontiguousarray(mask), ij, _ellipse_offsets(r)))) / n
+        s_inside = float(n_near) / n
         sigmas = cls.kpt_oks_sigmas if cls.kpt_oks_sigmas else [p.default_oks_sigma] * n
         if len(sigmas) != n:
             raise ValueError(f"kpt_oks_sigmas: expected one per keypoint ({n}), got {len(sigmas)}")
