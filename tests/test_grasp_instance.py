@@ -294,3 +294,28 @@ def test_oks_sigmas_must_match_the_keypoints(pack):
     bad = dataclasses.replace(pack, classes=[cls, *pack.classes[1:]])
     with pytest.raises(ValueError, match="kpt_oks_sigmas"):
         instance.scores(mask, kp, np.ones(4), np.ones(4, bool), bad, 0, T, K, DIST, P)
+
+
+def test_scores_pixel_figures_are_the_silhouette_hulls_and_dilated_mask_step_by_step(pack):
+    """The one compiled call of scores() against silhouette(), raster.hull_points, the mask's
+    count and _near_mask, each on its own, on occluded parts at random poses."""
+    from binpick_cli.geometry import raster
+
+    rng = np.random.default_rng(7)
+    r = int(np.ceil(P.inside_tolerance_px))
+    for _ in range(12):
+        T = np.eye(4)
+        T[:3, :3] = rotations.matrix_from_axis_angle(rng.normal(size=3), rng.uniform(0, np.pi))
+        T[:3, 3] = [rng.uniform(-0.1, 0.1), rng.uniform(-0.1, 0.1), rng.uniform(0.4, 0.9)]
+        mask, kp = whole(pack, T)
+        mask[:, : int(rng.uniform(200, 400))] &= rng.random() < 0.5  # occluded (or not) on the left
+        kp = kp + rng.normal(0, 3, kp.shape)
+        uv = instance.project(K, DIST, T, pack.vertices_m)
+        canvas, (h, w), _ = instance._coverage_canvas(pack, uv, 4)
+        E, _ = instance.silhouette(pack, T, K, DIST)
+        ij = np.round(kp).astype(np.int64)
+        area_e, hull_e, area_m, hull_m, n_near = instance._area_terms(
+            canvas.view(np.uint32), h, w, 8, mask, ij, instance._ellipse_offsets(r))
+        assert area_e == E.sum() and area_m == mask.sum()
+        assert np.array_equal(hull_e, raster.hull_points(E)) and np.array_equal(hull_m, raster.hull_points(mask))
+        assert n_near == instance._near_mask(mask, ij, instance._ellipse_offsets(r)).sum()
