@@ -189,6 +189,14 @@ class _Scorer:
         return {"Q_align": quality.q_align(T[:3, 2], normal_cam, vertical_cam, self.p.align_w_normal),
                 "Q_clear": quality.q_clear(clearance_m, self.clearance_ref_m)}
 
+    def align_clear_many(self, Ts: np.ndarray, normals_cam: np.ndarray, vertical_cam: np.ndarray,
+                         clearances_m: np.ndarray) -> tuple[list[float], list[float]]:
+        """align_clear of k grasps (Ts (k,4,4), normals (k,3), clearances (k,)) in one pass: the
+        arithmetic of the one-grasp case, element by element."""
+        qa = quality.q_align(Ts[:, :3, 2], normals_cam, vertical_cam, self.p.align_w_normal)
+        qc = quality.q_clear(np.asarray(clearances_m, np.float64), self.clearance_ref_m)
+        return np.atleast_1d(qa).tolist(), np.atleast_1d(qc).tolist()
+
 
 def _apply_check(c: Candidate, res: collision.CheckResult) -> bool:
     """Copy a collision check's outcome into the candidate; False when it rejected it."""
@@ -491,15 +499,16 @@ def _surface_family(fr: FrameInput, sc, gripper, p: Any, scorer: _Scorer, rng: n
                                       np.array([contacts[j].normals_into for j in scored]).reshape(-1, 2, 3),
                                       centre, scale, mu) if scored else np.zeros(0)
             Qw_of = dict(zip(scored, Qw_all.tolist()))
-        for j, (c, res, k) in enumerate(checked):
-            if kind == "suction":
-                Qw = float(Qw_all[j])
-            elif j in Qw_of:
-                Qw = Qw_of[j]
-            else:
-                continue  # rejected above
-            q = {"Q_wrench": Qw}
-            q.update(scorer.align_clear(c.T_cam_from_grasp, nrm[k], fr.vertical_cam, res.clearance_m))
+        # the scored ones (the rest were rejected above), their Q_align and Q_clear in one pass
+        scored_j = list(range(len(checked))) if kind == "suction" else [j for j in range(len(checked)) if j in Qw_of]
+        if not scored_j:
+            continue
+        Qa, Qc = scorer.align_clear_many(np.array([checked[j][0].T_cam_from_grasp for j in scored_j]),
+                                         nrm[[checked[j][2] for j in scored_j]], fr.vertical_cam,
+                                         np.array([checked[j][1].clearance_m for j in scored_j]))
+        for j, qa, qc in zip(scored_j, Qa, Qc):
+            c = checked[j][0]
+            q = {"Q_wrench": float(Qw_all[j]) if kind == "suction" else Qw_of[j], "Q_align": qa, "Q_clear": qc}
             c.sub_scores, c.score = q, scorer.total(q)
     return out
 
