@@ -281,3 +281,23 @@ def test_aligned_turns_each_frame_by_the_smallest_rotation():
             axis = np.array([Q[2, 1] - Q[1, 2], Q[0, 2] - Q[2, 0], Q[1, 0] - Q[0, 1]])
             assert abs(axis @ R0[:, 2]) < 1e-9 and abs(axis @ R1[:, 2]) < 1e-9
     np.testing.assert_array_equal(out[5, :3, :3], Ts[5, :3, :3])
+
+
+def test_align_clear_of_many_grasps_is_that_of_each_to_the_bit():
+    from binpick_cli.formats import gripper as gripper_fmt
+    from binpick_cli.geometry import rotations
+
+    p = params_mod.resolve(stage.Params, None, [])
+    scorer = stage._Scorer(gripper_fmt.load("robotiq_2f85"), p)
+    rng = np.random.default_rng(3)
+    Ts = np.stack([np.eye(4)] * 40)
+    for T in Ts:
+        T[:3, :3] = rotations.matrix_from_axis_angle(rng.normal(size=3), rng.uniform(0, np.pi))
+    normals = rng.normal(size=(40, 3)) * rng.uniform(0.5, 2.0, size=(40, 1))
+    clear = rng.uniform(0, 0.05, 40)
+    clear[::7] = np.inf  # nothing near
+    vertical = np.array([0.1, 0.2, 0.97])
+    qa, qc = scorer.align_clear_many(Ts, normals, vertical, clear)
+    one = [scorer.align_clear(T, n, vertical, float(c)) for T, n, c in zip(Ts, normals, clear)]
+    assert qa == [d["Q_align"] for d in one] and qc == [d["Q_clear"] for d in one]
+    assert 0 <= min(qa) < max(qa) <= 1 and len(set(qa)) > 30 and max(qc) == 1.0
