@@ -255,26 +255,29 @@ def _instance_family(fr: FrameInput, sc: scene_mod.GraspScene, gripper, p: Any, 
             continue
         # the centre across the narrow side first, then along the part, then across
         frames = np.array(instance.top_face_frames(inst.model, inst.T_cam_from_obj, ip.offsets))
-        if isinstance(gripper, Suction):
-            # the seals of every pickup point in one pass over the instance's points
-            seals = _seals(fr, gripper, frames, inst, sp, *_instance_cloud(fr, inst))
-
-            def check(a: int, b: int) -> list[collision.CheckResult]:
-                return _suction_many(fr, sc, gripper, frames[a:b], inst, cp, sp, seals[a:b])
-        else:
-            def check(a: int, b: int) -> list[collision.CheckResult]:
-                return collision.check_parallel_many(sc, gripper, frames[a:b], inst.pose_index + 1, cp)
+        # the seals of every pickup point in one pass over the instance's points
+        seals = _seals(fr, gripper, frames, inst, sp, *_instance_cloud(fr, inst)) if isinstance(gripper, Suction) \
+            else [None] * len(frames)
         # the first pickup point alone (it mostly works), then the others in one call; the first
         # of them that works is taken
-        results = check(0, 1)
+        results = _check_frames(fr, sc, gripper, frames[:1], inst, cp, sp, seals[:1])
         if not results[0].ok:
-            results += check(1, len(frames))
+            results += _check_frames(fr, sc, gripper, frames[1:], inst, cp, sp, seals[1:])
         j = next((j for j, res in enumerate(results) if res.ok), 0)
         # a part no pickup point works for is reported by its first (most natural) one
         c.T_cam_from_grasp, res = frames[j], results[j]
         if _apply_check(c, res) is False:
             c.detail["pickup_points_tried"] = len(frames)
     return out
+
+
+def _check_frames(fr: FrameInput, sc: scene_mod.GraspScene, gripper, Ts_surface: np.ndarray, inst: InstanceInput,
+                  cp: collision.CheckParams, sp: surface.SurfaceParams, seals: list) -> list[collision.CheckResult]:
+    """The collision checks (and for a cup its seals, already fitted: `seals`, one per frame) of
+    one instance's surface frames (n,4,4), in one call."""
+    if isinstance(gripper, Suction):
+        return _suction_many(fr, sc, gripper, Ts_surface, inst, cp, sp, seals)
+    return collision.check_parallel_many(sc, gripper, Ts_surface, inst.pose_index + 1, cp)
 
 
 def _suction_many(fr: FrameInput, sc, gripper: Suction, Ts_contact: np.ndarray, inst: InstanceInput,
