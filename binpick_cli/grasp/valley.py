@@ -187,7 +187,8 @@ def valley_map(view: View, width_m: float | None = None, p: ValleyParams = Valle
     return _valley_kernel(depth, step, float(w), float(p.depth_level_m), p.invalid == "blocked", p.rule == "all")
 
 
-@numba.njit(cache=True, parallel=True)
+# error_model="numpy": a float division by zero gives inf (capped below) as numpy did, not an exception
+@numba.njit(cache=True, parallel=True, error_model="numpy")
 def _valley_kernel(depth, step, width_m, level_m, blocked, rule_all):  # pragma: no cover - compiled
     """valley_map's passes (rows on every core): depth (H,W) float64, step (H,W) the ray step
     (_ray_step). s = min(max(1, rint(w / (d · step))), max(H, W)); a boundary pixel is deeper
