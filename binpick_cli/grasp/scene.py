@@ -280,7 +280,7 @@ def _radix_argsort(key):  # pragma: no cover - compiled
     """The stable argsort of non-negative int64 keys (N,), 11 bits a pass, and the keys in that
     order: a few passes over the keys instead of a comparison sort's log N. Every pass's digit
     counts come from one read of the keys, and the keys travel with the indices, so each pass
-    reads them in a row.""" 
+    reads them in a row."""
     n = key.shape[0]
     top = 0
     for m in range(n):
