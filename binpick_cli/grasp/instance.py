@@ -136,38 +136,14 @@ def _coverage_canvas(model: ObjectModel, uv: np.ndarray, f: int) -> tuple[np.nda
 
 @numba.njit(cache=True)
 def _area_terms(words, h, w, need, mask, ij, offsets):  # pragma: no cover - compiled
-    """scores' pixel figures in one compiled call: from the f = 4 canvas as words (_half_covered4)
-    the silhouette's area and hull (raster.hull_points of it), from the mask (crop) its area and
-    hull, and how many keypoints ij (K,2) lie near the mask (_near_mask)."""
-    first = np.full(h, w, np.int64)
-    last = np.full(h, -1, np.int64)
-    area_e = 0
-    for r in range(h):
-        for q in range(w):
-            v = (np.int64(words[4 * r, q]) + np.int64(words[4 * r + 1, q]) + np.int64(words[4 * r + 2, q])
-                 + np.int64(words[4 * r + 3, q]))
-            if ((v * 0x01010101) >> 24) & 0xFF >= need:
-                area_e += 1
-                if first[r] == w:
-                    first[r] = q
-                last[r] = q
-    hull_e = raster._hull_of_row_ends(first, last)
-    hm, wm = mask.shape
-    first_m = np.full(hm, wm, np.int64)
-    last_m = np.full(hm, -1, np.int64)
-    area_m = 0
-    for r in range(hm):
-        for q in range(wm):
-            if mask[r, q]:
-                area_m += 1
-                if first_m[r] == wm:
-                    first_m[r] = q
-                last_m[r] = q
-    near = _near_mask(mask, ij, offsets)
-    n_near = 0
-    for k in range(near.shape[0]):
-        n_near += near[k]
-    return area_e, hull_e, area_m, raster._hull_of_row_ends(first_m, last_m), n_near
+    """scores' pixel figures in one compiled call (a call each cost more than the work): the
+    silhouette (_half_covered4 of the f = 4 canvas as words) and the mask (crop), the area and
+    hull (raster.hull_points) of each, and how many keypoints ij (K,2) lie near the mask
+    (_near_mask)."""
+    E = _half_covered4(words, h, w, need)
+    hull_e = raster._hull_of_row_ends(*raster._row_ends(E))
+    hull_m = raster._hull_of_row_ends(*raster._row_ends(mask))
+    return E.sum(), hull_e, mask.sum(), hull_m, _near_mask(mask, ij, offsets).sum()
 
 
 @numba.njit(cache=True)
