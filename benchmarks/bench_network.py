@@ -251,7 +251,7 @@ def accuracy(run_dir: Path, val: Path) -> dict:
             "infer_wall_s_conf_0.001": round(infer_s, 1),
             "epochs_done": meta.get("epochs_done"), "best_epoch": meta.get("best_epoch"),
             "stop_reason": meta.get("stop_reason"), "train_params": meta.get("params"),
-            "classes": ck.class_names, "csv_rows": len(rows) - 1}
+            "classes": ck.class_names, "model_input_size": int(ck.input_size), "csv_rows": len(rows) - 1}
 
 
 def main() -> None:

@@ -61,6 +61,62 @@ def test_augmented_geometry_stays_consistent(seed):
     assert inner > s.image.astype(float).mean()
 
 
+def test_view_size_cuts_windows_at_the_inference_scale():
+    # 100x60 image, model run at 128 (scale 1.28), trained on 64 px windows of that canvas
+    h, w, size, view = 60, 100, 64, 128
+    for translate in (0.0, 0.2):
+        p = dataclasses.replace(samples.NO_AUGMENT, translate=translate)
+        m = translate * size
+        origins = []
+        for seed in range(200):
+            M = samples.random_affine((h, w), size, np.random.default_rng(seed), p, view)
+            np.testing.assert_allclose(M[:, :2], np.eye(2) * 1.28, atol=1e-12)  # inference scale, no zoom
+            # the window's origin on the letterboxed canvas (content x 0..128, y 25.6..102.4) lies in
+            # the content widened by the margin: x in [-m, 128 - 64 + m], y in [25.6 - m, 102.4 - 64 + m]
+            ox, oy = -M[0, 2], 25.6 - M[1, 2]
+            assert -m - 1e-9 <= ox <= 128 - size + m + 1e-9
+            assert 25.6 - m - 1e-9 <= oy <= 102.4 - size + m + 1e-9
+            origins.append((ox, oy))
+        o = np.array(origins)
+        # uniform over that range: both ends are reached
+        assert o[:, 0].min() < -m + 3 and o[:, 0].max() > 128 - size + m - 3
+        assert o[:, 1].min() < 25.6 - m + 2 and o[:, 1].max() > 102.4 - size + m - 2
+    zoom = dataclasses.replace(samples.NO_AUGMENT, scale=0.3)
+    scales = [samples.random_affine((h, w), size, np.random.default_rng(s), zoom, view)[0, 0] for s in range(50)]
+    assert 1.28 * 0.7 - 1e-9 <= min(scales) < 1.28 * 0.8 and 1.28 * 1.2 < max(scales) <= 1.28 * 1.3 + 1e-9
+    # zoomed out so that the content is narrower than the window: the window holds all of it
+    out = dataclasses.replace(samples.NO_AUGMENT, scale=0.5)
+    narrow = 0
+    for seed in range(100):
+        M = samples.random_affine((h, w), size, np.random.default_rng(seed), out, 72)
+        y0, y1 = M[1, 2], M[1, 2] + M[1, 1] * h
+        if y1 - y0 < size:
+            narrow += 1
+            assert 0 <= y0 and y1 <= size
+    assert narrow > 10
+    # a view_size equal to size is the plain letterbox-and-jitter path, draw for draw
+    for seed in range(5):
+        a = samples.random_affine((h, w), size, np.random.default_rng(seed), samples.AugmentParams(), size)
+        b = samples.random_affine((h, w), size, np.random.default_rng(seed), samples.AugmentParams())
+        assert np.array_equal(a, b)
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_view_size_windows_keep_geometry_consistent(seed):
+    p = dataclasses.replace(samples.AugmentParams(), scale=0.2, translate=0.1)
+    s = samples.prepare(rect_sample(), 64, np.random.default_rng(seed), p, FLIP, view_size=128)
+    assert s.image.shape == (64, 64, 3) and s.masks.shape[1:] == (16, 16)
+    for box, kp, mask in zip(s.boxes_xyxy, s.kpts, s.masks):
+        vis = kp[:, 2] > 0
+        # visible corners sit on the (clipped) box's edges
+        assert np.all((np.isclose(kp[vis, 0], box[0]) | np.isclose(kp[vis, 0], box[2])))
+        ys, xs = np.nonzero(mask)
+        np.testing.assert_allclose([xs.min() * 4, ys.min() * 4, (xs.max() + 1) * 4, (ys.max() + 1) * 4], box, atol=4.0)
+        # the rectangle (40 x 30 px) at the 1.28 inference scale, +-20 % zoom, is >= 41 px wide unless cut
+        if box[0] > 0.5 and box[2] < 63.5:
+            assert 40 * 1.28 * 0.8 - 1e-6 <= box[2] - box[0] <= 40 * 1.28 * 1.2 + 1e-6
+
+
 def test_augmentation_is_a_function_of_the_rng():
     p = samples.AugmentParams()
     a = samples.prepare(rect_sample(), 64, np.random.default_rng(5), p, FLIP)

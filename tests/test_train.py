@@ -129,6 +129,11 @@ def test_loss_threshold_and_max_steps_stop_early(tiny_usb_dataset, tmp_path):
     assert res.stop_reason == "loss_threshold" and res.epochs_done == 1
     res = stage.run(tiny_usb_dataset, tmp_path / "b", tiny(epochs=5, max_steps=4), seed=0)
     assert res.stop_reason == "max_steps" and res.steps_done == 4
+    res = stage.run(tiny_usb_dataset, tmp_path / "c", tiny(epochs=2, max_time_s=1e-6), seed=0)
+    assert res.stop_reason == "max_time" and res.epochs_done == 1
+    # a limit reached in the last epoch, once every epoch has run, is no early stop
+    res = stage.run(tiny_usb_dataset, tmp_path / "d", tiny(epochs=1, max_time_s=1e-6), seed=0)
+    assert res.stop_reason == "epochs" and res.epochs_done == 1
 
 
 def test_nan_loss_stops_and_keeps_the_last_good_checkpoint(tiny_usb_dataset, tmp_path, monkeypatch):
@@ -224,7 +229,7 @@ def test_seg_only_and_keypointless_categories_give_loadable_checkpoints(tiny_usb
 
 
 @pytest.mark.parametrize("setting", ["val_every_epochs=0", "lambda_seg=-1", "tasks=[det, det]", "workers=-2",
-                                     "kpt_loss_fine_weight=2"])
+                                     "kpt_loss_fine_weight=2", "infer_size=320", "infer_size=650"])
 def test_bad_parameters_exit_2(tiny_usb_dataset, tmp_path, setting):
     assert cli("train", str(tiny_usb_dataset), "-o", str(tmp_path / "run"), "--set", setting, "-q") == 2
     assert not (tmp_path / "run").exists()
@@ -262,6 +267,26 @@ def test_tiny_model_overfits_a_handful_of_rendered_images(tmp_path):
     m = evaluate_stage.run(ds, tmp_path / "pred.json", tmp_path / "metrics.json", evaluate_stage.Params())
     got = {t: d["overall"]["mAP50"] for t, d in m["tasks"].items()}
     assert got["bbox"] >= 0.9 and got["keypoints"] >= 0.9 and got["segm"] >= 0.9, got
+
+
+def test_infer_size_trains_on_windows_and_validates_and_ships_at_it(tiny_usb_dataset, tmp_path, monkeypatch):
+    from binpick_cli.models import samples
+
+    seen = []
+    real = samples.prepare
+
+    def spy(sample, size, rng, params, flip_index, view_size=0):
+        out = real(sample, size, rng, params, flip_index, view_size)
+        seen.append((rng is not None, size, view_size, out.image.shape[:2]))
+        return out
+
+    monkeypatch.setattr(samples, "prepare", spy)
+    stage.run(tiny_usb_dataset, tmp_path / "run", tiny(epochs=1, infer_size=96), seed=0, val=tiny_usb_dataset)
+    train_calls = {c for c in seen if c[0]}
+    val_calls = {c for c in seen if not c[0]}
+    assert train_calls == {(True, 64, 96, (64, 64))}  # 64 px windows of images letterboxed to 96
+    assert val_calls == {(False, 96, 0, (96, 96))}    # validated whole, at 96
+    assert ckpt_fmt.load(tmp_path / "run" / "best.pt").input_size == 96  # infer's default size
 
 
 def test_an_early_stop_still_validates_and_writes_best(tiny_usb_dataset, tmp_path):

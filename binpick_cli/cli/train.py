@@ -31,6 +31,11 @@ Examples:
   binpick train data/splits -o runs/usb --set scale=s --set mosaic=0.5
 
   binpick train data/usb -o runs/usb --imgsz 320 --epochs 50 --resume
+
+  binpick train data/usb -o runs/usb --imgsz 320 --set infer_size=640
+
+(the last: 320 px windows of the images at 640, a model that runs at 640
+for the training cost of 320 steps)
 """
 
 

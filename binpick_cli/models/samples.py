@@ -168,8 +168,25 @@ def photometric(img: np.ndarray, rng: np.random.Generator, p: AugmentParams) -> 
     return (np.clip(x, 0, 1) * 255.0 + 0.5).astype(np.uint8)
 
 
-def random_affine(hw: tuple[int, int], size: int, rng: np.random.Generator, p: AugmentParams) -> np.ndarray:
-    """Letterbox to `size`, then zoom about the centre and shift: (2,3) image px -> input px."""
+def random_affine(hw: tuple[int, int], size: int, rng: np.random.Generator, p: AugmentParams,
+                  view_size: int = 0) -> np.ndarray:
+    """Letterbox to `size`, then zoom about the centre and shift: (2,3) image px -> input px.
+
+    With view_size > size: letterbox to view_size (the scale the model will see at inference),
+    zoom about that canvas's centre, then cut a random size x size window whose position is uniform
+    over the image content widened by `translate` x size on each side (centred, within that margin,
+    on an axis where the content is narrower than the window)."""
+    if view_size > size:
+        M = np.vstack([_affine_letterbox(hw, view_size), [0, 0, 1]])
+        s = rng.uniform(1 - p.scale, 1 + p.scale) if p.scale else 1.0
+        c = view_size / 2.0
+        M = np.array([[s, 0, c - s * c], [0, s, c - s * c], [0, 0, 1]]) @ M
+        margin = p.translate * size
+        lo = M[:2, 2] - margin                                       # content's top-left, x and y
+        hi = M[:2, 2] + np.diag(M)[:2] * (hw[1], hw[0]) + margin - size  # its bottom-right - window
+        o = rng.uniform(np.minimum(lo, hi), np.maximum(lo, hi))
+        M[:2, 2] -= o
+        return M[:2]
     M = np.vstack([_affine_letterbox(hw, size), [0, 0, 1]])
     s = rng.uniform(1 - p.scale, 1 + p.scale) if p.scale else 1.0
     t = rng.uniform(-p.translate, p.translate, 2) * size if p.translate else np.zeros(2)
@@ -199,13 +216,14 @@ def mosaic4(samples: list[Sample], size: int) -> Sample:
 
 
 def prepare(sample: Sample, size: int, rng: np.random.Generator | None, params: AugmentParams,
-            flip_index: np.ndarray | None) -> Sample:
+            flip_index: np.ndarray | None, view_size: int = 0) -> Sample:
     """Letterboxed (and, with an rng, augmented) network-input sample; masks at size/MASK_STRIDE.
     flip_index (C,K): per class, the keypoint that keypoint k becomes in a horizontally flipped
-    image; None disables flips."""
+    image; None disables flips. view_size > size (augmented samples only): a size x size window
+    of the image letterboxed to view_size (see random_affine)."""
     if rng is None:
         return warp(sample, _affine_letterbox(sample.image.shape[:2], size), size, None, params)
-    M = random_affine(sample.image.shape[:2], size, rng, params)
+    M = random_affine(sample.image.shape[:2], size, rng, params, view_size)
     flip = flip_index if (flip_index is not None and params.fliplr and rng.random() < params.fliplr) else None
     out = warp(sample, M, size, flip, params)
     out.image = photometric(out.image, rng, params)

@@ -49,6 +49,7 @@ class Params:
     scale: str = "n"
     tasks: tuple[str, ...] = ("det", "seg", "kpt")
     input_size: int = 640
+    infer_size: int = 0
     epochs: int = 100
     batch_size: int = 16
     optimizer: str = "adam"
@@ -103,6 +104,9 @@ class Params:
             raise ValueError(f"tasks: expected 'det' plus any of 'seg', 'kpt', got {list(self.tasks)}")
         if self.input_size < 32 or self.input_size % 32:
             raise ValueError(f"input_size: expected a multiple of 32, got {self.input_size}")
+        if self.infer_size and (self.infer_size < self.input_size or self.infer_size % 32):
+            raise ValueError(f"infer_size: expected 0 (= input_size) or a multiple of 32 >= input_size "
+                             f"{self.input_size}, got {self.infer_size}")
         if self.optimizer not in ("adam", "adamw", "sgd"):
             raise ValueError(f"optimizer: expected adam, adamw or sgd, got {self.optimizer!r}")
         if self.schedule not in ("linear", "cosine"):
@@ -132,6 +136,12 @@ class Params:
                      "lambda_kpt", "lambda_kobj", "lambda_seg"):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name}: expected >= 0, got {getattr(self, name)}")
+
+    @property
+    def model_size(self) -> int:
+        """The input size the trained model runs at: validation's, and the checkpoint's for infer.
+        Larger than input_size, training steps see input_size windows of images at this scale."""
+        return self.infer_size or self.input_size
 
     def augment(self):
         from binpick_cli.models.samples import AugmentParams
@@ -304,8 +314,9 @@ def read_sample(ts: TrainSet, rec: ImageRecord):
 class _TorchData:
     """Map-style dataset over keys (epoch, position, index): the key seeds the augmentation."""
 
-    def __init__(self, ts: TrainSet, size: int, seed: int, augment, train: bool):
+    def __init__(self, ts: TrainSet, size: int, seed: int, augment, train: bool, view_size: int = 0):
         self.ts, self.size, self.seed, self.augment, self.train = ts, size, seed, augment, train
+        self.view_size = view_size
 
     def __len__(self) -> int:
         return len(self.ts.images)
@@ -319,10 +330,11 @@ class _TorchData:
         rng = np.random.default_rng([self.seed, epoch, pos, 7])
         if self.augment.mosaic and rng.random() < self.augment.mosaic:
             others = rng.integers(0, len(self.ts.images), 3)
-            base = samples.mosaic4([read_sample(self.ts, self.ts.images[i]) for i in (idx, *others)], self.size)
+            base = samples.mosaic4([read_sample(self.ts, self.ts.images[i]) for i in (idx, *others)],
+                                   max(self.size, self.view_size))
         else:
             base = read_sample(self.ts, self.ts.images[idx])
-        return samples.prepare(base, self.size, rng, self.augment, self.ts.flip_index)
+        return samples.prepare(base, self.size, rng, self.augment, self.ts.flip_index, self.view_size)
 
 
 def loader_workers(workers: int, device_type: str, world: int = 1) -> int:
@@ -436,7 +448,7 @@ def _checkpoint(model_ema, ts: TrainSet, cfg, p: Params, train_state: dict | Non
         cats = [{k: v for k, v in c.items() if k not in drop} for c in cats]
         perms = [[[]] for _ in cats]
     return ckpt_fmt.Checkpoint(config=cfg, state_dict={k: v.detach().cpu().clone() for k, v in model_ema.state_dict().items()},
-                               categories=cats, input_size=p.input_size, kpt_perms=perms, train=train_state)
+                               categories=cats, input_size=p.model_size, kpt_perms=perms, train=train_state)
 
 
 def _validate(ema_model, val: TrainSet, p: Params, device, criterion, seed: int) -> dict[str, float]:
@@ -458,7 +470,7 @@ def _validate(ema_model, val: TrainSet, p: Params, device, criterion, seed: int)
     with torch.no_grad():
         for start in range(0, len(val.images), p.batch_size):
             recs = val.images[start:start + p.batch_size]
-            batch = [prepare(read_sample(val, r), p.input_size, None, NO_AUGMENT, None) for r in recs]
+            batch = [prepare(read_sample(val, r), p.model_size, None, NO_AUGMENT, None) for r in recs]
             imgs, targets = collate(batch)
             imgs = imgs.to(device)
             out = ema_model(imgs)
@@ -467,7 +479,7 @@ def _validate(ema_model, val: TrainSet, p: Params, device, criterion, seed: int)
                 sums[k] = sums.get(k, 0.0) + float(v) * len(recs)
             n += len(recs)
             pred, proto = pack_outputs(ema_model.decode(out), imgs)
-            lbs = [letterbox_params((r.height, r.width), p.input_size) for r in recs]
+            lbs = [letterbox_params((r.height, r.width), p.model_size) for r in recs]
             dets = postprocess(pred.float().cpu().numpy(), proto.float().cpu().numpy(), lbs, nc,
                                p.val_conf_threshold, 0.7, 300)
             for r, det in zip(recs, dets):
@@ -585,7 +597,7 @@ def compute(train_set: TrainSet, val_set: TrainSet | None, p: Params, work_dir: 
         net = torch.nn.parallel.DistributedDataParallel(model, device_ids=[dev.index] if dev.type == "cuda" else None)
     use_amp = p.amp and dev.type == "cuda"
     scaler = torch.amp.GradScaler("cuda", enabled=use_amp)
-    data = _TorchData(train_set, p.input_size, seed, p.augment(), train=True)
+    data = _TorchData(train_set, p.input_size, seed, p.augment(), train=True, view_size=p.infer_size)
     n_workers = loader_workers(p.workers, dev.type, world)
     n = len(train_set.images)
     per_rank_bs = max(p.batch_size // world, 1)
@@ -686,7 +698,9 @@ def compute(train_set: TrainSet, val_set: TrainSet | None, p: Params, work_dir: 
             row[f"train/{k}"] = sums[k] / max(counted, 1)
         row["train/images_per_s"] = images_seen / max(elapsed, 1e-9)
         stop_reason = None
-        if p.max_steps and steps_done >= p.max_steps:
+        if epoch + 1 == p.epochs and steps_done >= p.epochs * steps_per_epoch:
+            pass  # every epoch ran: "epochs", even when a limit was reached in the last one
+        elif p.max_steps and steps_done >= p.max_steps:
             stop_reason = "max_steps"
         elif p.max_time_s and time.perf_counter() - t_start >= p.max_time_s:
             stop_reason = "max_time"
