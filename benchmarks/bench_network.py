@@ -239,6 +239,8 @@ def accuracy(run_dir: Path, val: Path) -> dict:
     for task, d in m["tasks"].items():
         o = d["overall"]
         table[task] = {"P": o["P"], "R": o["R"], "mAP50": o["mAP50"], "mAP50_95": o["mAP50_95"],
+                       # COCO's summary, with AP by (visible) area: small < 32^2 px, large > 96^2
+                       "coco_stats": d["stats"],
                        "per_class": {c["name"]: {k: c.get(k) for k in ("P", "R", "mAP50", "mAP50_95")}
                                      for c in d.get("classes", [])},
                        "goal_mAP50": GOALS.get(task), "paper000_table1": PAPER_TABLE1.get(task)}
