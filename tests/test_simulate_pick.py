@@ -136,6 +136,28 @@ def _soaps_placed(where: list[str], *sets: str):
         ep.close()
 
 
+def test_parts_look_as_render_dataset_draws_them():
+    """The camera sees a part's texture (usb_pack) or its colour (soap), as render-dataset's photoreal
+    style draws them: a network in the loop sees the parts it was trained on."""
+    looks = {}
+    for obj in ("usb_pack", "soap"):
+        p = params(f"objects=[{obj}]", "parts_per_bin=[1,1]", "grasp_gripper=suction_30mm")
+        ep = stage.Episode(stage.load(p), 0, 1, Path(tempfile.mkdtemp()))
+        try:
+            cap, _ = ep.capture()
+        finally:
+            ep.close()
+        inside = cap.frame.inst_mask > 0
+        assert inside.sum() > 200
+        looks[obj] = cap.rgb[inside].astype(np.float64)
+    # the pack's printed faces: blue and white regions (a flat colour would have one); the soap's
+    # colour keeps its hue under the lights: red > green > blue
+    usb = looks["usb_pack"]
+    assert usb.std(0).max() > 30
+    r, g, b = looks["soap"].mean(0)
+    assert r > g > b and r - b > 40
+
+
 def test_eye_in_hand_with_active_perception():
     p = params("grasp_gripper=suction_30mm_long", "parts_per_bin=[1,1]", "camera_mode=eye_in_hand",
                "active_perception=true")
