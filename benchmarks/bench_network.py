@@ -46,15 +46,19 @@ PAPER_TABLE1 = TABLE2_MULTI_TASK  # the multi-task row over both sides (paper 00
 GOALS = {"bbox": 0.97, "segm": 0.90, "keypoints": 0.95}
 
 
-def _median_ms(fn, repeats: int) -> float:
-    fn()  # warm-up
-    fn()
-    ts = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
+def _interleaved_ms(fns: dict, repeats: int) -> dict:
+    """Median ms of each fn, timed in rounds of one call each (this VM's speed drifts by tens of
+    per cent within a minute: timing one variant after another compares slow phases with fast)."""
+    for fn in fns.values():
+        fn()  # warm-up
         fn()
-        ts.append(time.perf_counter() - t0)
-    return 1e3 * statistics.median(ts)
+    ts: dict = {name: [] for name in fns}
+    for _ in range(repeats):
+        for name, fn in fns.items():
+            t0 = time.perf_counter()
+            fn()
+            ts[name].append(time.perf_counter() - t0)
+    return {name: 1e3 * statistics.median(v) for name, v in ts.items()}
 
 
 def variants(nc: int, k: int):
@@ -87,12 +91,10 @@ def latency(repeats: int, frames: list[np.ndarray], model_path: Path | None) -> 
     trained = infer_stage.load_model(model_path) if model_path and model_path.is_file() else None
     for size in (640, 320):
         x = torch.from_numpy(np.stack([to_tensor_layout(letterbox(frames[0], size)[0])]))
-        fwd = {}
         with torch.inference_mode():
-            for name, (_, exp) in vs.items():
-                fwd[name] = _median_ms(lambda e=exp: e(x), repeats)
             seg, pose = vs["seg_only"][1], vs["pose_only"][1]
-            fwd["sequential_seg_then_pose"] = _median_ms(lambda: (seg(x), pose(x)), repeats)
+            fwd = _interleaved_ms({**{name: (lambda e=exp: e(x)) for name, (_, exp) in vs.items()},
+                                   "sequential_seg_then_pose": lambda: (seg(x), pose(x))}, repeats)
         # full infer: the same realistic detections for every variant (from the trained model where
         # shipped, else from the untrained multi-task net at a threshold that keeps ~20 per frame)
         if trained is not None and trained.input_size != size:
@@ -125,8 +127,8 @@ def latency(repeats: int, frames: list[np.ndarray], model_path: Path | None) -> 
             infer_stage.to_results(dets[0], 0, cats)
             return len(dets[0])
 
-        full = {}
         with torch.inference_mode():
+            fns = {}
             for name, (_, exp) in vs.items():
                 def one(name=name, exp=exp):
                     for img, xt, lb, pred, proto, conf in per_frame:
@@ -135,7 +137,7 @@ def latency(repeats: int, frames: list[np.ndarray], model_path: Path | None) -> 
                         n = post(pred, proto, lb2, conf, name == "seg_only", name == "pose_only")
                         if name == "multitask":
                             n_det.append(n)
-                full[name] = _median_ms(one, max(repeats // 4, 3)) / len(per_frame)
+                fns[name] = one
 
             def seq():
                 for img, xt, lb, pred, proto, conf in per_frame:
@@ -145,7 +147,8 @@ def latency(repeats: int, frames: list[np.ndarray], model_path: Path | None) -> 
                     post(pred, proto, lb2, conf, True, False)
                     vs["pose_only"][1](t)
                     post(pred, proto, lb2, conf, False, True)
-            full["sequential_seg_then_pose"] = _median_ms(seq, max(repeats // 4, 3)) / len(per_frame)
+            fns["sequential_seg_then_pose"] = seq
+            full = {name: v / len(per_frame) for name, v in _interleaved_ms(fns, max(repeats // 4, 3)).items()}
         res[f"forward_ms_{size}"] = {n: round(v, 2) for n, v in fwd.items()}
         res[f"infer_ms_{size}"] = {n: round(v, 2) for n, v in full.items()}
         res[f"ratios_{size}"] = {
@@ -275,7 +278,7 @@ def main() -> None:
     from binpick_cli.stages import infer as infer_stage
 
     res = json.loads(RESULTS.read_text()) if RESULTS.is_file() else {}
-    res.update({"benchmark": "network", "statistic": "median",
+    res.update({"benchmark": "network", "statistic": "median; latency variants timed in interleaved rounds",
                 "machine": {"cpus": torch.get_num_threads(), "python": platform.python_version(),
                             "torch": torch.__version__, "platform": platform.platform()}})
     if not args.skip_speed:
