@@ -89,3 +89,16 @@ def test_builtin_meshes_are_closed_and_outward(name):
     assert signed == pytest.approx(expected, rel=1e-4)
     com, vol = mesh_centroid_volume(v, f)
     assert vol == pytest.approx(expected, rel=1e-4)
+
+
+def test_a_texture_is_loaded_once_per_world(tmp_path):
+    import cv2
+
+    from binpick_cli.render.scene import BinWorld
+
+    a, b = tmp_path / "a.png", tmp_path / "b.png"
+    cv2.imwrite(str(a), np.full((8, 8, 3), 40, np.uint8))
+    cv2.imwrite(str(b), np.full((8, 8, 3), 200, np.uint8))
+    with BinWorld((0.4, 0.3, 0.15), 0.01, 240, tmp_path / "meshes") as world:
+        ta = world.load_texture(a)
+        assert world.load_texture(a) == ta and world.load_texture(b) != ta

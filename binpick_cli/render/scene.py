@@ -94,6 +94,7 @@ class BinWorld:
         self.mesh_cache = mesh_cache
         self.bodies: list[Body] = []
         self._shapes: dict[int, tuple[int, int, np.ndarray]] = {}
+        self._textures: dict[str, int] = {}
         p.setGravity(0, 0, -9.81, physicsClientId=self.client)
         p.setPhysicsEngineParameter(fixedTimeStep=self.dt, numSolverIterations=10,
                                     deterministicOverlappingPairs=1, physicsClientId=self.client)
@@ -284,10 +285,15 @@ class BinWorld:
         self.p.changeVisualShape(body_id, -1, **kwargs)
 
     def load_texture(self, path: Path) -> int:
-        tid = self.p.loadTexture(str(path), physicsClientId=self.client)
-        if tid < 0:
-            raise StageError(f"pybullet could not load the texture {path}")
-        return tid
+        """pybullet's id of the texture image at path, loaded once per world (a later call with the
+        same path returns the first id, whatever the file holds by then)."""
+        key = str(path)
+        if key not in self._textures:
+            tid = self.p.loadTexture(key, physicsClientId=self.client)
+            if tid < 0:
+                raise StageError(f"pybullet could not load the texture {path}")
+            self._textures[key] = tid
+        return self._textures[key]
 
     def render(self, K: np.ndarray, T_world_from_cam: np.ndarray, width_px: int, height_px: int,
                near_m: float, far_m: float, light: dict | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

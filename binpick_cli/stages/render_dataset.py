@@ -238,15 +238,12 @@ def _appearance(world, setup: Setup, style: str, rng: np.random.Generator, tex_d
             world.set_color(bid, [*appearance.random_color(rng), 1], bin_tex)
         world.set_color(world.static_ids["floor"], [*appearance.random_color(rng), 1],
                         textures[1] if rng.random() < 0.6 else None)
-    own_tex: dict[int, int] = {}
     for body in world.bodies:
         model = setup.models[body.model_index]
         if model.texture_file is not None:
-            if body.model_index not in own_tex:
-                own_tex[body.model_index] = world.load_texture(model.texture_file)
             # the model's texture is what tells its classes apart: DR only tints it
             tint = [1, 1, 1] if style == "photoreal" else list(0.6 + 0.4 * np.array(appearance.random_color(rng)))
-            world.set_color(body.body_id, [*tint, 1], own_tex[body.model_index])
+            world.set_color(body.body_id, [*tint, 1], world.load_texture(model.texture_file))
         elif style == "photoreal":
             jitter = rng.uniform(0.92, 1.05, 3)
             world.set_color(body.body_id, [*np.clip(np.array(model.color_rgb) * jitter, 0, 1), 1])

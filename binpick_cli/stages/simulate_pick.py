@@ -346,13 +346,10 @@ class Episode:
         """Friction and mass as set, and the look render-dataset's photoreal style gives a part (its
         texture, else its colour): a network in the loop sees the parts it was trained on."""
         p = self.p
-        textures: dict[int, int] = {}
         for b in self.world.bodies:
             model = self.setup.scene.models[b.model_index]
             if model.texture_file is not None:
-                if b.model_index not in textures:
-                    textures[b.model_index] = self.world.load_texture(model.texture_file)
-                self.world.set_color(b.body_id, [1.0, 1.0, 1.0, 1.0], textures[b.model_index])
+                self.world.set_color(b.body_id, [1.0, 1.0, 1.0, 1.0], self.world.load_texture(model.texture_file))
             else:
                 self.world.set_color(b.body_id, [*model.color_rgb, 1.0])
             kw = {"lateralFriction": p.part_friction or model.friction}

@@ -698,7 +698,7 @@ def compute(train_set: TrainSet, val_set: TrainSet | None, p: Params, work_dir: 
             row[f"train/{k}"] = sums[k] / max(counted, 1)
         row["train/images_per_s"] = images_seen / max(elapsed, 1e-9)
         stop_reason = None
-        if epoch + 1 == p.epochs and steps_done >= p.epochs * steps_per_epoch:
+        if steps_done >= p.epochs * steps_per_epoch:
             pass  # every epoch ran: "epochs", even when a limit was reached in the last one
         elif p.max_steps and steps_done >= p.max_steps:
             stop_reason = "max_steps"
