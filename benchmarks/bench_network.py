@@ -9,8 +9,10 @@
    the fields it has (masks or keypoints). Goal: multi-task <= 0.60x the sequential pair and
    <= 1.15x seg-only. Parameters and GFLOPs of each variant.
 2. Training throughput (images/s) at 320 on CPU: `train` on a rendered usb_pack dataset for a
-   few short epochs (batch 16), the first excluded; with the default data loading and, as the
-   baseline, with one loader process.
+   few short epochs (batch 16), the first excluded; with the defaults (data loading in the
+   training process, decoded samples cached in RAM, bfloat16 autocast on a CPU with native
+   bfloat16) and, as baselines, with one loader process, without the cache, and without the cache
+   in float32 (the defaults before both).
 3. Accuracy (--accuracy-run RUN --accuracy-val VAL [NAME]): evaluates a finished training run
    (best.pt) on a held-out rendered set through `infer` + `evaluate`, and reports box, mask and
    keypoint P / R / mAP50 / mAP50-95 next to paper 000 Table 1's numbers.
@@ -162,7 +164,8 @@ def latency(repeats: int, frames: list[np.ndarray], model_path: Path | None) -> 
     return res
 
 
-def _throughput_once(dataset: Path, batch: int, workers: int, epochs: int = 3) -> tuple[float, int]:
+def _throughput_once(dataset: Path, batch: int, workers: int, epochs: int = 3, amp: bool = True,
+                     cache: str = "auto") -> tuple[float, int]:
     """(images/s, steps timed) over whole epochs after the first: from the last step of epoch 1 to
     the last of epoch `epochs`, so epoch ends (checkpoints, data-loader start-up) count as they do
     in a real run, and the first epoch's warm-up does not."""
@@ -173,7 +176,8 @@ def _throughput_once(dataset: Path, batch: int, workers: int, epochs: int = 3) -
     stamps: dict[int, float] = {}
     work = Path(tempfile.mkdtemp(prefix="bench-train-"))
     try:
-        p = train_stage.Params(input_size=320, batch_size=batch, epochs=epochs, workers=workers, patience=0)
+        p = train_stage.Params(input_size=320, batch_size=batch, epochs=epochs, workers=workers, patience=0, amp=amp,
+                               cache=cache)
         train_stage.run(dataset, work / "run", p, seed=0, progress=lambda d, t: stamps.__setitem__(d, time.perf_counter()))
     finally:
         shutil.rmtree(work, ignore_errors=True)
@@ -182,23 +186,39 @@ def _throughput_once(dataset: Path, batch: int, workers: int, epochs: int = 3) -
 
 
 def throughput(dataset: Path, batch: int = 16) -> dict:
-    """Training images/s at 320 with the default data loading (auto: in the training process on
-    the CPU) and, as the baseline measured in the same run, with one loader process; the two
-    alternate twice so the machine's drift hits both alike."""
+    """Training images/s at 320 with the defaults (data loaded in the training process on the
+    CPU, decoded samples cached in RAM, bfloat16 autocast where this CPU has it natively) and, as
+    baselines measured in the same run: one loader process; no sample cache; no cache and float32
+    (amp off: the defaults before bfloat16 and the cache). They alternate twice so the machine's
+    drift hits all alike."""
+    import torch
+
     from binpick_cli.stages import train as train_stage
 
     auto = train_stage.loader_workers(train_stage.Params().workers, "cpu")
-    runs: dict[int, list[float]] = {auto: [], 1: []}
+    variants = {"default": (auto, True, "auto"), "one_loader_process": (1, True, "auto"),
+                "no_cache": (auto, True, "off"), "float32_no_cache": (auto, False, "off")}
+    runs: dict[str, list[float]] = {k: [] for k in variants}
     timed = 0
     for _ in range(2):
-        for w in (auto, 1):
-            ips, n = _throughput_once(dataset, batch, w)
-            runs[w].append(ips)
+        for name, (w, amp, cache) in variants.items():
+            ips, n = _throughput_once(dataset, batch, w, amp=amp, cache=cache)
+            runs[name].append(ips)
             timed = n
-    best = {w: max(v) for w, v in runs.items()}
-    return {"images_per_s_320_batch16": round(best[auto], 2),
-            "images_per_s_320_batch16_one_loader_process": round(best[1], 2),
-            "default_vs_one_loader_process": round(best[auto] / best[1], 3),
+    best = {k: max(v) for k, v in runs.items()}
+    dtype = train_stage.autocast_dtype(True, "cpu")
+    return {"images_per_s_320_batch16": round(best["default"], 2),
+            "images_per_s_320_batch16_one_loader_process": round(best["one_loader_process"], 2),
+            "default_vs_one_loader_process": round(best["default"] / best["one_loader_process"], 3),
+            "images_per_s_320_batch16_no_cache": round(best["no_cache"], 2),
+            "default_vs_no_cache": round(best["default"] / best["no_cache"], 3),
+            "images_per_s_320_batch16_float32_no_cache": round(best["float32_no_cache"], 2),
+            "default_vs_float32_no_cache": round(best["default"] / best["float32_no_cache"], 3),
+            "no_cache_vs_float32_no_cache": round(best["no_cache"] / best["float32_no_cache"], 3),
+            "default_autocast": str(dtype).removeprefix("torch.") if dtype is not None else "float32",
+            "default_cache": train_stage.use_cache("auto", train_stage.load_train_set(dataset, check_images=False)),
+            "cpu_capabilities": {k: bool(v) for k, v in torch.cpu.get_capabilities().items()
+                                 if k in ("avx512_bf16", "amx_bf16")} if hasattr(torch.cpu, "get_capabilities") else {},
             "default_workers": auto, "steps_timed": timed,
             "note": "epochs 2-3 of 3, whole (epoch ends included), on 640x480 frames with 8-20 parts, "
                     "augmentation on; best of two runs each, alternating"}

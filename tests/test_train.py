@@ -104,6 +104,63 @@ def test_loader_workers_auto_and_explicit(monkeypatch):
     assert stage.Params().workers == -1
 
 
+def test_autocast_dtype_follows_the_device_and_the_cpu(monkeypatch):
+    assert stage.autocast_dtype(False, "cuda") is None and stage.autocast_dtype(False, "cpu") is None
+    assert stage.autocast_dtype(True, "cuda") is torch.float16
+    monkeypatch.setattr(torch.cpu, "get_capabilities", lambda: {"avx512_bf16": True, "amx_bf16": False})
+    assert stage.autocast_dtype(True, "cpu") is torch.bfloat16
+    monkeypatch.setattr(torch.cpu, "get_capabilities", lambda: {"avx512_bf16": False, "amx_bf16": True})
+    assert stage.autocast_dtype(True, "cpu") is torch.bfloat16
+    # without native bfloat16 oneDNN emulates it: slower than float32, so not used
+    monkeypatch.setattr(torch.cpu, "get_capabilities", lambda: {"avx512_bf16": False, "avx2": True})
+    assert stage.autocast_dtype(True, "cpu") is None
+    assert stage.autocast_dtype(True, "mps") is None
+    assert stage.Params().amp is True
+
+
+def test_bfloat16_training_runs_the_network_in_bf16_and_the_loss_in_float32(tiny_usb_dataset, tmp_path, monkeypatch):
+    from binpick_cli.models import loss as loss_mod
+
+    def dtypes(tree) -> set:
+        if isinstance(tree, torch.Tensor):
+            return {tree.dtype}
+        vals = tree.values() if isinstance(tree, dict) else tree if isinstance(tree, (list, tuple)) else []
+        return set().union(*(dtypes(v) for v in vals)) if vals else set()
+
+    net_out, loss_in = [], []
+    to_f32, loss_fwd = stage._to_float32, loss_mod.MultiTaskLoss.__call__
+
+    def cast_spy(out):
+        if isinstance(out, dict):  # the network's output (the cast recurses into its values)
+            net_out.append(dtypes(out))
+        return to_f32(out)
+
+    monkeypatch.setattr(stage, "_to_float32", cast_spy)
+
+    def spy(self, out, targets):
+        loss_in.append((dtypes(out), torch.is_autocast_enabled("cpu")))
+        return loss_fwd(self, out, targets)
+
+    monkeypatch.setattr(loss_mod.MultiTaskLoss, "__call__", spy)
+    # forced: this must hold on a CPU without native bfloat16 too (where it is emulated)
+    monkeypatch.setattr(stage, "autocast_dtype", lambda amp, device_type: torch.bfloat16 if amp else None)
+    p = tiny(epochs=1, max_steps=2)
+    bf = stage.run(tiny_usb_dataset, tmp_path / "bf16", p, seed=1)
+    train_calls = len(net_out)
+    assert train_calls == 2 and all(torch.bfloat16 in d for d in net_out)
+    assert all(d == {torch.float32} and not autocast for d, autocast in loss_in[:train_calls])
+    fp = stage.run(tiny_usb_dataset, tmp_path / "fp32", stage.Params(**{**TINY, "epochs": 1, "max_steps": 2,
+                                                                         "amp": False}), seed=1)
+    assert len(net_out) == train_calls  # no autocast, no cast back
+    # the same samples and initial weights: the losses agree to bfloat16's precision
+    for part in ("box", "cls", "dfl", "kpt", "kobj", "seg", "total"):
+        a, b = bf.history[0][f"train/{part}"], fp.history[0][f"train/{part}"]
+        assert abs(a - b) <= 0.05 * abs(b) + 1e-4, (part, a, b)
+    w_bf, w_fp = weights(tmp_path / "bf16" / "last.pt"), weights(tmp_path / "fp32" / "last.pt")
+    assert all(v.dtype == torch.float32 for v in w_bf.values() if v.is_floating_point())
+    assert any(not torch.equal(w_bf[k], w_fp[k]) for k in w_fp)
+
+
 def test_a_loader_process_changes_no_result(tiny_usb_dataset, tmp_path):
     # augmentation is keyed by (seed, epoch, position): where a sample is prepared cannot matter
     stage.run(tiny_usb_dataset, tmp_path / "in_process", tiny(epochs=1, workers=0), seed=1)
@@ -111,6 +168,56 @@ def test_a_loader_process_changes_no_result(tiny_usb_dataset, tmp_path):
     a, b = weights(tmp_path / "in_process" / "last.pt"), weights(tmp_path / "one_worker" / "last.pt")
     for k in a:
         torch.testing.assert_close(a[k], b[k], rtol=0, atol=0, msg=k)
+
+
+def test_cached_samples_equal_read_ones_and_are_fresh_arrays(tiny_usb_dataset):
+    ts = stage.load_train_set(tiny_usb_dataset)
+    cache = stage._SampleCache(ts)
+    cache.fill()
+    assert sorted(cache.entries) == list(range(len(ts.images)))
+    for i, rec in enumerate(ts.images):
+        want, got = stage.read_sample(ts, rec), cache.get(i)
+        for field in ("image", "cls", "boxes_xyxy", "kpts", "masks"):
+            a, b = getattr(want, field), getattr(got, field)
+            assert a.dtype == b.dtype and a.shape == b.shape and np.array_equal(a, b), field
+        assert got.masks.any()
+        # augmentation may write into a sample: that must not reach the cache
+        for field in ("image", "cls", "boxes_xyxy", "kpts", "masks"):
+            getattr(got, field)[...] = 7
+        again = cache.get(i)
+        assert np.array_equal(again.image, want.image) and np.array_equal(again.masks, want.masks)
+        assert np.array_equal(again.kpts, want.kpts) and np.array_equal(again.boxes_xyxy, want.boxes_xyxy)
+    assert stage.cache_bytes(ts) == sum(r.height * r.width * 3 + len(r.anns) * r.height * ((r.width + 7) // 8)
+                                        for r in ts.images)
+
+
+def test_cache_auto_takes_a_quarter_of_the_available_memory_at_most(tiny_usb_dataset, monkeypatch):
+    ts = stage.load_train_set(tiny_usb_dataset, check_images=False)
+    need = stage.cache_bytes(ts)
+    monkeypatch.setattr(stage, "available_memory_bytes", lambda: 4 * need)
+    assert stage.use_cache("auto", ts)
+    monkeypatch.setattr(stage, "available_memory_bytes", lambda: 4 * need - 1)
+    assert not stage.use_cache("auto", ts) and stage.use_cache("ram", ts) and not stage.use_cache("off", ts)
+    monkeypatch.setattr(stage, "available_memory_bytes", lambda: None)
+    assert not stage.use_cache("auto", ts)
+    assert stage.Params().cache == "auto"
+
+
+def test_the_sample_cache_changes_no_result(tiny_usb_dataset, tmp_path, monkeypatch):
+    reads = []
+    read = stage.read_sample
+    monkeypatch.setattr(stage, "read_sample", lambda ts, rec: (reads.append(rec.image_id), read(ts, rec))[1])
+    stage.run(tiny_usb_dataset, tmp_path / "cached", tiny(epochs=2, cache="ram"), seed=1)
+    n = len(stage.load_train_set(tiny_usb_dataset, check_images=False).images)
+    assert sorted(reads) == sorted(set(reads)) and len(reads) == n  # each image decoded once for 2 epochs
+    reads.clear()
+    stage.run(tiny_usb_dataset, tmp_path / "read", tiny(epochs=2, cache="off"), seed=1)
+    assert len(reads) == 2 * n
+    a, b = weights(tmp_path / "cached" / "last.pt"), weights(tmp_path / "read" / "last.pt")
+    for k in a:
+        torch.testing.assert_close(a[k], b[k], rtol=0, atol=0, msg=k)
+    meta = [json.loads((tmp_path / d / "meta.json").read_text()) for d in ("cached", "read")]
+    assert meta[0]["params"] == meta[1]["params"] and "cache" not in meta[0]["params"]
 
 
 def test_resume_refuses_other_parameters(tiny_usb_dataset, tmp_path):
@@ -229,7 +336,8 @@ def test_seg_only_and_keypointless_categories_give_loadable_checkpoints(tiny_usb
 
 
 @pytest.mark.parametrize("setting", ["val_every_epochs=0", "lambda_seg=-1", "tasks=[det, det]", "workers=-2",
-                                     "kpt_loss_fine_weight=2", "infer_size=320", "infer_size=650"])
+                                     "kpt_loss_fine_weight=2", "infer_size=320", "infer_size=650",
+                                     "cache=disk"])
 def test_bad_parameters_exit_2(tiny_usb_dataset, tmp_path, setting):
     assert cli("train", str(tiny_usb_dataset), "-o", str(tmp_path / "run"), "--set", setting, "-q") == 2
     assert not (tmp_path / "run").exists()

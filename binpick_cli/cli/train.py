@@ -20,6 +20,11 @@ best.pt, results.csv (every loss part and validation metric per epoch) and
 results.png. Until the run ends it lives in RUN_DIR.partial; `--resume`
 continues an interrupted run with identical results.
 
+On a CPU with native bfloat16 (AVX512-BF16, AMX) the network trains in
+bfloat16 autocast, the loss in float32 (`--set amp=false`: float32); CUDA
+uses float16. Decoded samples are kept in RAM when they take at most a
+quarter of the available memory (`--set cache=ram|off` to force).
+
 Several processes (GPUs or CPU workers) through PyTorch DDP:
 
   torchrun --nproc_per_node 2 -m binpick_cli train ds -o run

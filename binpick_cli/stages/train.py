@@ -4,7 +4,8 @@ Paper 000 §3.1 defaults: Adam, lr 0.002, no pretrained weights, loss eq. 1 with
 stop when the epoch's mean L_all falls below `loss_threshold` (Algorithm 1) or at `epochs`, or
 early when the validation fitness has not improved for `patience` epochs, or at `max_steps` /
 `max_time_s` (checked at epoch ends). Linear warm-up then a linear (or cosine) decay to lr * lrf,
-EMA weights, AMP on CUDA only, gradient-norm clipping. The keypoint loss uses Ultralytics' OKS
+EMA weights, mixed precision (float16 on CUDA, bfloat16 for the network on a CPU with native
+bfloat16, see autocast_dtype), gradient-norm clipping. The keypoint loss uses Ultralytics' OKS
 sigma 1/K (see loss_sigmas), mixed with a share `kpt_loss_fine_weight` of the same loss at the
 dataset's evaluation sigmas (loss_sigmas_fine).
 
@@ -94,6 +95,7 @@ class Params:
     in_channels: int = 3
     max_steps: int = 0
     max_time_s: float = 0.0
+    cache: str = "auto"
 
     def __post_init__(self) -> None:
         from binpick_cli.models.config import SCALES, TASKS
@@ -128,6 +130,8 @@ class Params:
                 raise ValueError(f"{name}: expected >= 1, got {getattr(self, name)}")
         if not 0 <= self.kpt_loss_fine_weight <= 1:
             raise ValueError(f"kpt_loss_fine_weight: expected a number in [0, 1], got {self.kpt_loss_fine_weight}")
+        if self.cache not in CACHES:
+            raise ValueError(f"cache: expected one of {', '.join(CACHES)}, got {self.cache!r}")
         if self.workers < -1:
             raise ValueError(f"workers: expected -1 (auto), 0 (load in the training process) or a count, "
                              f"got {self.workers}")
@@ -311,12 +315,73 @@ def read_sample(ts: TrainSet, rec: ImageRecord):
     return Sample(image=cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB), cls=cls, boxes_xyxy=boxes, kpts=kpts, masks=masks)
 
 
+CACHES = ("auto", "ram", "off")
+CACHE_SHARE_OF_AVAILABLE = 0.25  # cache "auto": at most this share of the memory available at start
+
+
+def cache_bytes(ts: TrainSet) -> int:
+    """Bytes the RAM cache of a training set takes: each RGB image and its instance masks, bit-packed."""
+    return sum(r.height * r.width * 3 + len(r.anns) * r.height * ((r.width + 7) // 8) for r in ts.images)
+
+
+def available_memory_bytes() -> int | None:
+    """MemAvailable of /proc/meminfo (Linux), or None where it cannot be read."""
+    try:
+        with open("/proc/meminfo") as fh:
+            for line in fh:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except (OSError, ValueError, IndexError):
+        pass
+    return None
+
+
+def use_cache(mode: str, ts: TrainSet) -> bool:
+    """Whether training keeps its decoded samples in RAM: "ram" always, "off" never, "auto" when
+    they take at most CACHE_SHARE_OF_AVAILABLE of the memory available now (never where that is unknown)."""
+    if mode != "auto":
+        return mode == "ram"
+    avail = available_memory_bytes()
+    return avail is not None and cache_bytes(ts) <= CACHE_SHARE_OF_AVAILABLE * avail
+
+
+class _SampleCache:
+    """Decoded training samples kept in memory (read_sample's work: PNG decode, colour conversion,
+    RLE decode into (N,H,W) masks; without it a 2-core CPU trained at 320 with 0.56x the images/s),
+    masks bit-packed: every sample read is fresh arrays, equal to read_sample's."""
+
+    def __init__(self, ts: TrainSet):
+        self.ts = ts
+        self.entries: dict[int, tuple] = {}
+
+    def fill(self) -> None:
+        for idx in range(len(self.ts.images)):
+            self.get(idx)
+
+    def get(self, idx: int):
+        from binpick_cli.models.samples import Sample
+
+        e = self.entries.get(idx)
+        if e is None:
+            s = read_sample(self.ts, self.ts.images[idx])
+            e = self.entries[idx] = (s.image, s.cls, s.boxes_xyxy, s.kpts,
+                                     np.packbits(s.masks.astype(bool), axis=-1), s.masks.shape[-1])
+        image, cls, boxes, kpts, packed, width = e
+        return Sample(image=image.copy(), cls=cls.copy(), boxes_xyxy=boxes.copy(), kpts=kpts.copy(),
+                      masks=np.unpackbits(packed, axis=-1, count=width))
+
+
 class _TorchData:
     """Map-style dataset over keys (epoch, position, index): the key seeds the augmentation."""
 
-    def __init__(self, ts: TrainSet, size: int, seed: int, augment, train: bool, view_size: int = 0):
+    def __init__(self, ts: TrainSet, size: int, seed: int, augment, train: bool, view_size: int = 0,
+                 cache: _SampleCache | None = None):
         self.ts, self.size, self.seed, self.augment, self.train = ts, size, seed, augment, train
         self.view_size = view_size
+        self.cache = cache
+
+    def _read(self, idx: int):
+        return self.cache.get(idx) if self.cache is not None else read_sample(self.ts, self.ts.images[idx])
 
     def __len__(self) -> int:
         return len(self.ts.images)
@@ -330,23 +395,53 @@ class _TorchData:
         rng = np.random.default_rng([self.seed, epoch, pos, 7])
         if self.augment.mosaic and rng.random() < self.augment.mosaic:
             others = rng.integers(0, len(self.ts.images), 3)
-            base = samples.mosaic4([read_sample(self.ts, self.ts.images[i]) for i in (idx, *others)],
-                                   max(self.size, self.view_size))
+            base = samples.mosaic4([self._read(int(i)) for i in (idx, *others)], max(self.size, self.view_size))
         else:
-            base = read_sample(self.ts, self.ts.images[idx])
+            base = self._read(idx)
         return samples.prepare(base, self.size, rng, self.augment, self.ts.flip_index, self.view_size)
 
 
 def loader_workers(workers: int, device_type: str, world: int = 1) -> int:
     """Data-loader processes for `workers` (-1: auto). Auto is 0 on the CPU: the network's threads
     already use every core, and a loader process beside them slowed each step more than loading in
-    the training process costs (2 cores: about 15 % fewer images/s with one). With an accelerator,
+    the training process costs (2 cores: about 27 % fewer images/s with one). With an accelerator,
     one per free core up to 8, shared among the ranks."""
     if workers >= 0:
         return workers
     if device_type == "cpu":
         return 0
     return max(1, min(8, (os.cpu_count() or 1) // max(world, 1) - 1))
+
+
+def autocast_dtype(amp: bool, device_type: str):
+    """The torch dtype training autocasts the network to, or None (float32): float16 on CUDA;
+    bfloat16 on a CPU that computes it natively (AVX512-BF16 or AMX-BF16: the n model's forward +
+    backward at 320 ran about 1.7x as fast as in float32 on a 2-core AVX512-BF16 CPU; elsewhere
+    oneDNN emulates bfloat16, slower than float32); None without amp or on other devices."""
+    import torch
+
+    if not amp:
+        return None
+    if device_type == "cuda":
+        return torch.float16
+    if device_type == "cpu":
+        caps = torch.cpu.get_capabilities() if hasattr(torch.cpu, "get_capabilities") else {}
+        if caps.get("avx512_bf16") or caps.get("amx_bf16"):
+            return torch.bfloat16
+    return None
+
+
+def _to_float32(out):
+    """The network's outputs (tensors in dicts, lists, tuples) as float32."""
+    import torch
+
+    if isinstance(out, torch.Tensor):
+        return out.float()
+    if isinstance(out, dict):
+        return {k: _to_float32(v) for k, v in out.items()}
+    if isinstance(out, (list, tuple)):
+        return type(out)(_to_float32(v) for v in out)
+    return out
 
 
 def _collate(batch):
@@ -595,9 +690,22 @@ def compute(train_set: TrainSet, val_set: TrainSet | None, p: Params, work_dir: 
     net = model
     if world > 1:
         net = torch.nn.parallel.DistributedDataParallel(model, device_ids=[dev.index] if dev.type == "cuda" else None)
-    use_amp = p.amp and dev.type == "cuda"
-    scaler = torch.amp.GradScaler("cuda", enabled=use_amp)
-    data = _TorchData(train_set, p.input_size, seed, p.augment(), train=True, view_size=p.infer_size)
+    amp_dtype = autocast_dtype(p.amp, dev.type)
+    use_scaler = amp_dtype is torch.float16  # bfloat16 has float32's range: nothing to scale
+    scaler = torch.amp.GradScaler("cuda", enabled=use_scaler)
+    if amp_dtype is not None and not rank:
+        log(f"mixed precision: {str(amp_dtype).removeprefix('torch.')} autocast on {dev.type}")
+    cache = None
+    if use_cache(p.cache, train_set):
+        # filled before the loop, so loader processes inherit it (copy-on-write) instead of each
+        # filling its own copy every epoch
+        t_fill = time.perf_counter()
+        cache = _SampleCache(train_set)
+        cache.fill()
+        if not rank:
+            log(f"cached {len(train_set.images)} decoded training samples in RAM "
+                f"({cache_bytes(train_set) / 2 ** 30:.2f} GiB, {time.perf_counter() - t_fill:.0f} s)")
+    data = _TorchData(train_set, p.input_size, seed, p.augment(), train=True, view_size=p.infer_size, cache=cache)
     n_workers = loader_workers(p.workers, dev.type, world)
     n = len(train_set.images)
     per_rank_bs = max(p.batch_size // world, 1)
@@ -658,9 +766,13 @@ def compute(train_set: TrainSet, val_set: TrainSet | None, p: Params, work_dir: 
                 g["lr"] = lr_b if g.get("kind") == "bias" else lr_w
             imgs = imgs.to(dev, non_blocking=True)
             targets = {k: v.to(dev) for k, v in targets.items()}
-            with torch.autocast(device_type=dev.type, dtype=torch.float16, enabled=use_amp):
+            with torch.autocast(device_type=dev.type, dtype=amp_dtype or torch.float32, enabled=amp_dtype is not None):
                 out = net(imgs)
-                loss, parts = criterion(out, targets)
+                if amp_dtype is not torch.bfloat16:
+                    loss, parts = criterion(out, targets)
+            if amp_dtype is torch.bfloat16:
+                # the network in bfloat16, the loss (assigner, IoUs, DFL, OKS) in float32
+                loss, parts = criterion(_to_float32(out), targets)
             where = f"at epoch {epoch + 1}, step {bi + 1}"
             if not torch.isfinite(loss):
                 fail(f"loss became {float(loss.detach())} {where} "
@@ -669,7 +781,7 @@ def compute(train_set: TrainSet, val_set: TrainSet | None, p: Params, work_dir: 
             scaler.scale(loss).backward()
             scaler.unscale_(optimizer)
             grad_norm = torch.nn.utils.clip_grad_norm_(model.parameters(), p.grad_clip_norm)
-            if not use_amp and not torch.isfinite(grad_norm):
+            if not use_scaler and not torch.isfinite(grad_norm):
                 # (with AMP the scaler skips such steps and lowers its scale instead)
                 fail(f"gradients became {float(grad_norm)} {where}")
             scaler.step(optimizer)
@@ -753,7 +865,7 @@ def compute(train_set: TrainSet, val_set: TrainSet | None, p: Params, work_dir: 
 STOP_REASONS = ("epochs", "max_steps", "max_time", "loss_threshold", "patience")
 
 
-RESUME_FREE = ("workers", "max_time_s")  # change no step's result: a resumed run may set them anew
+RESUME_FREE = ("workers", "max_time_s", "cache")  # change no step's result: a resumed run may set them anew
 
 
 def _resume_key(p: Params | dict) -> dict:
@@ -863,9 +975,11 @@ def run(dataset: str | Path, out: str | Path, params: Params, seed: int = 0, dev
         result = compute(ts, vs, params, work, seed=seed, device=device, resume=state, progress=progress, log=log)
         plot_history(result.history, work / "results.png")
         inputs = [train_dir] + ([val_dir] if val_dir else [])
-        meta = make_meta(STAGE, {k: v for k, v in params_mod.to_dict(params).items() if k != "workers"}, seed,
-                         inputs, extra={"stop_reason": result.stop_reason, "epochs_done": result.epochs_done,
-                                        "best_epoch": result.best_epoch, "world_size": world_size()})
+        # loader processes and the sample cache change no result: not part of the provenance
+        resolved = {k: v for k, v in params_mod.to_dict(params).items() if k not in ("workers", "cache")}
+        meta = make_meta(STAGE, resolved, seed, inputs,
+                         extra={"stop_reason": result.stop_reason, "epochs_done": result.epochs_done,
+                                "best_epoch": result.best_epoch, "world_size": world_size()})
         write_json(work / "meta.json", meta)
         for name in ("last.pt", "best.pt", "results.csv", "results.png", "meta.json"):
             shutil.move(str(work / name), final / name)
