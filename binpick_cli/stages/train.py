@@ -865,7 +865,8 @@ def compute(train_set: TrainSet, val_set: TrainSet | None, p: Params, work_dir: 
 STOP_REASONS = ("epochs", "max_steps", "max_time", "loss_threshold", "patience")
 
 
-RESUME_FREE = ("workers", "max_time_s", "cache")  # change no step's result: a resumed run may set them anew
+RESULT_FREE = ("workers", "cache")  # execution details: no result depends on them (not in meta.json)
+RESUME_FREE = (*RESULT_FREE, "max_time_s")  # change no step's result: a resumed run may set them anew
 
 
 def _resume_key(p: Params | dict) -> dict:
@@ -975,8 +976,7 @@ def run(dataset: str | Path, out: str | Path, params: Params, seed: int = 0, dev
         result = compute(ts, vs, params, work, seed=seed, device=device, resume=state, progress=progress, log=log)
         plot_history(result.history, work / "results.png")
         inputs = [train_dir] + ([val_dir] if val_dir else [])
-        # loader processes and the sample cache change no result: not part of the provenance
-        resolved = {k: v for k, v in params_mod.to_dict(params).items() if k not in ("workers", "cache")}
+        resolved = {k: v for k, v in params_mod.to_dict(params).items() if k not in RESULT_FREE}
         meta = make_meta(STAGE, resolved, seed, inputs,
                          extra={"stop_reason": result.stop_reason, "epochs_done": result.epochs_done,
                                 "best_epoch": result.best_epoch, "world_size": world_size()})
