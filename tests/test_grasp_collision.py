@@ -300,8 +300,11 @@ def _reference_check_parallel(scene, gripper, T_cam_from_surface, target, p):
                           np.array([*(corners.max(axis=0)[:2] + grow), p.tip_margin_m + p.clearance_ref_m]))
     own = own_of(pts, labels, depth)
     others = ~own
-    hit = _first_hit([s.inflated(m, p.tip_margin_m) for s in swept], pts[others], labels[others], scene, grasp_z_lo,
-                     p.min_collision_points)
+    # a finger out of view is checked against nothing: that verdict comes before any collision
+    hit = _out_of_view(scene, T_grasp, prims[:2])
+    if hit is None:
+        hit = _first_hit([s.inflated(m, p.tip_margin_m) for s in swept], pts[others], labels[others], scene,
+                         grasp_z_lo, p.min_collision_points)
     if hit is None and own.any():
         hit = _first_hit(swept, pts[own], labels[own], scene, grasp_z_lo, p.min_collision_points)
     if hit is None and target is not None:
@@ -311,8 +314,6 @@ def _reference_check_parallel(scene, gripper, T_cam_from_surface, target, p):
             k = int(np.flatnonzero(between)[0])
             hit = {"part": "closing_region", "with": scene.label_name(int(labels[k])), "phase": "grasp",
                    "point_grasp_m": [float(v) for v in pts[k]]}
-    if hit is None:
-        hit = _out_of_view(scene, T_grasp, prims[:2])
     res = collision.CheckResult(hit is None, None if hit is None else hit.pop("reason", "collision"), hit or {}, T_grasp,
                       collision.pregrasp(T_grasp, p.pre_grasp_distance_m), width, opening)
     res.surface_point_cam = T_grasp[:3, 3] - T_grasp[:3, 2] * depth
@@ -347,6 +348,26 @@ def test_a_finger_beyond_the_image_is_out_of_view(closing, part):
     assert (res.ok, res.reason, res.detail) == (False, "out_of_view", {"part": part})
     wide = GraspScene(sc.points_cam, sc.labels, sc.vertical_cam, K=K, image_shape=(480, 640))
     assert collision.check_parallel(wide, JAW, T, 1, P).ok
+
+def test_out_of_view_comes_before_collision():
+    """A part floating above the box meets the palm at the grasp: a collision where the camera
+    sees both fingers; with one finger beyond the image the check stops at out_of_view (that
+    finger is checked against nothing, so no collision test can clear the grasp), for the jaws as
+    for the cup."""
+    K = np.array([[600.0, 0.0, 320.0], [0.0, 600.0, 240.0], [0.0, 0.0, 1.0]])
+    sc = box_scene(extra=[(grid(-0.01, 0.01, -0.01, 0.01, 0.70), 2)])
+    T = frame([0.0, 0.0, 0.77])
+    views = {w: GraspScene(sc.points_cam, sc.labels, sc.vertical_cam, K=K, image_shape=(480, w)) for w in (320, 640)}
+    seen = collision.check_parallel(views[640], JAW, T, 1, P)
+    assert (seen.reason, seen.detail["part"], seen.detail["with"], seen.detail["phase"]) == \
+        ("collision", "palm", "instance 1", "grasp")
+    cut = collision.check_parallel(views[320], JAW, T, 1, P)
+    assert (cut.reason, cut.detail) == ("out_of_view", {"part": "finger_2"})
+    cup_seen = collision.check_suction(views[640], CUP, T, CUP.seal_tolerance_m, P, 1)
+    assert (cup_seen.reason, cup_seen.detail["part"], cup_seen.detail["with"]) == ("collision", "cup", "instance 1")
+    cup_cut = collision.check_suction(views[320], CUP, T, CUP.seal_tolerance_m, P, 1)
+    assert (cup_cut.reason, cup_cut.detail) == ("out_of_view", {"part": "cup"})
+
 
 
 def _out_of_view(scene, T, prims):
@@ -399,8 +420,10 @@ def _reference_check_suction(scene, gripper, T_cam_from_contact, seal_tolerance_
                           np.array([reach, reach, seal_tolerance_m + m + p.clearance_ref_m]))
     own = labels == target if target is not None else np.zeros(len(pts), bool)
     swept_others = [pr.swept(p.pre_grasp_distance_m) for pr in (others_cup, body)]
-    hit = _first_hit([s.inflated(m) for s in swept_others], pts[~own], labels[~own], scene, grasp_z_lo,
-                     p.min_collision_points)
+    hit = _out_of_view(scene, T_cam_from_contact, [cup])  # first, as for the jaws
+    if hit is None:
+        hit = _first_hit([s.inflated(m) for s in swept_others], pts[~own], labels[~own], scene, grasp_z_lo,
+                         p.min_collision_points)
     if hit is None and own.any():
         swept_own = [pr.swept(p.pre_grasp_distance_m) for pr in (own_cup, body)]
         hit = _first_hit(swept_own, pts[own], labels[own], scene, grasp_z_lo, p.min_collision_points)
@@ -412,8 +435,6 @@ def _reference_check_suction(scene, gripper, T_cam_from_contact, seal_tolerance_
             k = int(np.flatnonzero(under)[0])
             hit = {"part": "cup_lip", "with": scene.label_name(int(labels[k])), "phase": "grasp",
                    "point_grasp_m": [float(v) for v in pts[k]]}
-    if hit is None:
-        hit = _out_of_view(scene, T_cam_from_contact, [cup])
     res = collision.CheckResult(hit is None, None if hit is None else hit.pop("reason", "collision"), hit or {},
                       T_cam_from_contact.copy(), collision.pregrasp(T_cam_from_contact, p.pre_grasp_distance_m))
     res.surface_point_cam = T_cam_from_contact[:3, 3].copy()

@@ -12,7 +12,9 @@ is the box extended along -z). Every point of another label inside a part inflat
 to whatever the part lies on) is a collision; the target's own points are tested against the
 un-inflated fingers, since the jaws are meant to touch it. Depth sensors scatter single points by
 millimetres, so a part collides only when at least `min_collision_points` points are inside it,
-and the free depth under a finger is the `min_collision_points`-th shallowest point's.
+and the free depth under a finger is the `min_collision_points`-th shallowest point's. A finger (or the
+cup) that the camera would not see at the grasp is `out_of_view` before any collision test: there
+the depth shows nothing, so no test could clear it.
 
 `check_parallel_many` / `check_suction_many` check a batch of candidates in one compiled call,
 its candidates on every core (each writes only its own outputs: the results are those of one
@@ -298,7 +300,10 @@ def _jaw_pass2(grid, labels, T, target, g, c, opening, depth, x_lo_c, x_hi_c, wa
     between, first = 0, -1
     k = 0
     obj_at = np.empty(n if want_obj else 0, np.int64)
-    clear2 = np.inf
+    # the others beside the jaws and along the approach (z <= 0): their clearance is measured only
+    # once no test failed (most candidates that reach this pass collide)
+    near_at = np.empty(n, np.int64)
+    n_near = 0
     for i in range(n):
         x, y, z = q[i, 0], q[i, 1], q[i, 2]
         lab = labels[idx[i]]
@@ -328,11 +333,9 @@ def _jaw_pass2(grid, labels, T, target, g, c, opening, depth, x_lo_c, x_hi_c, wa
                 e = best[j]
                 if e < 0 or z < q[e, 2] or (z == q[e, 2] and idx[i] < idx[e]):
                     best[j] = i
-            if not own and z <= 0.0:
-                dx = max(max(box[bx, 0, 0] - x, x - box[bx, 1, 0]), 0.0)
-                dy = max(max(box[bx, 0, 1] - y, y - box[bx, 1, 1]), 0.0)
-                dz = max(max(box[bx, 0, 2] - z, z - box[bx, 1, 2]), 0.0)
-                clear2 = min(clear2, dx * dx + dy * dy + dz * dz)
+        if not own and z <= 0.0:
+            near_at[n_near] = i
+            n_near += 1
     obj = np.empty((k if want_obj else 0, 3))
     if want_obj:
         obj_at = obj_at[:k][np.argsort(idx[obj_at[:k]])]  # in scene order
@@ -344,6 +347,14 @@ def _jaw_pass2(grid, labels, T, target, g, c, opening, depth, x_lo_c, x_hi_c, wa
             return (_HIT, j % 3, labels[idx[e]], q[e, 2] < z_lo[j % 3], q[e].copy(), np.inf, k, obj)
     if target != _NO_TARGET and between >= int(c[6]):
         return (_HIT, 3, labels[idx[first]], False, q[first].copy(), np.inf, k, obj)
+    clear2 = np.inf
+    for i in near_at[:n_near]:
+        x, y, z = q[i, 0], q[i, 1], q[i, 2]
+        for bx in range(3):
+            dx = max(max(box[bx, 0, 0] - x, x - box[bx, 1, 0]), 0.0)
+            dy = max(max(box[bx, 0, 1] - y, y - box[bx, 1, 1]), 0.0)
+            dz = max(max(box[bx, 0, 2] - z, z - box[bx, 1, 2]), 0.0)
+            clear2 = min(clear2, dx * dx + dy * dy + dz * dz)
     # sqrt is monotonic (and correctly rounded): the smallest distance is the root of the smallest square
     return (_OK, -1, 0, False, np.zeros(3), np.sqrt(clear2), k, obj)
 
@@ -385,8 +396,8 @@ def _verdict_arrays(n):  # pragma: no cover - compiled
 
 @numba.njit(cache=True, parallel=True)
 def _jaw_many(grid, labels, Ts, target, g, c, own_grid, K, hw):  # pragma: no cover - compiled
-    """Both passes of check_parallel for each surface frame Ts[i] (n,4,4), and the fingers'
-    in-view test (the frames on every core). Returns (verdict (n,), part (n,), label (n,),
+    """Pass 1 of check_parallel for each surface frame Ts[i] (n,4,4), then for those it passes
+    the fingers' in-view test at the executed grasp and pass 2 (the frames on every core). Returns (verdict (n,), part (n,), label (n,),
     approach (n,), values (n,8): width, opening, centre_x, depth, clearance, the part's points
     between the fingers at the grasp (their count), the measured extremes x_lo, x_hi relative to
     centre_x; point (n,3); T_cam_from_grasp (n,4,4))."""
@@ -408,18 +419,21 @@ def _jaw_many(grid, labels, Ts, target, g, c, own_grid, K, hw):  # pragma: no co
         for r in range(3):
             G[r, 3] = T[r, 3] + (T[r, 0] * cx + T[r, 1] * 0.0 + T[r, 2] * depth)
         Tg[i] = G
+        # a finger the camera does not see is checked against nothing: no collision test can clear
+        # it (and the test is the most costly part: it goes first)
+        h = opening / 2
+        if not _box_in_view(G, np.array([-h - t, -w, -L]), np.array([-h, w, 0.0]), K, hw):
+            verdict[i], part[i] = _OUT_OF_VIEW, 0
+            continue
+        if not _box_in_view(G, np.array([h, -w, -L]), np.array([h + t, w, 0.0]), K, hw):
+            verdict[i], part[i] = _OUT_OF_VIEW, 1
+            continue
         v, pt, lab, appr, p3, clear, k, _ = _jaw_pass2(grid, labels, G, target, g, c, opening, depth, x_lo - cx,
                                                        x_hi - cx, False)
         vals[i, 5] = k
         if v == _HIT:
             verdict[i], part[i], label[i], approach[i] = _HIT, pt, lab, appr
             point[i] = p3
-            continue
-        h = opening / 2
-        if not _box_in_view(G, np.array([-h - t, -w, -L]), np.array([-h, w, 0.0]), K, hw):
-            verdict[i], part[i] = _OUT_OF_VIEW, 0
-        elif not _box_in_view(G, np.array([h, -w, -L]), np.array([h + t, w, 0.0]), K, hw):
-            verdict[i], part[i] = _OUT_OF_VIEW, 1
         elif k == 0:
             verdict[i] = _EMPTY_AT_GRASP
         else:
@@ -591,20 +605,22 @@ def _cup_check(grid, labels, T, target, g, c):  # pragma: no cover - compiled
 
 @numba.njit(cache=True, parallel=True)
 def _cup_many(grid, labels, Ts, target, g, c, K, hw):  # pragma: no cover - compiled
-    """_cup_check at each contact frame Ts[i] (n,4,4), then the cup's in-view test for those
-    that pass (verdict 2: out of view). Returns (verdict, part, label, approach, point (n,3),
+    """The cup's in-view test at each contact frame Ts[i] (n,4,4) (verdict 2: out of view), then
+    _cup_check for those in view. Returns (verdict, part, label, approach, point (n,3),
     clearance), each over the n frames (the frames on every core)."""
     n = Ts.shape[0]
     verdict, part, label, approach, point = _verdict_arrays(n)
     clearance = np.full(n, np.inf)
     r, h = g[0], g[1]
     for i in numba.prange(n):
+        # the cup out of view is checked against nothing (see _jaw_many): that test goes first
+        if not _box_in_view(Ts[i], np.array([-r, -r, -h]), np.array([r, r, 0.0]), K, hw):
+            verdict[i], part[i] = 2, 0
+            continue
         v, pt, lab, appr, p3, clear = _cup_check(grid, labels, Ts[i], target, g, c)
         if v:
             verdict[i], part[i], label[i], approach[i] = 1, pt, lab, appr
             point[i] = p3
-        elif not _box_in_view(Ts[i], np.array([-r, -r, -h]), np.array([r, r, 0.0]), K, hw):
-            verdict[i], part[i] = 2, 0
         else:
             clearance[i] = clear
     return verdict, part, label, approach, point, clearance

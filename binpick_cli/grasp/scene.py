@@ -224,23 +224,19 @@ def _crop_cells(grid, T, lo, hi, ascending):  # pragma: no cover - compiled
                         near = False
                 if not near:
                     continue
+                # without branches: every point is written at n and kept by advancing n (about
+                # half the points of a cell fail a test, in no pattern a branch predictor learns)
                 for m in range(s0, s1):
                     d0, d1, d2 = by_cell[m, 0] - tx, by_cell[m, 1] - ty, by_cell[m, 2] - tz
-                    v = d0 * r02 + d1 * r12 + d2 * r22  # z first: a crop's depth range drops the most
-                    if v < lo2 or v > hi2:
-                        continue
-                    v = d0 * r00 + d1 * r10 + d2 * r20
-                    if v < lo0 or v > hi0:
-                        continue
-                    v = d0 * r01 + d1 * r11 + d2 * r21
-                    if v < lo1 or v > hi1:
-                        continue
+                    vx = d0 * r00 + d1 * r10 + d2 * r20
+                    vy = d0 * r01 + d1 * r11 + d2 * r21
+                    vz = d0 * r02 + d1 * r12 + d2 * r22
                     idx[n] = order[m]
                     if not ascending:
-                        qc[n, 0] = d0 * r00 + d1 * r10 + d2 * r20
-                        qc[n, 1] = v
-                        qc[n, 2] = d0 * r02 + d1 * r12 + d2 * r22
-                    n += 1
+                        qc[n, 0] = vx
+                        qc[n, 1] = vy
+                        qc[n, 2] = vz
+                    n += (vx >= lo0) & (vx <= hi0) & (vy >= lo1) & (vy <= hi1) & (vz >= lo2) & (vz <= hi2)
     if not ascending:
         return idx[:n].copy(), qc[:n].copy()
     idx = np.sort(idx[:n])

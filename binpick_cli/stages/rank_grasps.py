@@ -566,6 +566,14 @@ def _plain(v: Any) -> Any:
         return v if math.isfinite(v) else None
     if t is str or t is int or v is None:
         return v
+    if t is dict:  # a detail: its plain numbers and names without a call each
+        out = {}
+        for k, x in v.items():
+            tx = type(x)
+            out[k] = x if (tx is float and math.isfinite(x)) or tx is str or tx is int else _plain(x)
+        return out
+    if t is list:
+        return [x if type(x) is float and math.isfinite(x) else _plain(x) for x in v]
     if isinstance(v, np.ndarray):
         return v.tolist()
     if isinstance(v, (np.floating, float)):
@@ -597,9 +605,17 @@ def _grasp_doc(c: Candidate, fr: FrameInput, rank_: int, pre_m: float) -> dict:
     return doc
 
 
-def _rejected_doc(c: Candidate, fr: FrameInput) -> dict:
+def _rejected_doc(c: Candidate, fr: FrameInput, instance_docs: dict[int | None, dict | None] | None = None) -> dict:
+    """instance_docs: _instance_doc by index, filled as met (one frame's rejected candidates then
+    share each instance's record, read-only)."""
+    if instance_docs is None:
+        inst = _instance_doc(fr, c.instance)
+    elif c.instance in instance_docs:
+        inst = instance_docs[c.instance]
+    else:
+        inst = instance_docs[c.instance] = _instance_doc(fr, c.instance)
     doc = {"family": c.family, "gripper": c.gripper, "reason": c.rejected, "detail": _plain(c.detail),
-           "instance": _instance_doc(fr, c.instance)}
+           "instance": inst}
     if c.sub_scores:
         doc["sub_scores"] = {k: float(v) for k, v in c.sub_scores.items()}
         doc["score"] = float(c.score)
@@ -642,11 +658,12 @@ def compute_frame(fr: FrameInput, gripper, p: Any, seed: int = 0) -> tuple[dict,
     pre = group(p, "check_").pre_grasp_distance_m
     rejected = [c for c in cands if c.rejected is not None]
     kept = rejected if p.max_rejected < 0 else rejected[:p.max_rejected]
+    instance_docs: dict[int | None, dict | None] = {}
     counts = {f: {"candidates": sum(c.family == f for c in cands), "rejected": sum(c.family == f for c in rejected)}
               for f in p.families}
     im = {"image_id": fr.image["id"], "file_name": fr.image["file_name"],
           "grasps": [_grasp_doc(c, fr, i + 1, pre) for i, c in enumerate(ranked)],
-          "rejected": [_rejected_doc(c, fr) for c in kept], "counts": counts}
+          "rejected": [_rejected_doc(c, fr, instance_docs) for c in kept], "counts": counts}
     if fr.T_base_from_cam is not None:
         im["T_base_from_cam"] = fr.T_base_from_cam.tolist()
     return im, ranked
