@@ -762,9 +762,11 @@ def _sector(x, y, sectors, bounds):  # pragma: no cover - compiled
         return sectors // 2  # atan2(0, 0) = 0: half a turn from the sectors' start
     # atan2(y, x) + π is the angle of (-x, -y) from +x
     a = _pseudo_angle(-x, -y)
+    # the bounds ascend: the sector is how many of them a reaches (counted without branches, which
+    # a point's angle would mispredict)
     s = 0
-    while s < sectors - 1 and a >= bounds[s]:
-        s += 1
+    for b in range(sectors - 1):
+        s += a >= bounds[b]
     return s
 
 
