@@ -397,8 +397,8 @@ def _verdict_arrays(n):  # pragma: no cover - compiled
 @numba.njit(cache=True, parallel=True)
 def _jaw_many(grid, labels, Ts, target, g, c, own_grid, K, hw):  # pragma: no cover - compiled
     """Pass 1 of check_parallel for each surface frame Ts[i] (n,4,4), then for those it passes
-    the fingers' in-view test at the executed grasp and pass 2 (the frames on every core). Returns (verdict (n,), part (n,), label (n,),
-    approach (n,), values (n,8): width, opening, centre_x, depth, clearance, the part's points
+    the fingers' in-view test at the executed grasp and pass 2 (the frames on every core).
+    Returns (verdict (n,), part (n,), label (n,), approach (n,), values (n,8): width, opening, centre_x, depth, clearance, the part's points
     between the fingers at the grasp (their count), the measured extremes x_lo, x_hi relative to
     centre_x; point (n,3); T_cam_from_grasp (n,4,4))."""
     n = Ts.shape[0]
