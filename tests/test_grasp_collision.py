@@ -349,6 +349,7 @@ def test_a_finger_beyond_the_image_is_out_of_view(closing, part):
     wide = GraspScene(sc.points_cam, sc.labels, sc.vertical_cam, K=K, image_shape=(480, 640))
     assert collision.check_parallel(wide, JAW, T, 1, P).ok
 
+
 def test_out_of_view_comes_before_collision():
     """A part floating above the box meets the palm at the grasp: a collision where the camera
     sees both fingers; with one finger beyond the image the check stops at out_of_view (that
@@ -367,7 +368,6 @@ def test_out_of_view_comes_before_collision():
     assert (cup_seen.reason, cup_seen.detail["part"], cup_seen.detail["with"]) == ("collision", "cup", "instance 1")
     cup_cut = collision.check_suction(views[320], CUP, T, CUP.seal_tolerance_m, P, 1)
     assert (cup_cut.reason, cup_cut.detail) == ("out_of_view", {"part": "cup"})
-
 
 
 def _out_of_view(scene, T, prims):

@@ -398,9 +398,10 @@ def _verdict_arrays(n):  # pragma: no cover - compiled
 def _jaw_many(grid, labels, Ts, target, g, c, own_grid, K, hw):  # pragma: no cover - compiled
     """Pass 1 of check_parallel for each surface frame Ts[i] (n,4,4), then for those it passes
     the fingers' in-view test at the executed grasp and pass 2 (the frames on every core).
-    Returns (verdict (n,), part (n,), label (n,), approach (n,), values (n,8): width, opening, centre_x, depth, clearance, the part's points
-    between the fingers at the grasp (their count), the measured extremes x_lo, x_hi relative to
-    centre_x; point (n,3); T_cam_from_grasp (n,4,4))."""
+    Returns (verdict (n,), part (n,), label (n,), approach (n,), values (n,8): width, opening,
+    centre_x, depth, clearance, the part's points between the fingers at the grasp (their count;
+    0 where pass 2 did not run), the measured extremes x_lo, x_hi relative to centre_x; point
+    (n,3); T_cam_from_grasp (n,4,4))."""
     n = Ts.shape[0]
     verdict, part, label, approach, point = _verdict_arrays(n)
     vals = np.zeros((n, 8))

@@ -658,7 +658,7 @@ def compute_frame(fr: FrameInput, gripper, p: Any, seed: int = 0) -> tuple[dict,
     pre = group(p, "check_").pre_grasp_distance_m
     rejected = [c for c in cands if c.rejected is not None]
     kept = rejected if p.max_rejected < 0 else rejected[:p.max_rejected]
-    instance_docs: dict[int | None, dict | None] = {}
+    instance_docs: dict[int | None, dict | None] = {}  # shared by the rejected records: never edit one in place
     counts = {f: {"candidates": sum(c.family == f for c in cands), "rejected": sum(c.family == f for c in rejected)}
               for f in p.families}
     im = {"image_id": fr.image["id"], "file_name": fr.image["file_name"],
