@@ -33,9 +33,11 @@ and verdicts without the scene, grasp frames and checks, since the issue names c
 for family surface only), and one forward pass of the default multi-task network (scale n, the dataset's 2
 classes / 4 keypoints, random weights, eval, torch.no_grad, batch 1, 3x320x320, torch's default
 thread count; rank-grasps' compiled kernels use numba's, as many as there are cores), median of
->= 20 timed passes after warm-up, measured before and after the
-families and pooled. The load average is recorded: under load torch's threads stall, and the
-ratios are not this machine's (a warning says so).
+--forward-repeats timed passes after warm-up, measured right before each family (and before the
+scene and Algorithm 2 timings), so each ratio is against the forward of the same minutes (this
+VM's speed drifts by tens of percent within a run); `forward_ms` pools them all. The load average
+is recorded: under load torch's threads stall, and the ratios are not this machine's (a warning
+says so).
 
 Goals (issue 6): success (collision-free and visible fraction >= 0.8) in >= 95 % of frames for
 families instance and surface; family instance <= 0.1x and family surface (500 candidates, with
@@ -388,15 +390,21 @@ def quality(ds: Path, poses_path: Path, judge_feasible: int) -> dict:
 
 
 # -- speed --------------------------------------------------------------------------------------------------
-def forward_samples(nc: int, k: int, repeats: int, warmup: int = 5) -> list[float]:
-    """ms per forward pass of the default multi-task network at 320 px, batch 1 (after warm-up)."""
+def forward_net(nc: int, k: int):
+    """The default multi-task network (random weights, seed 0, eval) the speed goals compare with."""
     import torch
 
     from binpick_cli.models.config import NetConfig
     from binpick_cli.models.net import MultiTaskNet
 
     torch.manual_seed(0)
-    net = MultiTaskNet(NetConfig(num_classes=nc, num_keypoints=k)).eval()
+    return MultiTaskNet(NetConfig(num_classes=nc, num_keypoints=k)).eval()
+
+
+def forward_samples(net, repeats: int, warmup: int = 5) -> list[float]:
+    """ms per forward pass of `net` (forward_net) at 320 px, batch 1 (after warm-up)."""
+    import torch
+
     x = torch.rand(1, 3, 320, 320)
     ts = []
     with torch.no_grad():
@@ -433,8 +441,17 @@ def speed(ds: Path, poses_path: Path, n_frames: int, repeats: int, fwd_repeats: 
     frames = list(rank_grasps.frame_inputs(coco, ds, coco_path, poses, poses_path, None, None, p0,
                                       bin_fmt.from_coco(coco, coco_path), f"{coco_path}: bin", None))[:n_frames]
     load_before = os.getloadavg()
-    fwd_before = forward_samples(nc, k, fwd_repeats)
-    print(f"forward 320 (before): median {statistics.median(fwd_before):.1f} ms", flush=True)
+    net = forward_net(nc, k)
+    fwd_all: list[float] = []
+
+    def forward_now() -> float:
+        """The forward's median ms now (pooled into fwd_all)."""
+        ts = forward_samples(net, fwd_repeats)
+        fwd_all.extend(ts)
+        return statistics.median(ts)
+
+    fwd_first = forward_now()
+    print(f"forward 320 (first): median {fwd_first:.1f} ms", flush=True)
     fams: dict = {}
     # the scene every family checks against (labels, de-projection, crop, voxels, bin points): built
     # once per frame whichever families run; reported so a family's own cost can be read apart
@@ -450,6 +467,7 @@ def speed(ds: Path, poses_path: Path, n_frames: int, repeats: int, fwd_repeats: 
         p = stage_params(gname, family, *sets)
         gripper = gripper_fmt.load(gname)
         rank_grasps.compute_frame(frames[0], gripper, p)  # warm-up
+        fwd_here = forward_now()
         per_frame, cands, kept = [], [], []
         for fr in frames:
             best, spent = float("inf"), 0.0
@@ -465,17 +483,15 @@ def speed(ds: Path, poses_path: Path, n_frames: int, repeats: int, fwd_repeats: 
             kept.append(len(ranked))
         fams[f"{gname}/{family}"] = {"median_ms": statistics.median(per_frame), "per_frame_ms": per_frame,
                                      "candidates": statistics.median(cands), "candidates_per_frame": cands,
-                                     "feasible_per_frame": kept}
+                                     "feasible_per_frame": kept, "forward_ms": fwd_here}
         print(f"{gname}/{family:9s} median {statistics.median(per_frame):8.1f} ms/frame  candidates "
-              f"{statistics.median(cands):.0f}", flush=True)
-    fwd_after = forward_samples(nc, k, fwd_repeats)
-    print(f"forward 320 (after):  median {statistics.median(fwd_after):.1f} ms", flush=True)
+              f"{statistics.median(cands):.0f}  (forward just before: {fwd_here:.1f} ms)", flush=True)
     load_after = os.getloadavg()
-    fwd = statistics.median(fwd_before + fwd_after)
+    fwd = statistics.median(fwd_all)
     for d in fams.values():
-        d["ratio_to_forward"] = d["median_ms"] / fwd
+        d["ratio_to_forward"] = d["median_ms"] / d["forward_ms"]
         d["median_ms_without_scene"] = d["median_ms"] - statistics.median(scene_ms)
-        d["ratio_to_forward_without_scene"] = d["median_ms_without_scene"] / fwd
+        d["ratio_to_forward_without_scene"] = d["median_ms_without_scene"] / d["forward_ms"]
     # torch's worker threads stall whenever another process holds a core: under load the forward
     # (and with it every ratio) is not this machine's figure
     warnings = []
@@ -483,20 +499,22 @@ def speed(ds: Path, poses_path: Path, n_frames: int, repeats: int, fwd_repeats: 
     if max(load_before[0], load_after[0]) > 0.75 * cores:
         warnings.append(f"load average {load_before[0]:.1f} / {load_after[0]:.1f} (before / after) on {cores} cores: "
                         f"other processes competed for the CPU; rerun on an idle machine")
-    mb, ma = statistics.median(fwd_before), statistics.median(fwd_after)
-    if max(mb, ma) > 1.5 * min(mb, ma):
-        warnings.append(f"forward before {mb:.1f} ms vs after {ma:.1f} ms: the machine's speed changed during the run")
+    here = [fwd_first] + [d["forward_ms"] for d in fams.values()]
+    if max(here) > 1.5 * min(here):
+        warnings.append(f"forward {min(here):.1f} to {max(here):.1f} ms across the run: the machine's speed changed "
+                        f"during it (each family's ratio is against the forward timed just before it)")
     for w in warnings:
         print(f"WARNING: {w}", flush=True)
-    return {"forward_ms": fwd, "forward_ms_before": mb, "forward_ms_after": ma,
-            "forward_ms_min": min(fwd_before + fwd_after), "forward_input": [1, 3, 320, 320],
+    return {"forward_ms": fwd, "forward_ms_first": fwd_first,
+            "forward_ms_per_family": {key: d["forward_ms"] for key, d in fams.items()},
+            "forward_ms_min": min(fwd_all), "forward_input": [1, 3, 320, 320],
             "load_average_1min_before_after": [load_before[0], load_after[0]], "warnings": warnings,
             "forward_net": {"scale": "n", "num_classes": nc, "num_keypoints": k, "weights": "random"},
             "torch_threads": torch.get_num_threads(), "numba_threads": numba.get_num_threads(),
             "numba_threading_layer": _threading_layer(), "frames": len(frames), "repeats_per_frame": repeats,
             "scene_build_ms": statistics.median(scene_ms),
             "instance_scoring": {"median_ms": statistics.median(scoring_ms), "per_frame_ms": scoring_ms,
-                                 "ratio_to_forward": statistics.median(scoring_ms) / fwd,
+                                 "ratio_to_forward": statistics.median(scoring_ms) / fwd_first,
                                  "what": "Algorithm 2 alone: every instance's eq. 2-4 scores and verdict, without "
                                          "the scene, the grasp frames and the collision checks"},
             "families": fams}
@@ -509,14 +527,14 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=SEED)
     ap.add_argument("--speed-frames", type=int, default=5, help="frames timed (0: all)")
     ap.add_argument("--repeats", type=int, default=3, help="timed runs per frame and family (best kept; fewer once a frame has taken 2 s)")
-    ap.add_argument("--forward-repeats", type=int, default=30, help="timed forward passes, before and after the families")
+    ap.add_argument("--forward-repeats", type=int, default=30, help="timed forward passes each time the forward is measured (first, and before each family)")
     ap.add_argument("--judge-feasible", type=int, default=0,
                     help="feasible grasps per frame judged besides the top one (0: all)")
     ap.add_argument("--skip-quality", action="store_true")
     ap.add_argument("--skip-speed", action="store_true")
     args = ap.parse_args()
     if args.forward_repeats < 10:
-        ap.error("--forward-repeats: expected >= 10 (>= 20 passes in all)")
+        ap.error("--forward-repeats: expected >= 10 (timed passes each time the forward is measured)")
     WORK.mkdir(parents=True, exist_ok=True)
     import torch
 
@@ -561,14 +579,15 @@ def main() -> None:
                   f"{d['success_rate']:6.3f} {fz['collision_free']:6d}/{fz['judged']:<6d}   {top}")
     if "speed" in result:
         s = result["speed"]
-        print(f"\nforward 320: {s['forward_ms']:.1f} ms   ({s['frames']} frames, {s['torch_threads']} torch threads, "
+        print(f"\nforward 320: {s['forward_ms']:.1f} ms pooled   ({s['frames']} frames, {s['torch_threads']} torch threads, "
               f"rank-grasps on {s['numba_threads']} numba threads ({s['numba_threading_layer']})); "
               f"scene build {s['scene_build_ms']:.1f} ms (in every family's time)")
         for key, d in s["families"].items():
-            print(f"{key:22s} {d['median_ms']:8.1f} ms  {d['ratio_to_forward']:6.2f}x forward  "
+            print(f"{key:22s} {d['median_ms']:8.1f} ms  {d['ratio_to_forward']:6.2f}x the forward of {d['forward_ms']:.1f} ms "
                   f"({d['ratio_to_forward_without_scene']:5.2f}x without the scene)  {d['candidates']:.0f} candidates")
         sc = s["instance_scoring"]
-        print(f"{'instance scores alone':22s} {sc['median_ms']:8.1f} ms  {sc['ratio_to_forward']:6.2f}x forward  "
+        print(f"{'instance scores alone':22s} {sc['median_ms']:8.1f} ms  {sc['ratio_to_forward']:6.2f}x the forward of "
+              f"{s['forward_ms_first']:.1f} ms "
               f"(Algorithm 2: eqs. 2-4 and the thresholds, no scene or checks)")
     print()
     for k, g in goals.items():
