@@ -605,17 +605,13 @@ def _grasp_doc(c: Candidate, fr: FrameInput, rank_: int, pre_m: float) -> dict:
     return doc
 
 
-def _rejected_doc(c: Candidate, fr: FrameInput, instance_docs: dict[int | None, dict | None] | None = None) -> dict:
+def _rejected_doc(c: Candidate, fr: FrameInput, instance_docs: dict[int | None, dict | None]) -> dict:
     """instance_docs: _instance_doc by index, filled as met (one frame's rejected candidates then
     share each instance's record, read-only)."""
-    if instance_docs is None:
-        inst = _instance_doc(fr, c.instance)
-    elif c.instance in instance_docs:
-        inst = instance_docs[c.instance]
-    else:
-        inst = instance_docs[c.instance] = _instance_doc(fr, c.instance)
+    if c.instance not in instance_docs:
+        instance_docs[c.instance] = _instance_doc(fr, c.instance)
     doc = {"family": c.family, "gripper": c.gripper, "reason": c.rejected, "detail": _plain(c.detail),
-           "instance": inst}
+           "instance": instance_docs[c.instance]}
     if c.sub_scores:
         doc["sub_scores"] = {k: float(v) for k, v in c.sub_scores.items()}
         doc["score"] = float(c.score)
