@@ -782,7 +782,7 @@ def compute(train_set: TrainSet, val_set: TrainSet | None, p: Params, work_dir: 
             scaler.unscale_(optimizer)
             grad_norm = torch.nn.utils.clip_grad_norm_(model.parameters(), p.grad_clip_norm)
             if not use_scaler and not torch.isfinite(grad_norm):
-                # (with AMP the scaler skips such steps and lowers its scale instead)
+                # (with float16 AMP the scaler skips such steps and lowers its scale instead; bfloat16 has no scaler)
                 fail(f"gradients became {float(grad_norm)} {where}")
             scaler.step(optimizer)
             scaler.update()
