@@ -7,7 +7,10 @@
    640x480 frames. Full infer uses the shipped checkpoint's predictions so the number of
    detections is realistic; each single-task variant post-processes the same detections with only
    the fields it has (masks or keypoints). Goal: multi-task <= 0.60x the sequential pair and
-   <= 1.15x seg-only. Parameters and GFLOPs of each variant.
+   <= 1.15x seg-only. Each ratio twice: the ratio of the medians, and (paired_ratios_*) the
+   median with the 10th / 90th percentiles of the ratios round by round (in a round each variant
+   runs once, back to back, so a pair shares the machine's speed of that moment). Parameters and
+   GFLOPs of each variant.
 2. Training throughput (images/s) at 320 on CPU: `train` on a rendered usb_pack dataset for a
    few short epochs (batch 16), the first excluded; with the defaults (data loading in the
    training process, decoded samples cached in RAM, bfloat16 autocast on a CPU with native
@@ -48,9 +51,10 @@ PAPER_TABLE1 = TABLE2_MULTI_TASK  # the multi-task row over both sides (paper 00
 GOALS = {"bbox": 0.97, "segm": 0.90, "keypoints": 0.95}
 
 
-def _interleaved_ms(fns: dict, repeats: int) -> dict:
+def _interleaved_ms(fns: dict, repeats: int, rounds: dict | None = None) -> dict:
     """Median ms of each fn, timed in rounds of one call each (this VM's speed drifts by tens of
-    per cent within a minute: timing one variant after another compares slow phases with fast)."""
+    per cent within a minute: timing one variant after another compares slow phases with fast).
+    rounds, when given, receives every fn's per-round ms (for paired ratios)."""
     for fn in fns.values():
         fn()  # warm-up
         fn()
@@ -60,7 +64,17 @@ def _interleaved_ms(fns: dict, repeats: int) -> dict:
             t0 = time.perf_counter()
             fn()
             ts[name].append(time.perf_counter() - t0)
+    if rounds is not None:
+        rounds.update({name: [1e3 * t for t in v] for name, v in ts.items()})
     return {name: 1e3 * statistics.median(v) for name, v in ts.items()}
+
+
+def paired_ratio(rounds: dict, num: str, den: str) -> dict:
+    """The ratio num / den of each round (the two timed back to back, so they share the machine's
+    state of that moment): median and the 10th / 90th percentiles over the rounds."""
+    r = np.array(rounds[num]) / np.array(rounds[den])
+    return {"median": round(float(np.median(r)), 3), "p10": round(float(np.percentile(r, 10)), 3),
+            "p90": round(float(np.percentile(r, 90)), 3), "rounds": len(r)}
 
 
 def variants(nc: int, k: int):
@@ -95,8 +109,9 @@ def latency(repeats: int, frames: list[np.ndarray], model_path: Path | None) -> 
         x = torch.from_numpy(np.stack([to_tensor_layout(letterbox(frames[0], size)[0])]))
         with torch.inference_mode():
             seg, pose = vs["seg_only"][1], vs["pose_only"][1]
+            fwd_rounds: dict = {}
             fwd = _interleaved_ms({**{name: (lambda e=exp: e(x)) for name, (_, exp) in vs.items()},
-                                   "sequential_seg_then_pose": lambda: (seg(x), pose(x))}, repeats)
+                                   "sequential_seg_then_pose": lambda: (seg(x), pose(x))}, repeats, fwd_rounds)
         # full infer: the same realistic detections for every variant (from the trained model where
         # shipped, else from the untrained multi-task net at a threshold that keeps ~20 per frame)
         if trained is not None and trained.input_size != size:
@@ -150,7 +165,8 @@ def latency(repeats: int, frames: list[np.ndarray], model_path: Path | None) -> 
                     vs["pose_only"][1](t)
                     post(pred, proto, lb2, conf, False, True)
             fns["sequential_seg_then_pose"] = seq
-            full = {name: v / len(per_frame) for name, v in _interleaved_ms(fns, max(repeats // 4, 3)).items()}
+            full_rounds: dict = {}
+            full = {name: v / len(per_frame) for name, v in _interleaved_ms(fns, repeats, full_rounds).items()}
         res[f"forward_ms_{size}"] = {n: round(v, 2) for n, v in fwd.items()}
         res[f"infer_ms_{size}"] = {n: round(v, 2) for n, v in full.items()}
         res[f"ratios_{size}"] = {
@@ -158,6 +174,12 @@ def latency(repeats: int, frames: list[np.ndarray], model_path: Path | None) -> 
             "forward_multitask_vs_seg_only": round(fwd["multitask"] / fwd["seg_only"], 3),
             "infer_multitask_vs_sequential": round(full["multitask"] / full["sequential_seg_then_pose"], 3),
             "infer_multitask_vs_seg_only": round(full["multitask"] / full["seg_only"], 3)}
+        # the same ratios round by round: the goal's verdict wants their spread, not only a ratio of medians
+        res[f"paired_ratios_{size}"] = {
+            "forward_multitask_vs_sequential": paired_ratio(fwd_rounds, "multitask", "sequential_seg_then_pose"),
+            "forward_multitask_vs_seg_only": paired_ratio(fwd_rounds, "multitask", "seg_only"),
+            "infer_multitask_vs_sequential": paired_ratio(full_rounds, "multitask", "sequential_seg_then_pose"),
+            "infer_multitask_vs_seg_only": paired_ratio(full_rounds, "multitask", "seg_only")}
         res[f"detections_per_frame_{size}"] = round(float(np.mean(n_det)), 1) if n_det else 0
         res[f"anchors_{size}"] = A
     res["detections_from"] = str(model_path) if trained is not None else "untrained net, top 20 scores"
@@ -290,6 +312,7 @@ def main() -> None:
     ap.add_argument("--accuracy-name", default="usb_pack")
     ap.add_argument("--skip-speed", action="store_true", help="only the accuracy part")
     ap.add_argument("--only-training", action="store_true", help="only the training-throughput part")
+    ap.add_argument("--only-latency", action="store_true", help="only the latency part (the training figures kept)")
     args = ap.parse_args()
 
     import torch
@@ -306,12 +329,14 @@ def main() -> None:
         try:
             ds = work / "ds"
             # train_steps batches an epoch for the throughput runs
-            render_dataset.run(ds, render_dataset.Params(num_images=max(args.frames, 16 * args.train_steps),
+            render_dataset.run(ds, render_dataset.Params(num_images=args.frames if args.only_latency else
+                                                         max(args.frames, 16 * args.train_steps),
                                                          preview_images=0), seed=5)
             frames = [infer_stage.read_image(p) for p in sorted((ds / "rgb").glob("*.png"))[:args.frames]]
             if not args.only_training:
                 res["latency"] = latency(args.repeats, frames, args.model)
-            res["training"] = throughput(ds)
+            if not args.only_latency:
+                res["training"] = throughput(ds)
         finally:
             shutil.rmtree(work, ignore_errors=True)
         res["goals"] = {"infer_multitask_vs_sequential": 0.60, "infer_multitask_vs_seg_only": 1.15}
