@@ -724,6 +724,31 @@ def test_batched_checks_equal_one_at_a_time():
     assert collision.check_parallel_many(sc, JAW, np.zeros((0, 4, 4)), 1, P) == []
 
 
+def test_batch_rejections_are_what_the_check_results_say():
+    """check_parallel_batch's rejection(i), which rank-grasps records without building a
+    CheckResult, is the reason, detail and width of check_parallel_many's result i; None exactly
+    for the feasible ones. Also for a scene without points (every candidate an empty grasp)."""
+    from binpick_cli.grasp.scene import GraspScene
+
+    rng = np.random.default_rng(11)
+    plain = _cluttered_scene(rng)
+    Ts = _top_down_frames(rng, 120)
+    empty = GraspScene(np.zeros((0, 3)), np.zeros(0, np.int32), np.array([0.0, 0.0, 1.0]))
+    reasons = set()
+    for sc, target in ((plain, 1), (plain, None), (_cut_by_the_image(plain, right_only=True), 1), (empty, 1)):
+        checks = collision.check_parallel_batch(sc, JAW, Ts, target, P)
+        results = collision.check_parallel_many(sc, JAW, Ts, target, P)
+        assert len(checks) == len(results) == len(Ts)
+        for i, res in enumerate(results):
+            rej = checks.rejection(i)
+            if res.ok:
+                assert rej is None
+            else:
+                assert rej == (res.reason, res.detail, res.width_m)
+                reasons.add(res.reason)
+    assert {"empty_grasp", "collision", "out_of_view"} <= reasons and len(reasons) >= 4
+
+
 def test_kernels_give_the_same_results_on_one_thread_as_on_every_core():
     """The prange kernels (jaw and cup checks, seals, normals) write only their own iteration's
     outputs: one numba thread and all of them give identical results."""

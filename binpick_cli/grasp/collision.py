@@ -19,6 +19,8 @@ the depth shows nothing, so no test could clear it.
 `check_parallel_many` / `check_suction_many` check a batch of candidates in one compiled call,
 its candidates on every core (each writes only its own outputs: the results are those of one
 call each, whatever the thread count); `check_parallel` / `check_suction` are a batch of one.
+`check_parallel_batch` is check_parallel_many's outcome read per candidate: a rejected one's
+reason and detail without a CheckResult.
 """
 
 from __future__ import annotations
@@ -483,60 +485,100 @@ def check_parallel_many(scene: GraspScene, gripper: ParallelJaw, Ts_cam_from_sur
     call (a candidate's own cost is a few microseconds, so the per-call overhead dominated).
     object_points_grasp is filled only with_points, for the feasible candidates (it costs pass 2
     again); otherwise it is None."""
+    checks = check_parallel_batch(scene, gripper, Ts_cam_from_surface, target, p, with_points)
+    return [checks.result(i) for i in range(len(checks))]
+
+
+class JawChecks:
+    """check_parallel_many's outcome for n surface frames, read per candidate: `rejection(i)` is
+    (reason, detail, width_m) for a rejected one (None: feasible), without the CheckResult that
+    `result(i)` builds (most candidates are rejected, and their caller wants only these)."""
+
+    __slots__ = ("verdict", "part", "label", "approach", "vals", "point", "Tg", "Tp", "surface_cam", "objects",
+                 "scene", "max_opening_m", "min_opening_m", "min_grasp_depth_m")
+
+    def __init__(self, scene: GraspScene, gripper: ParallelJaw, p: CheckParams, verdict: np.ndarray, part: np.ndarray,
+                 label: np.ndarray, approach: np.ndarray, vals: np.ndarray, point: np.ndarray, Tg: np.ndarray,
+                 objects: dict[int, np.ndarray]):
+        # whole-batch conversions: a candidate's own share of the reading is a few microseconds
+        self.verdict, self.part, self.label = verdict.tolist(), part.tolist(), label.tolist()
+        self.approach, self.vals, self.point = approach.tolist(), vals[:, :5].tolist(), point
+        self.Tg, self.objects, self.scene = Tg, objects, scene
+        self.Tp = Tg.copy()
+        self.Tp[:, :3, 3] = Tg[:, :3, 3] + Tg[:, :3, 2] * -p.pre_grasp_distance_m  # pregrasp() of each
+        self.surface_cam = Tg[:, :3, 3] - Tg[:, :3, 2] * vals[:, 3:4]
+        self.max_opening_m, self.min_opening_m = gripper.max_opening_m, gripper.min_opening_m
+        self.min_grasp_depth_m = p.min_grasp_depth_m
+
+    def __len__(self) -> int:
+        return len(self.verdict)
+
+    def rejection(self, i: int) -> tuple[str, dict[str, Any], float | None] | None:
+        v = self.verdict[i]
+        if v == _OK:
+            return None
+        width, _, _, depth, _ = self.vals[i]
+        if v == _EMPTY:
+            return "empty_grasp", {"what": "no part points between the open fingers"}, None
+        if v == _TOO_WIDE:
+            return "too_wide", {"width_m": width, "max_opening_m": self.max_opening_m}, width
+        if v == _TOO_NARROW:
+            return "too_narrow", {"width_m": width, "min_opening_m": self.min_opening_m}, width
+        if v == _BLOCKED:
+            return "fingers_blocked", {"with": self.scene.label_name(self.label[i]), "free_depth_m": max(depth, 0.0),
+                                       "min_grasp_depth_m": self.min_grasp_depth_m}, width
+        if v == _EMPTY_AT_GRASP:
+            # the part seen between the open jaws is not between them once centred and lowered (a
+            # thin ridge at the band's edge): there is nothing to squeeze
+            return "empty_grasp", {"what": "no part points between the fingers at the grasp"}, width
+        if v == _HIT:
+            return "collision", {"part": _PARTS[self.part[i]], "with": self.scene.label_name(self.label[i]),
+                                 "phase": "approach" if self.approach[i] else "grasp",
+                                 "point_grasp_m": self.point[i].tolist()}, width
+        return "out_of_view", {"part": _PARTS[self.part[i]]}, width
+
+    def result(self, i: int) -> CheckResult:
+        v = self.verdict[i]
+        width, opening, _, _, clearance = self.vals[i]
+        rej = self.rejection(i)
+        if v in (_EMPTY, _TOO_WIDE, _TOO_NARROW, _BLOCKED):
+            return CheckResult(False, rej[0], rej[1], width_m=rej[2])  # type: ignore[index]
+        if v == _EMPTY_AT_GRASP:
+            return CheckResult(False, rej[0], rej[1], self.Tg[i], self.Tp[i], width, opening)  # type: ignore[index]
+        if rej is None:
+            # the surface under the fingertips is held off by tip_margin_m; Q_clear is about the
+            # neighbours and walls beside the jaws and along the approach
+            res = CheckResult(True, None, {}, self.Tg[i], self.Tp[i], width, opening, clearance)
+        else:
+            res = CheckResult(False, rej[0], rej[1], self.Tg[i], self.Tp[i], width, opening)
+        res.surface_point_cam = self.surface_cam[i]
+        res.object_points_grasp = self.objects.get(i)
+        return res
+
+
+def check_parallel_batch(scene: GraspScene, gripper: ParallelJaw, Ts_cam_from_surface: np.ndarray, target: int | None,
+                         p: CheckParams, with_points: bool = False) -> JawChecks:
+    """check_parallel_many's kernel outcome, read per candidate (JawChecks)."""
     Ts = np.ascontiguousarray(np.asarray(Ts_cam_from_surface, np.float64).reshape(-1, 4, 4))
     grid = scene._grid  # type: ignore[attr-defined]
+    n = len(Ts)
     if len(grid.points) == 0:
-        return [CheckResult(False, "empty_grasp", {"what": "no part points between the open fingers"}) for _ in Ts]
+        verdict, part, label, approach, point = np.full(n, _EMPTY), np.full(n, -1), np.zeros(n, np.int64), \
+            np.zeros(n, bool), np.zeros((n, 3))
+        return JawChecks(scene, gripper, p, verdict, part, label, approach, np.zeros((n, 8)), point,
+                         np.zeros((n, 4, 4)), {})
     tgt = _NO_TARGET if target is None else int(target)
     own_grid = grid if target is None else scene.label_grid(tgt)
     g, c = _jaw_params(gripper), _kernel_params(p)
     verdict, part, label, approach, vals, point, Tg = _jaw_many(grid.arrays, scene.labels, Ts, tgt, g, c,
                                                                 own_grid.arrays, *_camera(scene))
-    Tp = Tg.copy()
-    Tp[:, :3, 3] = Tg[:, :3, 3] + Tg[:, :3, 2] * -p.pre_grasp_distance_m  # pregrasp() of each
     objects: dict[int, np.ndarray] = {}
     reached = np.flatnonzero(verdict == _OK)
     if with_points and len(reached):
         obj, starts = _jaw_points(grid.arrays, scene.labels, np.ascontiguousarray(Tg[reached]), tgt, g, c,
                                   np.ascontiguousarray(vals[reached]))
         objects = {int(i): obj[starts[k]:starts[k + 1]] for k, i in enumerate(reached)}
-    out = []
-    # whole-batch conversions: a candidate's own share of the loop below is a few microseconds
-    surface_cam = Tg[:, :3, 3] - Tg[:, :3, 2] * vals[:, 3:4]
-    labels_l, parts_l, approach_l = label.tolist(), part.tolist(), approach.tolist()
-    for i, (v, (width, opening, _, depth, clearance)) in enumerate(zip(verdict.tolist(), vals[:, :5].tolist())):
-        if v == _EMPTY:
-            out.append(CheckResult(False, "empty_grasp", {"what": "no part points between the open fingers"}))
-        elif v == _TOO_WIDE:
-            out.append(CheckResult(False, "too_wide", {"width_m": width, "max_opening_m": gripper.max_opening_m},
-                                   width_m=width))
-        elif v == _TOO_NARROW:
-            out.append(CheckResult(False, "too_narrow", {"width_m": width, "min_opening_m": gripper.min_opening_m},
-                                   width_m=width))
-        elif v == _BLOCKED:
-            out.append(CheckResult(False, "fingers_blocked",
-                                   {"with": scene.label_name(labels_l[i]), "free_depth_m": max(depth, 0.0),
-                                    "min_grasp_depth_m": p.min_grasp_depth_m}, width_m=width))
-        elif v == _EMPTY_AT_GRASP:
-            # the part seen between the open jaws is not between them once centred and lowered (a
-            # thin ridge at the band's edge): there is nothing to squeeze
-            out.append(CheckResult(False, "empty_grasp", {"what": "no part points between the fingers at the grasp"},
-                                   Tg[i], Tp[i], width, opening))
-        else:
-            if v == _HIT:
-                res = CheckResult(False, "collision", {"part": _PARTS[parts_l[i]], "with": scene.label_name(labels_l[i]),
-                                                       "phase": "approach" if approach_l[i] else "grasp",
-                                                       "point_grasp_m": point[i].tolist()}, Tg[i], Tp[i], width, opening)
-            elif v == _OUT_OF_VIEW:
-                res = CheckResult(False, "out_of_view", {"part": _PARTS[parts_l[i]]}, Tg[i], Tp[i], width, opening)
-            else:
-                # the surface under the fingertips is held off by tip_margin_m; Q_clear is about
-                # the neighbours and walls beside the jaws and along the approach
-                res = CheckResult(True, None, {}, Tg[i], Tp[i], width, opening, clearance)
-            res.surface_point_cam = surface_cam[i]
-            res.object_points_grasp = objects.get(i)
-            out.append(res)
-    return out
+    return JawChecks(scene, gripper, p, verdict, part, label, approach, vals, point, Tg, objects)
 
 
 @numba.njit(cache=True)

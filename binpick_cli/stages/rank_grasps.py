@@ -461,12 +461,24 @@ def _surface_family(fr: FrameInput, sc, gripper, p: Any, scorer: _Scorer, rng: n
         mu = scorer.mu(inst.model)
         seals = _seals(fr, gripper, Ts, inst, sp, *cloud) if suction else None
         checked = []  # (candidate, check result, normal index) of those that pass the checks
-        results = _suction_many(fr, sc, gripper, Ts, inst, cp, sp, seals) if suction else \
-            collision.check_parallel_many(sc, gripper, Ts, inst.pose_index + 1, cp)
-        for T_surface, k, res in zip(Ts, src, results):
-            c = Candidate("surface", gripper.name, T_surface, instance=inst.pose_index)
-            out.append(c)
-            if _apply_check(c, res):
+        if suction:
+            for T_surface, k, res in zip(Ts, src, _suction_many(fr, sc, gripper, Ts, inst, cp, sp, seals)):
+                c = Candidate("surface", gripper.name, T_surface, instance=inst.pose_index)
+                out.append(c)
+                if _apply_check(c, res):
+                    checked.append((c, res, k))
+        else:
+            jaws = collision.check_parallel_batch(sc, gripper, Ts, inst.pose_index + 1, cp)
+            for i, (T_surface, k) in enumerate(zip(Ts, src)):
+                rej = jaws.rejection(i)
+                if rej is not None:  # as _apply_check would record it, without the CheckResult
+                    out.append(Candidate("surface", gripper.name, T_surface, None if rej[2] is None else float(rej[2]),
+                                         instance=inst.pose_index, rejected=rej[0], detail=rej[1]))
+                    continue
+                c = Candidate("surface", gripper.name, T_surface, instance=inst.pose_index)
+                out.append(c)
+                res = jaws.result(i)
+                _apply_check(c, res)
                 checked.append((c, res, k))
         if kind == "parallel_jaw" and checked:
             # the jaws' contacts on the model at its pose, every checked grasp's rays in one cast
