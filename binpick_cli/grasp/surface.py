@@ -605,25 +605,32 @@ def antipodal_contacts_many(mesh_scene: ObjectScene, T_cam_from_grasp: np.ndarra
         # into the part: the ray enters it at its first hit, so the inward normal goes with the ray
         normals[ok] = np.where((den < 0)[:, None], -nf, nf)
     ok &= t_hit <= 2 * h + 1e-9
-    out: list[AntipodalResult | None] = []
-    for g in range(len(Ts)):
-        best = None
-        xg = x[g]
-        for i in range(k):
-            a, b = 2 * k * g + i, 2 * k * g + k + i
-            if not (ok[a] and ok[b]):
-                continue
-            p1 = origins[a] + t_hit[a] * xg
-            p2 = origins[b] - t_hit[b] * xg
-            width = float((p2 - p1) @ xg)
-            # a finger ray that starts inside the part first meets the face it leaves by: then both
-            # rays hit the same face and the "width" is 0; no contact pair there
-            if width <= 1e-6 or normals[a] @ xg <= 0 or normals[b] @ xg >= 0:
-                continue
-            if best is None or width > best.width_m + 1e-9:  # ties (round-off): the first slice listed
-                best = AntipodalResult(np.stack([p1, p2]), np.stack([normals[a], normals[b]]), width, float(depths[i]),
-                                       xg.copy())
-        out.append(best)
+    # every grasp's slices at once (the arithmetic of one slice at a time, element by element)
+    n = len(Ts)
+    rows = 2 * k * np.arange(n)[:, None] + np.arange(k)[None, :]  # (n,k) finger 1's ray; finger 2's is k on
+    a, b = rows.reshape(-1), (rows + k).reshape(-1)
+    xr = np.repeat(x, k, axis=0)  # (n*k,3) each slice's closing axis
+    t = np.where(ok, t_hit, 0.0)  # a miss's inf would only make NaNs (and warnings) where `valid` is False
+    p1 = origins[a] + t[a][:, None] * xr
+    p2 = origins[b] - t[b][:, None] * xr
+    d = p2 - p1
+    width = d[:, 0] * xr[:, 0] + d[:, 1] * xr[:, 1] + d[:, 2] * xr[:, 2]
+    into_a = normals[a, 0] * xr[:, 0] + normals[a, 1] * xr[:, 1] + normals[a, 2] * xr[:, 2]
+    into_b = normals[b, 0] * xr[:, 0] + normals[b, 1] * xr[:, 1] + normals[b, 2] * xr[:, 2]
+    # a finger ray that starts inside the part first meets the face it leaves by: then both rays
+    # hit the same face and the "width" is 0; no contact pair there
+    valid = (ok[a] & ok[b] & (width > 1e-6) & (into_a > 0) & (into_b < 0)).reshape(n, k)
+    width = width.reshape(n, k)
+    pick = np.full(n, -1)
+    best_w = np.zeros(n)
+    for i in range(k):  # ties (round-off): the first slice listed
+        better = valid[:, i] & ((pick < 0) | (width[:, i] > best_w + 1e-9))
+        pick[better], best_w[better] = i, width[better, i]
+    out: list[AntipodalResult | None] = [None] * n
+    for g in np.flatnonzero(pick >= 0).tolist():
+        j = g * k + int(pick[g])
+        out[g] = AntipodalResult(np.array([p1[j], p2[j]]), normals[[a[j], b[j]]], float(best_w[g]),
+                                 float(depths[pick[g]]), x[g].copy())
     return out
 
 
