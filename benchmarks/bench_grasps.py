@@ -35,9 +35,11 @@ classes / 4 keypoints, random weights, eval, torch.no_grad, batch 1, 3x320x320, 
 thread count; rank-grasps' compiled kernels use numba's, as many as there are cores), median of
 --forward-repeats timed passes after warm-up, measured right before each family (and before the
 scene and Algorithm 2 timings), so each ratio is against the forward of the same minutes (this
-VM's speed drifts by tens of percent within a run); `forward_ms` pools them all. The load average
-is recorded: under load torch's threads stall, and the ratios are not this machine's (a warning
-says so).
+VM's speed drifts by tens of percent within a run); `forward_ms` pools them all. Beside it each
+family's `paired_ratio_to_forward`: --repeats pairs per frame of one forward and one frame timed
+back to back (each after an untimed call of its own), the median and 10th / 90th percentiles of
+their ratios, which a slow phase of the machine moves less. The load average is recorded: under
+load torch's threads stall, and the ratios are not this machine's (a warning says so).
 
 Goals (issue 6): success (collision-free and visible fraction >= 0.8) in >= 95 % of frames for
 families instance and surface; family instance <= 0.1x and family surface (500 candidates, with
@@ -468,7 +470,7 @@ def speed(ds: Path, poses_path: Path, n_frames: int, repeats: int, fwd_repeats: 
         gripper = gripper_fmt.load(gname)
         rank_grasps.compute_frame(frames[0], gripper, p)  # warm-up
         fwd_here = forward_now()
-        per_frame, cands, kept = [], [], []
+        per_frame, cands, kept, paired = [], [], [], []
         for fr in frames:
             best, spent = float("inf"), 0.0
             for r in range(repeats):
@@ -481,11 +483,23 @@ def speed(ds: Path, poses_path: Path, n_frames: int, repeats: int, fwd_repeats: 
             per_frame.append(best)
             cands.append(im["counts"][family]["candidates"])
             kept.append(len(ranked))
+            # pairs: a forward and the frame back to back (each after one untimed call of its own),
+            # so the two share the machine's speed of that moment
+            for _ in range(max(repeats, 1)):
+                f_ms = forward_samples(net, 1, warmup=1)[0]
+                rank_grasps.compute_frame(fr, gripper, p)
+                t0 = time.perf_counter()
+                rank_grasps.compute_frame(fr, gripper, p)
+                paired.append(1e3 * (time.perf_counter() - t0) / f_ms)
         fams[f"{gname}/{family}"] = {"median_ms": statistics.median(per_frame), "per_frame_ms": per_frame,
                                      "candidates": statistics.median(cands), "candidates_per_frame": cands,
-                                     "feasible_per_frame": kept, "forward_ms": fwd_here}
+                                     "feasible_per_frame": kept, "forward_ms": fwd_here,
+                                     "paired_ratio_to_forward": {
+                                         "median": statistics.median(paired), "p10": float(np.percentile(paired, 10)),
+                                         "p90": float(np.percentile(paired, 90)), "pairs": len(paired)}}
         print(f"{gname}/{family:9s} median {statistics.median(per_frame):8.1f} ms/frame  candidates "
-              f"{statistics.median(cands):.0f}  (forward just before: {fwd_here:.1f} ms)", flush=True)
+              f"{statistics.median(cands):.0f}  (forward just before: {fwd_here:.1f} ms; paired ratio "
+              f"{statistics.median(paired):.2f})", flush=True)
     load_after = os.getloadavg()
     fwd = statistics.median(fwd_all)
     for d in fams.values():
@@ -567,7 +581,8 @@ def main() -> None:
             fam = key.split("/")[1]
             if fam in GOAL_RATIO:
                 goals[f"time_{key}_over_forward"] = {"value": d["ratio_to_forward"], "goal": f"<= {GOAL_RATIO[fam]}",
-                                                     "met": d["ratio_to_forward"] <= GOAL_RATIO[fam]}
+                                                     "met": d["ratio_to_forward"] <= GOAL_RATIO[fam],
+                                                     "paired_median": d["paired_ratio_to_forward"]["median"]}
     result["goals"] = goals
     print()
     if "quality" in result:
@@ -584,7 +599,9 @@ def main() -> None:
               f"scene build {s['scene_build_ms']:.1f} ms (in every family's time)")
         for key, d in s["families"].items():
             print(f"{key:22s} {d['median_ms']:8.1f} ms  {d['ratio_to_forward']:6.2f}x the forward of {d['forward_ms']:.1f} ms "
-                  f"({d['ratio_to_forward_without_scene']:5.2f}x without the scene)  {d['candidates']:.0f} candidates")
+                  f"({d['ratio_to_forward_without_scene']:5.2f}x without the scene)  {d['candidates']:.0f} candidates; "
+                  f"paired {d['paired_ratio_to_forward']['median']:.2f}x [{d['paired_ratio_to_forward']['p10']:.2f}, "
+                  f"{d['paired_ratio_to_forward']['p90']:.2f}]")
         sc = s["instance_scoring"]
         print(f"{'instance scores alone':22s} {sc['median_ms']:8.1f} ms  {sc['ratio_to_forward']:6.2f}x the forward of "
               f"{s['forward_ms_first']:.1f} ms "
