@@ -79,6 +79,23 @@ def test_refinement_recovers_the_transform_from_a_perturbed_start(setup):
         assert np.abs(r.T_handeye - X).max() < 1e-6 and np.abs(r.T_other - Y).max() < 1e-6
 
 
+@pytest.mark.parametrize("setup", he.SETUPS)
+def test_refinement_recovers_the_intrinsics_with_the_chain(setup):
+    """refine_intrinsics: from a focal length 3 % off and the principal point 4 px off (what
+    calibrateCamera can make of views of little depth range), noise-free corners and robot poses
+    give back K and the transforms exactly; the distortion stays as given."""
+    X, Y, Tbf, Tct = synthetic(setup)
+    obj, img = corners(Tct)
+    K_off = K.copy()
+    K_off[0, 0], K_off[1, 1], K_off[0, 2], K_off[1, 2] = 824.0, 822.0, 324.0, 237.0
+    # the best the chain can do with the wrong K: the transforms pulled off to explain it
+    fixed = he.refine(setup, X, Y, Tbf, obj, img, K_off, DIST)
+    assert fixed.rms_px > 0.05 and np.abs(fixed.K - K_off).max() == 0
+    r = he.refine(setup, X, Y, Tbf, obj, img, K_off, DIST, refine_intrinsics=True)
+    assert np.abs(r.K - K).max() < 1e-5 and np.array_equal(r.dist, DIST)
+    assert np.abs(r.T_handeye - X).max() < 1e-6 and np.abs(r.T_other - Y).max() < 1e-6 and r.rms_px < 1e-6
+
+
 def test_robot_exact_keeps_the_measured_poses():
     X, Y, Tbf, Tct = synthetic("eye_in_hand")
     obj, img = corners(Tct)

@@ -143,3 +143,40 @@ def test_bad_inputs_exit_2_and_leave_nothing(shared_real, tmp_path):
     _fails(cli(tmp_path / "two.json", "-o", out, "--setup", "eye-on-table"), "setup")
     _fails(cli(tmp_path / "two.json", "-o", out, "--board-size", "9by6"), "--board-size")
     assert not (tmp_path / "out").exists() or not any((tmp_path / "out").iterdir())
+
+
+def test_intrinsics_calibrated_here_are_refined_with_the_chain(tmp_path):
+    """Rendered eye-to-hand views (a board on the flange before a fixed camera, bench-handeye's
+    seed): calibrateCamera alone gets the focal length a few px off, and the chain's robot motions
+    fix it (refine_intrinsics auto: these motions raise no warning). The refined K is nearer the
+    truth than calibrateCamera's (kept under intrinsics), and so is T_base_from_cam than with the
+    intrinsics held; intrinsics given with --intrinsics stay."""
+    from binpick_cli.calib import synthetic as S
+    from binpick_cli.stages import calibrate_handeye as stage
+
+    samples = tmp_path / "samples"
+    gt = S.render_samples(samples, setup="eye_to_hand", n_poses=15, seed=1)
+    b = gt["board"]
+    base = dict(setup="eye_to_hand", board="chessboard", board_size=(b["cols"], b["rows"]), square_m=b["square_m"],
+                kfold=0)
+    err_m = lambda doc: float(np.linalg.norm(np.asarray(doc["T_base_from_cam"])[:3, 3] - gt["T_handeye"][:3, 3]))  # noqa: E731
+    free = stage.run(samples, tmp_path / "free.json", stage.Params(**base))
+    held = stage.run(samples, tmp_path / "held.json", stage.Params(**base, refine_intrinsics="off"))
+    K_cal = np.asarray(free["intrinsics"]["calibrate_camera"]["K"])
+    assert np.array_equal(K_cal, np.asarray(held["K"])) and "calibrate_camera" not in held["intrinsics"]
+    assert free["methods"]["refined"]["options"]["refine_intrinsics"] is True
+    assert free["K"] == free["methods"]["refined"]["K"] and free["dist"] == held["dist"]
+    k_err = lambda K: float(np.abs(np.asarray(K) - gt["K"]).max())  # noqa: E731
+    assert k_err(free["K"]) < 0.6 * k_err(K_cal) and k_err(K_cal) > 1.0
+    assert err_m(free) < 0.6 * err_m(held) and err_m(free) < 0.002
+    # given intrinsics are the camera's: held as given
+    given = tmp_path / "intrinsics.json"
+    given.write_text(json.dumps({"schema": "binpick.intrinsics", "schema_version": 1, "K": np.asarray(gt["K"]).tolist(),
+                                 "dist": [float(v) for v in gt["dist"]], "image_size_wh": [640, 480]}))
+    doc = stage.run(samples, tmp_path / "given.json", stage.Params(**base), intrinsics=given)
+    assert doc["K"] == np.asarray(gt["K"]).tolist() and "K" not in doc["methods"]["refined"]
+    assert "refine_intrinsics" not in doc["methods"]["refined"]["options"]
+    # motions that raise a warning (here: fewer poses than warn_poses asks for) keep auto off
+    few = stage.run(samples, tmp_path / "few.json", stage.Params(**base, warn_poses=16))
+    assert few["warnings"] and "refine_intrinsics" not in few["methods"]["refined"]["options"]
+    assert few["K"] == held["K"]

@@ -127,6 +127,8 @@ class RefineResult:
     T_base_from_flange: np.ndarray | None = None
     robot_correction_rot_deg: np.ndarray | None = None
     robot_correction_trans_m: np.ndarray | None = None
+    K: np.ndarray | None = None  # the intrinsics of the chain: refined with refine_intrinsics, else the given
+    dist: np.ndarray | None = None
 
 
 def _exp_se3(xi: np.ndarray) -> np.ndarray:
@@ -223,8 +225,10 @@ def refine(setup: str, T_handeye0: np.ndarray, T_other0: np.ndarray, T_base_from
            object_points: list[np.ndarray], image_points: list[np.ndarray], K: np.ndarray, dist: np.ndarray,
            loss: str = "huber", f_scale_px: float = 1.0, pixel_sigma_px: float = 0.5,
            robot_rot_sigma_deg: float = 0.1, robot_trans_sigma_m: float = 0.0005,
-           board_rot_sigma_deg: float = 0.0, board_trans_sigma_m: float = 0.0, max_nfev: int = 200) -> RefineResult:
-    """Maximum-likelihood bundle adjustment of the hand-eye chain (intrinsics fixed).
+           board_rot_sigma_deg: float = 0.0, board_trans_sigma_m: float = 0.0, max_nfev: int = 200,
+           refine_intrinsics: bool = False) -> RefineResult:
+    """Maximum-likelihood bundle adjustment of the hand-eye chain (intrinsics fixed unless
+    refine_intrinsics).
 
     Unknowns: the hand-eye transform and T_other (both perturbed on the left, T = exp(xi) @ T0), and
     per pose a correction of the measured robot pose, T_base_from_flange_i @ [exp(w_i), dt_i] (w, dt in
@@ -239,6 +243,12 @@ def refine(setup: str, T_handeye0: np.ndarray, T_other0: np.ndarray, T_base_from
     correction of the board pose, T_cam_from_target_i @ [exp(v_i), dp_i] in the target frame, with its
     Gaussian prior: detection errors that move the whole board rigidly (correlated corner errors)
     rather than independent corner noise.
+
+    With refine_intrinsics, K's fx, fy, cx and cy are unknowns too (skew and distortion stay as
+    given): intrinsics calibrated from the same board views alone confuse focal length with
+    distance when the views vary little in depth and tilt (a board held in front of a fixed
+    camera), and the robot's measured motions fix that scale. (Freeing k1, k2, p1, p2 as well gave
+    about the same translations and worse rotations on bench-handeye's rendered eye-to-hand sets.)
 
     Without noise the exact solution has zero residuals and zero corrections: it is recovered
     exactly. The Jacobian's sparsity (each image's corners see the two transforms and that pose's
@@ -268,15 +278,28 @@ def refine(setup: str, T_handeye0: np.ndarray, T_other0: np.ndarray, T_base_from
     r_on, r_sig = active(robot_rot_sigma_deg, robot_trans_sigma_m)
     b_on, b_sig = active(board_rot_sigma_deg, board_trans_sigma_m)
     kr, kb = len(r_on), len(b_on)
-    n_par = 12 + n * (kr + kb)
+    K0 = np.asarray(K, np.float64)
+    d0 = np.zeros(5)
+    dd = np.asarray(dist, np.float64).reshape(-1)[:5]
+    d0[:len(dd)] = dd
+    ni = 4 if refine_intrinsics else 0  # fx, fy, cx, cy as offsets (px) from the given
+    g0 = 12 + ni  # the global unknowns, then the per-pose corrections
+    n_par = g0 + n * (kr + kb)
     n_pix = 2 * len(pts)
+
+    def camera(p):
+        if not ni:
+            return K0, d0
+        Kp = K0.copy()
+        Kp[0, 0], Kp[1, 1], Kp[0, 2], Kp[1, 2] = K0[0, 0] + p[12], K0[1, 1] + p[13], K0[0, 2] + p[14], K0[1, 2] + p[15]
+        return Kp, d0
 
     def unpack(p):
         X, Y = _exp_se3(p[:6]) @ X0, _exp_se3(p[6:12]) @ Y0
         dr = np.zeros((n, 6))
-        dr[:, r_on] = p[12:12 + n * kr].reshape(n, kr) * r_sig[r_on]
+        dr[:, r_on] = p[g0:g0 + n * kr].reshape(n, kr) * r_sig[r_on]
         db = np.zeros((n, 6))
-        db[:, b_on] = p[12 + n * kr:].reshape(n, kb) * b_sig[b_on]
+        db[:, b_on] = p[g0 + n * kr:].reshape(n, kb) * b_sig[b_on]
         return X, Y, Tbf @ _exps(dr) if kr else Tbf, _exps(db) if kb else None
 
     def chain(X, Y, F, dB):
@@ -286,8 +309,8 @@ def refine(setup: str, T_handeye0: np.ndarray, T_other0: np.ndarray, T_base_from
 
     def fun(p):
         X, Y, F, dB = unpack(p)
-        pix = (_project_many(chain(X, Y, F, dB), pts, idx, K, dist) - img).ravel() / pixel_sigma_px
-        return np.concatenate([pix, p[12:]])
+        pix = (_project_many(chain(X, Y, F, dB), pts, idx, *camera(p)) - img).ravel() / pixel_sigma_px
+        return np.concatenate([pix, p[g0:]])
 
     c2 = (f_scale_px / pixel_sigma_px) ** 2
 
@@ -298,12 +321,12 @@ def refine(setup: str, T_handeye0: np.ndarray, T_other0: np.ndarray, T_base_from
         out[0, :n_pix], out[1, :n_pix], out[2, :n_pix] = c2 * r[0], r[1], r[2] / c2
         return out
 
-    # Jacobian by forward differences in 12 + kr + kb evaluations: each image's corners see the two
-    # transforms and only that pose's corrections, so one correction component of every pose is
-    # stepped at once; the prior rows are the identity.
+    # Jacobian by forward differences in 12 (+ 4) + kr + kb evaluations: each image's corners see
+    # the two transforms (and the intrinsics) and only that pose's corrections, so one correction
+    # component of every pose is stepped at once; the prior rows are the identity.
     pose_of_row = idx[np.arange(n_pix) // 2]
-    groups = [(c, None) for c in range(12)] + [(12 + j, kr) for j in range(kr)] + \
-        [(12 + n * kr + j, kb) for j in range(kb)]
+    groups = [(c, None) for c in range(g0)] + [(g0 + j, kr) for j in range(kr)] + \
+        [(g0 + n * kr + j, kb) for j in range(kb)]
     h = 1e-7
 
     def jac(p):
@@ -319,23 +342,25 @@ def refine(setup: str, T_handeye0: np.ndarray, T_other0: np.ndarray, T_base_from
                 q[cols] += h
                 Jd[np.arange(n_pix), cols[pose_of_row]] = (fun(q)[:n_pix] - f0) / h
         d = np.arange(n * (kr + kb))
-        Jd[n_pix + d, 12 + d] = 1.0
+        Jd[n_pix + d, g0 + d] = 1.0
         return Jd
 
-    err0 = (_project_many(chain(X0, Y0, Tbf, None), pts, idx, K, dist) - img)
+    err0 = (_project_many(chain(X0, Y0, Tbf, None), pts, idx, K0, d0) - img)
     sol = least_squares(fun, np.zeros(n_par), jac=jac, loss=rho, method="trf", x_scale="jac", max_nfev=max_nfev,
                         xtol=1e-12, ftol=1e-12, gtol=1e-12)
     x, nfev = sol.x, int(sol.nfev)
     res_fun = fun(x)
     X, Y, F, dB = unpack(x)
-    err = _project_many(chain(X, Y, Tbf, None), pts, idx, K, dist) - img  # through the measured robot poses
+    K1, d1 = camera(x)
+    err = _project_many(chain(X, Y, Tbf, None), pts, idx, K1, d1) - img  # through the measured robot poses
     err_c = res_fun[:n_pix].reshape(-1, 2) * pixel_sigma_px
     D = invert(Tbf) @ F
     rms = lambda e: float(np.sqrt(np.mean(np.sum(e ** 2, axis=1)))) if len(e) else float("nan")  # noqa: E731
     return RefineResult(T_handeye=X, T_other=Y, rms_px=rms(err), per_image_rms_px=_per_image_rms(err, idx, n),
                         nfev=nfev, initial_rms_px=rms(err0), corrected_rms_px=rms(err_c),
                         T_base_from_flange=F, robot_correction_rot_deg=_angles_deg(D[:, :3, :3]),
-                        robot_correction_trans_m=np.linalg.norm(D[:, :3, 3], axis=1))
+                        robot_correction_trans_m=np.linalg.norm(D[:, :3, 3], axis=1), K=K1,
+                        dist=np.asarray(dist, np.float64).reshape(-1).copy())
 
 
 # -- report -----------------------------------------------------------------------------------------
@@ -409,12 +434,13 @@ def kfold(setup, T_base_from_flange, T_cam_from_target, method, k=5, object_poin
         test, train = np.flatnonzero(folds == f), np.flatnonzero(folds != f)
         if len(train) < 3 or len(test) == 0:
             continue
+        Kf, df = K, dist  # the held-out corners go through the fold's intrinsics (refined with refine_intrinsics)
         try:
             X, Y = solve(setup, Tbf[train], Tct[train], init_method if method == "refined" else method)
             if method == "refined":
                 r = refine(setup, X, Y, Tbf[train], [object_points[i] for i in train], [image_points[i] for i in train],
                            K, dist, loss=loss, f_scale_px=f_scale_px, **refine_options)
-                X, Y = r.T_handeye, r.T_other
+                X, Y, Kf, df = r.T_handeye, r.T_other, r.K, r.dist
         except Exception:  # an OpenCV solver that fails on a fold is reported, not fatal
             failed += 1
             continue
@@ -426,7 +452,7 @@ def kfold(setup, T_base_from_flange, T_cam_from_target, method, k=5, object_poin
         trans[test] = np.linalg.norm(pred[:, :3, 3] - Tct[test, :3, 3], axis=1)
         if have_pts:
             pts, img, idx = _stack_points([object_points[i] for i in test], [image_points[i] for i in test])
-            err = _project_many(pred, pts, idx, K, dist) - img
+            err = _project_many(pred, pts, idx, Kf, df) - img
             px_sq += float(np.sum(err ** 2))
             px_n += len(err)
     ok = np.isfinite(rot)

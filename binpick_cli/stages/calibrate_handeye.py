@@ -52,6 +52,10 @@ class Params:
     refine_robot_trans_sigma_m: float = 0.0005  # robot pose noise per axis (m)
     refine_board_rot_sigma_deg: float = 0.0  # per-image rigid board-pose error (deg); 0: off
     refine_board_trans_sigma_m: float = 0.0  # per-image rigid board-pose error (m); 0: off
+    # intrinsics calibrated here (not --intrinsics) refined with the chain: auto (when the motions
+    # raise no warning: degenerate ones leave focal length, principal point and the transform
+    # trading off), on, off
+    refine_intrinsics: str = "auto"
     kfold: int = 5  # hold-out folds (0: no hold-out)
     min_poses: int = 3  # fewer is an input error
     warn_poses: int = 10  # fewer gives a warning
@@ -71,6 +75,8 @@ class Params:
         bad = [m for m in self.methods if m not in ALL_METHODS]
         if bad or not self.methods:
             raise ValueError(f"methods: expected some of {', '.join(ALL_METHODS)}, got {bad or '[]'}")
+        if self.refine_intrinsics not in ("auto", "on", "off"):
+            raise ValueError(f"refine_intrinsics: expected auto, on or off, got {self.refine_intrinsics!r}")
         if self.refine_loss not in ("linear", "huber", "soft_l1", "cauchy", "arctan"):
             raise ValueError(f"refine_loss: expected linear, huber, soft_l1, cauchy or arctan, got {self.refine_loss!r}")
         if not (self.refine_pixel_sigma_px > 0 and self.refine_f_scale_px > 0):
@@ -115,10 +121,12 @@ def refine_options(p: Any) -> dict:
 def compute(setup: str, T_base_from_flange: np.ndarray, T_cam_from_target: np.ndarray, p: Any,
             object_points: list[np.ndarray] | None = None, image_points: list[np.ndarray] | None = None,
             K: np.ndarray | None = None, dist: np.ndarray | None = None,
-            progress: Callable[[int, int], None] | None = None) -> dict:
+            progress: Callable[[int, int], None] | None = None, intrinsics_calibrated: bool = False) -> dict:
     """The hand-eye part of handeye.json (no header, no intrinsics): every method of `p.methods`
     with its residuals and hold-out, the refinement when corners are given, the chosen solution,
-    the accuracy report and warnings. `progress(done, total)` after each method."""
+    the accuracy report and warnings. `progress(done, total)` after each method.
+    intrinsics_calibrated: K, dist come from these images' calibrateCamera (the refinement then
+    solves them too, see p.refine_intrinsics); the result's K, dist are those the solution used."""
     from binpick_cli.calib import handeye as he
 
     key, okey = handeye_fmt.SETUP_KEY[setup], OTHER_KEY[setup]
@@ -159,21 +167,33 @@ def compute(setup: str, T_base_from_flange: np.ndarray, T_cam_from_target: np.nd
 
     best = min(solutions, key=score)
     chosen = best
+    warnings = he.diagnose(Tbf, setup, min_poses=p.warn_poses, min_rotation_deg=p.min_rotation_deg)
     if do_refine:
         t0 = time.perf_counter()
         X0, Y0 = solutions[best]
         opts = refine_options(p)
+        if intrinsics_calibrated and (p.refine_intrinsics == "on" or (p.refine_intrinsics == "auto" and not warnings)):
+            opts["refine_intrinsics"] = True
         r = he.refine(setup, X0, Y0, Tbf, object_points, image_points, K, dist, **opts)
+        Tct_r = Tct
+        if opts.get("refine_intrinsics"):
+            from binpick_cli.calib import intrinsics as intr
+
+            # the board poses as the refined camera sees them: the residuals and the hold-out
+            # compare the chain with these
+            Tct_r = np.stack([intr.target_pose(o, q, r.K, r.dist) for o, q in zip(object_points, image_points)])
         rec = {key: r.T_handeye.tolist(), okey: r.T_other.tolist(), "init_method": best,
-               "residuals": he.residuals(setup, r.T_handeye, r.T_other, Tbf, Tct),
+               "residuals": he.residuals(setup, r.T_handeye, r.T_other, Tbf, Tct_r),
                "reprojection_rms_px": r.rms_px, "initial_reprojection_rms_px": r.initial_rms_px,
                "per_image_rms_px": [float(v) for v in r.per_image_rms_px], "nfev": r.nfev,
                "robot_corrected_reprojection_rms_px": r.corrected_rms_px,
                "robot_correction": {"rotation_deg": he._stats(r.robot_correction_rot_deg),
                                     "translation_m": he._stats(r.robot_correction_trans_m)},
                "options": opts}
+        if opts.get("refine_intrinsics"):
+            rec["K"], rec["dist"] = r.K.tolist(), [float(v) for v in r.dist]
         if p.kfold:
-            rec["holdout"] = he.kfold(setup, Tbf, Tct, "refined", p.kfold, object_points, image_points, K, dist,
+            rec["holdout"] = he.kfold(setup, Tbf, Tct_r, "refined", p.kfold, object_points, image_points, K, dist,
                                       init_method=best, **opts)
         rec["time_s"] = time.perf_counter() - t0
         methods["refined"] = rec
@@ -183,10 +203,10 @@ def compute(setup: str, T_base_from_flange: np.ndarray, T_cam_from_target: np.nd
             progress(total, total)
     X, Y = solutions[chosen]
     sel = methods[chosen]
-    return {key: X.tolist(), okey: Y.tolist(), "solution_method": chosen, "methods": methods,
+    out_K = (np.asarray(sel["K"]), np.asarray(sel["dist"])) if "K" in sel else (K, dist)
+    return {key: X.tolist(), okey: Y.tolist(), "solution_method": chosen, "methods": methods, "K_dist": out_K,
             "residuals": sel["residuals"], "reprojection_rms_px": sel.get("reprojection_rms_px"),
-            "holdout": sel.get("holdout"),
-            "warnings": he.diagnose(Tbf, setup, min_poses=p.warn_poses, min_rotation_deg=p.min_rotation_deg),
+            "holdout": sel.get("holdout"), "warnings": warnings,
             "num_poses": int(len(Tbf))}
 
 
@@ -370,15 +390,20 @@ def run(samples: str | Path, out: str | Path, params: Any, seed: int = 0, board_
         raise InputError(f"need at least {p.min_poses} poses for hand-eye calibration, got {len(Tbf)}",
                          file=samples, field="poses")
     header["samples"]["used"] = used_names
+    calibrated = s.image_paths is not None and res is not None
     rep = compute(p.setup, Tbf, Tct, p, obj, img, K, dist,
-                  progress=(lambda d, t: progress("solve", d, t)) if progress else None)
+                  progress=(lambda d, t: progress("solve", d, t)) if progress else None,
+                  intrinsics_calibrated=calibrated)
     key, okey = handeye_fmt.SETUP_KEY[p.setup], OTHER_KEY[p.setup]
     doc: dict[str, Any] = {"schema": handeye_fmt.SCHEMA, "schema_version": handeye_fmt.SCHEMA_VERSION,
                            "setup": p.setup, key: rep.pop(key), okey: rep.pop(okey)}
+    K_used, dist_used = rep.pop("K_dist")
     if K is not None:
-        doc["K"] = np.asarray(K).tolist()
-        doc["dist"] = [float(v) for v in dist]
+        doc["K"] = np.asarray(K_used).tolist()
+        doc["dist"] = [float(v) for v in dist_used]
     if intr_doc is not None:
+        if K_used is not K:  # refined with the chain: calibrateCamera's own values beside
+            intr_doc["calibrate_camera"] = {"K": np.asarray(K).tolist(), "dist": [float(v) for v in dist]}
         doc["intrinsics"] = intr_doc
     doc.update(rep)
     doc.update(header)
