@@ -126,7 +126,8 @@ def compute(setup: str, T_base_from_flange: np.ndarray, T_cam_from_target: np.nd
     with its residuals and hold-out, the refinement when corners are given, the chosen solution,
     the accuracy report and warnings. `progress(done, total)` after each method.
     intrinsics_calibrated: K, dist come from these images' calibrateCamera (the refinement then
-    solves them too, see p.refine_intrinsics); the result's K, dist are those the solution used."""
+    solves them too, see p.refine_intrinsics). The result's "K_dist" (not for the file): the
+    (K, dist) the chosen solution used."""
     from binpick_cli.calib import handeye as he
 
     key, okey = handeye_fmt.SETUP_KEY[setup], OTHER_KEY[setup]
@@ -402,7 +403,7 @@ def run(samples: str | Path, out: str | Path, params: Any, seed: int = 0, board_
         doc["K"] = np.asarray(K_used).tolist()
         doc["dist"] = [float(v) for v in dist_used]
     if intr_doc is not None:
-        if K_used is not K:  # refined with the chain: calibrateCamera's own values beside
+        if "K" in rep["methods"].get(rep["solution_method"], {}):  # refined with the chain: calibrateCamera's beside
             intr_doc["calibrate_camera"] = {"K": np.asarray(K).tolist(), "dist": [float(v) for v in dist]}
         doc["intrinsics"] = intr_doc
     doc.update(rep)
