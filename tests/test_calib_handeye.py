@@ -81,13 +81,13 @@ def test_refinement_recovers_the_transform_from_a_perturbed_start(setup):
 
 @pytest.mark.parametrize("setup", he.SETUPS)
 def test_refinement_recovers_the_intrinsics_with_the_chain(setup):
-    """refine_intrinsics: from a focal length 3 % off and the principal point 4 px off (what
-    calibrateCamera can make of views of little depth range), noise-free corners and robot poses
-    give back K and the transforms exactly; the distortion stays as given."""
+    """refine_intrinsics: from focal lengths 3 % off (what calibrateCamera can make of views of
+    little depth range), noise-free corners and robot poses give back K and the transforms
+    exactly; the principal point and the distortion stay as given."""
     X, Y, Tbf, Tct = synthetic(setup)
     obj, img = corners(Tct)
     K_off = K.copy()
-    K_off[0, 0], K_off[1, 1], K_off[0, 2], K_off[1, 2] = 824.0, 822.0, 324.0, 237.0
+    K_off[0, 0], K_off[1, 1] = 824.0, 822.0
     # the best the chain can do with the wrong K: the transforms pulled off to explain it
     fixed = he.refine(setup, X, Y, Tbf, obj, img, K_off, DIST)
     assert fixed.rms_px > 0.05 and np.abs(fixed.K - K_off).max() == 0

@@ -244,11 +244,12 @@ def refine(setup: str, T_handeye0: np.ndarray, T_other0: np.ndarray, T_base_from
     Gaussian prior: detection errors that move the whole board rigidly (correlated corner errors)
     rather than independent corner noise.
 
-    With refine_intrinsics, K's fx, fy, cx and cy are unknowns too (skew and distortion stay as
-    given): intrinsics calibrated from the same board views alone confuse focal length with
-    distance when the views vary little in depth and tilt (a board held in front of a fixed
-    camera), and the robot's measured motions fix that scale. (Freeing k1, k2, p1, p2 as well gave
-    about the same translations and worse rotations on bench-handeye's rendered eye-to-hand sets.)
+    With refine_intrinsics, K's focal lengths fx and fy are unknowns too (principal point, skew and
+    distortion stay as given): intrinsics calibrated from the same board views alone confuse focal
+    length with distance when the views vary little in depth (a board held in front of a fixed
+    camera), and the robot's measured motions fix that scale. (Freeing cx, cy as well gave about
+    the same translations and worse rotations on bench-handeye's rendered sets, the principal point
+    trading against the camera's rotation; freeing k1, k2, p1, p2 too, worse still.)
 
     Without noise the exact solution has zero residuals and zero corrections: it is recovered
     exactly. The Jacobian's sparsity (each image's corners see the two transforms and that pose's
@@ -282,7 +283,7 @@ def refine(setup: str, T_handeye0: np.ndarray, T_other0: np.ndarray, T_base_from
     d0 = np.zeros(5)
     dd = np.asarray(dist, np.float64).reshape(-1)[:5]
     d0[:len(dd)] = dd
-    ni = 4 if refine_intrinsics else 0  # fx, fy, cx, cy as offsets (px) from the given
+    ni = 2 if refine_intrinsics else 0  # fx, fy as offsets (px) from the given
     g0 = 12 + ni  # the global unknowns, then the per-pose corrections
     n_par = g0 + n * (kr + kb)
     n_pix = 2 * len(pts)
@@ -291,7 +292,7 @@ def refine(setup: str, T_handeye0: np.ndarray, T_other0: np.ndarray, T_base_from
         if not ni:
             return K0, d0
         Kp = K0.copy()
-        Kp[0, 0], Kp[1, 1], Kp[0, 2], Kp[1, 2] = K0[0, 0] + p[12], K0[1, 1] + p[13], K0[0, 2] + p[14], K0[1, 2] + p[15]
+        Kp[0, 0], Kp[1, 1] = K0[0, 0] + p[12], K0[1, 1] + p[13]
         return Kp, d0
 
     def unpack(p):
@@ -321,7 +322,7 @@ def refine(setup: str, T_handeye0: np.ndarray, T_other0: np.ndarray, T_base_from
         out[0, :n_pix], out[1, :n_pix], out[2, :n_pix] = c2 * r[0], r[1], r[2] / c2
         return out
 
-    # Jacobian by forward differences in 12 (+ 4) + kr + kb evaluations: each image's corners see
+    # Jacobian by forward differences in 12 (+ 2) + kr + kb evaluations: each image's corners see
     # the two transforms (and the intrinsics) and only that pose's corrections, so one correction
     # component of every pose is stepped at once; the prior rows are the identity.
     pose_of_row = idx[np.arange(n_pix) // 2]

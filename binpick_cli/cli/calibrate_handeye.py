@@ -20,8 +20,8 @@ side by side, then a joint maximum-likelihood refinement of the hand-eye
 transform, the board pose and a correction of every robot pose: board-corner
 reprojection errors of all images (robust loss) plus a prior on the robot
 corrections (--set refine_robot_rot_sigma_deg / refine_robot_trans_sigma_m;
-0 keeps the robot poses exact). Intrinsics calibrated from the same images
-(no --intrinsics) are refined with it, fx, fy, cx, cy, when the motions
+0 keeps the robot poses exact). The focal lengths of intrinsics calibrated
+from the same images (no --intrinsics) are refined with it when the motions
 raise no warning (--set refine_intrinsics=auto|on|off). Report: AX vs XB
 residuals, chain consistency, reprojection RMS, k-fold hold-out, warnings.
 

@@ -52,9 +52,9 @@ class Params:
     refine_robot_trans_sigma_m: float = 0.0005  # robot pose noise per axis (m)
     refine_board_rot_sigma_deg: float = 0.0  # per-image rigid board-pose error (deg); 0: off
     refine_board_trans_sigma_m: float = 0.0  # per-image rigid board-pose error (m); 0: off
-    # intrinsics calibrated here (not --intrinsics) refined with the chain: auto (when the motions
-    # raise no warning: degenerate ones leave focal length, principal point and the transform
-    # trading off), on, off
+    # the focal lengths of intrinsics calibrated here (not --intrinsics) refined with the chain:
+    # auto (when the motions raise no warning: degenerate ones leave focal length and the
+    # transform trading off), on, off
     refine_intrinsics: str = "auto"
     kfold: int = 5  # hold-out folds (0: no hold-out)
     min_poses: int = 3  # fewer is an input error
