@@ -26,8 +26,12 @@ under a fixed camera). Writes benchmarks/results/handeye.json.
 (b) End to end (calib.synthetic.render_samples, 15 rendered 640x480 images): the stage
     (stages.calibrate_handeye.run) with the true K given, and again with K calibrated from the same
     images; error of the written T_flange_from_cam / T_base_from_cam. Goal: within 1 mm and 0.1 deg.
+(c) refine_intrinsics on --intrinsics-seeds rendered sets per setup (seeds of (b), then +10, +20,
+    ...), K calibrated from the images: the focal lengths refined with the chain (on) against held
+    (off), the baseline of the same run; mean errors and their ratios.
 
 Usage: .venv/bin/python benchmarks/bench_handeye.py [--sets 50] [--poses 20] [--images 15]
+       [--intrinsics-seeds 7]
 """
 
 from __future__ import annotations
@@ -349,6 +353,32 @@ def end_to_end(setup: str, images: int, seed: int) -> dict:
     return res
 
 
+def intrinsics_seeds(setup: str, images: int, seeds: list[int]) -> dict:
+    """The stage on rendered samples of each seed with intrinsics calibrated from them: the focal
+    lengths refined with the chain (refine_intrinsics on) against held (off, the baseline, same
+    run). Per seed and mean: the transform's rotation / translation error and K's largest error."""
+    samples = WORK / f"samples_{setup}_seeds"
+    key = "T_flange_from_cam" if setup == "eye_in_hand" else "T_base_from_cam"
+    rows: dict[str, dict[str, list[float]]] = {v: {"rot_err_deg": [], "trans_err_m": [], "K_error_px": []}
+                                               for v in ("refined", "held")}
+    for seed in seeds:
+        gt = S.render_samples(samples, setup=setup, n_poses=images, seed=seed)
+        for name, mode in (("refined", "on"), ("held", "off")):
+            p = stage.Params(setup=setup, board="chessboard", board_size=(gt["board"]["cols"], gt["board"]["rows"]),
+                             square_m=gt["board"]["square_m"], refine_intrinsics=mode, kfold=0)
+            doc = stage.run(samples, WORK / f"handeye_{setup}_seeds_{name}.json", p)
+            X = np.asarray(doc[key])
+            rows[name]["rot_err_deg"].append(rot_err_deg(X, gt["T_handeye"]))
+            rows[name]["trans_err_m"].append(trans_err_m(X, gt["T_handeye"]))
+            rows[name]["K_error_px"].append(float(np.abs(np.asarray(doc["K"]) - gt["K"]).max()))
+    out: dict = {"seeds": seeds, "images": images}
+    for name, r in rows.items():
+        out[name] = {**r, **{f"mean_{k}": float(np.mean(v)) for k, v in r.items()}}
+    out["ratio_refined_over_held"] = {k: out["refined"][f"mean_{k}"] / out["held"][f"mean_{k}"]
+                                      for k in ("rot_err_deg", "trans_err_m", "K_error_px")}
+    return out
+
+
 def _library_route(setup: str, samples: Path, gt: dict):
     """detect -> intrinsics.target_pose (true K) -> every solver -> refine from the lowest-RMS one."""
     import cv2
@@ -394,6 +424,8 @@ def main() -> None:
     ap.add_argument("--corner-noise-px", type=float, default=0.3)
     ap.add_argument("--images", type=int, default=15)
     ap.add_argument("--skip-render", action="store_true")
+    ap.add_argument("--intrinsics-seeds", type=int, default=7,
+                    help="rendered sets per setup for refine_intrinsics on against off (0: skip)")
     args = ap.parse_args()
     WORK.mkdir(parents=True, exist_ok=True)
     t_start = time.perf_counter()
@@ -444,6 +476,18 @@ def main() -> None:
                 print("     " + "  ".join(f"{m} {v['rot_err_deg']:.3f}°/{1000 * v['trans_err_m']:.2f}mm" for m, v in r["methods"].items()))
                 goals[f"e2e_{setup}_{name}_rotation_over_0.1deg"] = r["rot_err_deg"] / 0.1
                 goals[f"e2e_{setup}_{name}_translation_over_1mm"] = r["trans_err_m"] / 0.001
+    if not args.skip_render and args.intrinsics_seeds:
+        # (c) refine_intrinsics over several rendered sets (the seeds of (b) and 10, 20, ... on)
+        result["intrinsics_refinement"] = {}
+        for i, setup in enumerate(S.SETUPS):
+            e = intrinsics_seeds(setup, args.images, [i + 10 * k for k in range(args.intrinsics_seeds)])
+            result["intrinsics_refinement"][setup] = e
+            print(f"\n(c) {setup}, intrinsics calibrated from the images, {len(e['seeds'])} rendered sets: mean error")
+            for name in ("refined", "held"):
+                r = e[name]
+                print(f"  focal lengths {name:8s} {r['mean_rot_err_deg']:.4f}° {1000 * r['mean_trans_err_m']:.3f} mm, "
+                      f"K {r['mean_K_error_px']:.2f} px off")
+            print("  refined / held: " + ", ".join(f"{k} {v:.3f}" for k, v in e["ratio_refined_over_held"].items()))
     result["wall_s"] = time.perf_counter() - t_start
     result["goal_ratios"] = goals  # <= 1 is the goal
     print(json.dumps(goals, indent=1))
