@@ -96,6 +96,13 @@ def pregrasp(T_cam_from_grasp: np.ndarray, distance_m: float) -> np.ndarray:
     return _translated(T_cam_from_grasp, np.array([0.0, 0.0, -distance_m]))
 
 
+def _pregrasps(Ts_cam_from_grasp: np.ndarray, distance_m: float) -> np.ndarray:
+    """pregrasp of each of the frames (n,4,4), along each frame's own z (the batched checks')."""
+    Tp = Ts_cam_from_grasp.copy()
+    Tp[:, :3, 3] = Ts_cam_from_grasp[:, :3, 3] + Ts_cam_from_grasp[:, :3, 2] * -distance_m
+    return Tp
+
+
 _PARTS = ("finger_1", "finger_2", "palm", "closing_region")
 # kernel verdicts of check_parallel's two passes
 _OK, _EMPTY, _TOO_WIDE, _TOO_NARROW, _BLOCKED, _HIT = range(6)
@@ -504,8 +511,7 @@ class JawChecks:
         self.verdict, self.part, self.label = verdict.tolist(), part.tolist(), label.tolist()
         self.approach, self.vals, self.point = approach.tolist(), vals[:, :5].tolist(), point
         self.Tg, self.objects, self.scene = Tg, objects, scene
-        self.Tp = Tg.copy()
-        self.Tp[:, :3, 3] = Tg[:, :3, 3] + Tg[:, :3, 2] * -p.pre_grasp_distance_m  # pregrasp() of each
+        self.Tp = _pregrasps(Tg, p.pre_grasp_distance_m)
         self.surface_cam = Tg[:, :3, 3] - Tg[:, :3, 2] * vals[:, 3:4]
         self.max_opening_m, self.min_opening_m = gripper.max_opening_m, gripper.min_opening_m
         self.min_grasp_depth_m = p.min_grasp_depth_m
@@ -690,8 +696,7 @@ def check_suction_many(scene: GraspScene, gripper: Suction, Ts_cam_from_contact:
     verdict, part, label, approach, point, clearance = _cup_many(
         scene._grid.arrays, scene.labels, Ts, _NO_TARGET if target is None else int(target), g,  # type: ignore[attr-defined]
         _kernel_params(p), *_camera(scene))
-    Tp = Ts.copy()
-    Tp[:, :3, 3] = Ts[:, :3, 3] + Ts[:, :3, 2] * -p.pre_grasp_distance_m  # pregrasp() of each
+    Tp = _pregrasps(Ts, p.pre_grasp_distance_m)
     out = []
     for i, v in enumerate(verdict.tolist()):
         if v == 1:
