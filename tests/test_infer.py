@@ -228,6 +228,47 @@ def test_batching_and_determinism(work, tmp_path):
     assert a.read_bytes() == b.read_bytes()
 
 
+def test_cpu_forward_folded_and_channels_last_gives_the_built_nets_outputs(work, monkeypatch, tmp_path):
+    from binpick_cli.models.net import ExportModule, for_inference, memory_format_for
+    from binpick_cli.models.preprocess import letterbox, to_tensor_layout
+
+    import binpick_cli.models.net as net_mod
+
+    assert memory_format_for("cpu") is torch.channels_last
+    assert memory_format_for("cuda") is torch.contiguous_format
+    folded = []
+
+    def spy(net, device="cpu"):
+        out = for_inference(net, device)
+        folded.append(not any(isinstance(m, nn.BatchNorm2d) for m in out.modules()))
+        return out
+
+    monkeypatch.setattr(net_mod, "for_inference", spy)
+    model = infer.load_model(work["ckpt"])
+    assert folded == [True]  # infer runs the folded net
+    net = ExportModule(checkpoint_fmt.build_model(checkpoint_fmt.load(work["ckpt"]), work["ckpt"])).eval()
+    batch = np.stack([to_tensor_layout(letterbox(img, model.input_size)[0]) for img in images(2)])
+    with torch.inference_mode():
+        ref_pred, ref_proto = (t.numpy() for t in net(torch.from_numpy(batch)))
+    pred, proto = model.forward(batch)
+    assert proto.flags["C_CONTIGUOUS"] and pred.shape == ref_pred.shape and proto.shape == ref_proto.shape
+    # raw outputs to float rounding, relative to each output's scale: through a random net the
+    # folded arithmetic moves single elements by up to ~0.3 % (seen on one CPU), never the whole
+    assert np.max(np.abs(pred - ref_pred)) / np.max(np.abs(ref_pred)) < 1e-3
+    assert np.max(np.abs(proto - ref_proto)) / np.max(np.abs(ref_proto)) < 1e-3
+    # and what a user sees: the same detections as the built (unfolded, contiguous) net, judged
+    # as the ONNX parity judges them
+    ours, built = tmp_path / "folded.json", tmp_path / "built.json"
+    infer.run(work["ckpt"], work["dataset"], ours, infer.Params(conf_threshold=CONF))
+    monkeypatch.setattr(net_mod, "for_inference", lambda net, device="cpu": net.eval().to(device))
+    infer.run(work["ckpt"], work["dataset"], built, infer.Params(conf_threshold=CONF))
+    assert folded == [True, True]
+    ra, rb = predictions_fmt.load(ours), predictions_fmt.load(built)
+    assert len(ra) == len(rb) > 0
+    assert _match(ra, rb) < 1e-3 and _match(rb, ra) < 1e-3
+    np.testing.assert_allclose(sorted(r["score"] for r in ra), sorted(r["score"] for r in rb), atol=1e-4)
+
+
 @pytest.mark.parametrize("tasks", [("det", "seg"), ("det", "kpt")])
 def test_single_task_models(tmp_path, tasks):
     ckpt = make_checkpoint(tmp_path / "m.pt", tasks)

@@ -3,6 +3,7 @@ output layout, decode and the export wrapper."""
 
 from __future__ import annotations
 
+import copy
 import math
 
 import pytest
@@ -174,3 +175,33 @@ def test_export_module_layout(tasks):
         assert torch.equal(pred[..., 4 + c:4 + c + nk].view(2, 84, k, 3), d["kpts"])
     if nm:
         assert torch.equal(pred[..., 4 + c + nk:], d["coef"]) and torch.equal(proto, d["proto"])
+
+
+def test_for_inference_folds_batchnorm_with_the_same_outputs():
+    from binpick_cli.models.net import for_inference
+
+    torch.manual_seed(2)
+    net = MultiTaskNet(NetConfig(num_classes=2, num_keypoints=3, num_protos=8))
+    with torch.no_grad():  # BatchNorm statistics far from the identity, so folding them matters
+        for m in net.modules():
+            if isinstance(m, torch.nn.BatchNorm2d):
+                m.running_mean.uniform_(-0.5, 0.5)
+                m.running_var.uniform_(0.5, 2.0)
+                m.weight.uniform_(0.5, 1.5)
+                m.bias.uniform_(-0.2, 0.2)
+    ref = ExportModule(net.eval())
+    x = torch.rand(2, 3, 64, 64)
+    with torch.no_grad():
+        ref_pred, ref_proto = ref(x)
+        given = copy.deepcopy(net)
+        fused = for_inference(given, "cpu")
+        pred, proto = ExportModule(fused)(x.contiguous(memory_format=torch.channels_last))
+    assert not any(isinstance(m, torch.nn.BatchNorm2d) for m in fused.modules())
+    assert fused is given  # in place, as documented
+    assert not fused.training
+    convs = [m.weight for m in fused.modules() if isinstance(m, torch.nn.Conv2d) and m.weight.shape[-1] > 1]
+    assert convs and all(w.is_contiguous(memory_format=torch.channels_last) for w in convs)
+    torch.testing.assert_close(pred, ref_pred, rtol=1e-3, atol=1e-3)
+    torch.testing.assert_close(proto, ref_proto, rtol=1e-4, atol=1e-4)
+    # the folding changed the arithmetic (it is not the same graph run twice)
+    assert not torch.equal(pred, ref_pred)

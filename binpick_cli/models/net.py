@@ -171,6 +171,32 @@ class ExportModule(nn.Module):
         return pack_outputs(self.net.decode(self.net(x)), x)
 
 
+def memory_format_for(device: str | torch.device) -> torch.memory_format:
+    """The tensor layout the network runs fastest in on `device`: channels-last (NHWC) on a CPU,
+    where oneDNN's convolutions are NHWC natively (infer's forward about 25 % faster), else
+    PyTorch's default. Outputs agree with the default layout to float rounding. Training keeps
+    PyTorch's default: a bfloat16 step alone ran about 10 % faster channels-last, but whole
+    training loops did not (paired runs 0.82-1.24x, median about 0.9x)."""
+    return torch.channels_last if torch.device(device).type == "cpu" else torch.contiguous_format
+
+
+def for_inference(net: MultiTaskNet, device: str | torch.device = "cpu") -> MultiTaskNet:
+    """`net` made ready to run, in place, and returned: eval mode, every Conv block's BatchNorm
+    folded into its convolution (torch.nn.utils.fusion.fuse_conv_bn_eval: the block then runs
+    conv + SiLU, about 10 % less forward time on a CPU), moved to `device` in
+    memory_format_for(device). Outputs equal the eval-mode net's to float rounding. A folded net
+    has no BatchNorm left and cannot be trained or saved as a checkpoint of its architecture."""
+    from torch.nn.utils.fusion import fuse_conv_bn_eval
+
+    from binpick_cli.models.blocks import Conv
+
+    net.eval()
+    for m in net.modules():
+        if isinstance(m, Conv) and isinstance(m.bn, nn.BatchNorm2d):
+            m.conv, m.bn = fuse_conv_bn_eval(m.conv, m.bn), nn.Identity()
+    return net.to(device).to(memory_format=memory_format_for(device))
+
+
 def pack_outputs(d: dict[str, torch.Tensor], x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """MultiTaskNet.decode's dict -> ExportModule's (pred, proto) layout; x is the network input
     (only its shape is used, for the empty proto of a net without the seg task)."""

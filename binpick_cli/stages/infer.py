@@ -126,18 +126,18 @@ def _check_normalisation(norm: dict, source: Path) -> None:
 def _torch_model(path: Path, device: str, input_size: int) -> Model:
     import torch
 
-    from binpick_cli.models.net import ExportModule
+    from binpick_cli.models.net import ExportModule, for_inference, memory_format_for
 
     ckpt = checkpoint_fmt.load(path)
     _check_normalisation(ckpt.normalisation, path)
     dev = resolve_device(device)
-    net = checkpoint_fmt.build_model(ckpt, path)
-    module = ExportModule(net).eval().to(dev)
+    module = ExportModule(for_inference(checkpoint_fmt.build_model(ckpt, path), dev))
+    layout = memory_format_for(dev)
 
     def forward(batch: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         with torch.inference_mode():
-            pred, proto = module(torch.from_numpy(batch).to(dev))
-            return pred.float().cpu().numpy(), proto.float().cpu().numpy()
+            pred, proto = module(torch.from_numpy(batch).to(dev).contiguous(memory_format=layout))
+            return pred.float().cpu().numpy(), proto.float().contiguous().cpu().numpy()
 
     return Model(path, "checkpoint", ckpt.config, ckpt.categories, input_size or ckpt.input_size, ckpt.kpt_perms,
                  ckpt.normalisation, dev, None, forward)
