@@ -277,13 +277,17 @@ class MultiTaskLoss:
             raise ValueError(f"targets masks: expected (M, {proto.shape[2]}, {proto.shape[3]}) "
                              f"(proto resolution), got {tuple(masks.shape)}")
         loss = (proto * 0).sum()
-        # one image at a time: (n_fg_i, h, w) logits per image instead of the whole batch's
+        # one image at a time: (n_fg_i, h, w) logits per image instead of the whole batch's. The
+        # images come from unbind, not proto[b]: each proto[b]'s backward would allocate and zero a
+        # whole (B, nm, h, w) gradient (at batch 16 about 15 ms of a 650 ms CPU step), where
+        # unbind's backward stacks the B slices once
+        coefs, protos = coef.unbind(0), proto.unbind(0)
         for b in range(proto.shape[0]):
             fgb = fg[b]
             if not fgb.any():
                 continue
             gt_m = masks[gt_rows[b, target_gt_idx[b][fgb]]]  # (n, h, w)
-            logits = torch.einsum("in,nhw->ihw", coef[b][fgb], proto[b])
+            logits = torch.einsum("in,nhw->ihw", coefs[b][fgb], protos[b])
             bce = F.binary_cross_entropy_with_logits(logits, gt_m, reduction="none")
             xyxy = target_bboxes[b][fgb] / PROTO_STRIDE  # proto px
             area = ((xyxy[:, 2] - xyxy[:, 0]) * (xyxy[:, 3] - xyxy[:, 1])).clamp(min=_EPS)
