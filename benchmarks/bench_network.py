@@ -10,7 +10,11 @@
    <= 1.15x seg-only. Each ratio twice: the ratio of the medians, and (paired_ratios_*) the
    median with the 10th / 90th percentiles of the ratios round by round (in a round each variant
    runs once, back to back, so a pair shares the machine's speed of that moment). Parameters and
-   GFLOPs of each variant.
+   GFLOPs of each variant (as built). Every variant runs as `infer` runs a network on a CPU
+   (models.net.for_inference: BatchNorm folded into the convolutions, channels-last); the
+   multi-task net as built (BatchNorm unfolded, PyTorch's default layout) is the baseline of that
+   choice, timed against it in rounds of their own, in alternating order
+   (forward_multitask_vs_unfolded_contiguous).
 2. Training throughput (images/s) at 320 on CPU: `train` on a rendered usb_pack dataset for a
    few short epochs (batch 16), the first excluded; with the defaults (data loading in the
    training process, decoded samples cached in RAM, bfloat16 autocast on a CPU with native
@@ -29,6 +33,7 @@ Usage: .venv/bin/python benchmarks/bench_network.py [--repeats N] [--model data/
 from __future__ import annotations
 
 import argparse
+import copy
 import json
 import platform
 import shutil
@@ -51,16 +56,18 @@ PAPER_TABLE1 = TABLE2_MULTI_TASK  # the multi-task row over both sides (paper 00
 GOALS = {"bbox": 0.97, "segm": 0.90, "keypoints": 0.95}
 
 
-def _interleaved_ms(fns: dict, repeats: int, rounds: dict | None = None) -> dict:
+def _interleaved_ms(fns: dict, repeats: int, rounds: dict | None = None, alternate: bool = False) -> dict:
     """Median ms of each fn, timed in rounds of one call each (this VM's speed drifts by tens of
     per cent within a minute: timing one variant after another compares slow phases with fast).
-    rounds, when given, receives every fn's per-round ms (for paired ratios)."""
+    rounds, when given, receives every fn's per-round ms (for paired ratios). alternate: every
+    other round runs the fns in reverse order, so none always follows the same one."""
     for fn in fns.values():
         fn()  # warm-up
         fn()
     ts: dict = {name: [] for name in fns}
-    for _ in range(repeats):
-        for name, fn in fns.items():
+    order = list(fns.items())
+    for r in range(repeats):
+        for name, fn in (order[::-1] if alternate and r % 2 else order):
             t0 = time.perf_counter()
             fn()
             ts[name].append(time.perf_counter() - t0)
@@ -81,13 +88,14 @@ def variants(nc: int, k: int):
     import torch
 
     from binpick_cli.models.config import NetConfig
-    from binpick_cli.models.net import ExportModule, MultiTaskNet
+    from binpick_cli.models.net import ExportModule, MultiTaskNet, for_inference
 
     out = {}
     for name, tasks in (("multitask", ("det", "seg", "kpt")), ("seg_only", ("det", "seg")), ("pose_only", ("det", "kpt"))):
         torch.manual_seed(0)
         net = MultiTaskNet(NetConfig(num_classes=nc, num_keypoints=k if "kpt" in tasks else 0, tasks=tasks)).eval()
-        out[name] = (net, ExportModule(net).eval())
+        # counted as built; run as infer runs a network on a CPU (BatchNorm folded, channels-last), every variant alike
+        out[name] = (net, ExportModule(for_inference(copy.deepcopy(net), "cpu")))
     return out
 
 
@@ -95,7 +103,7 @@ def latency(repeats: int, frames: list[np.ndarray], model_path: Path | None) -> 
     """Forward and full-infer latency (ms, median) per variant and size."""
     import torch
 
-    from binpick_cli.models.net import count_params, gflops
+    from binpick_cli.models.net import ExportModule, count_params, gflops, memory_format_for
     from binpick_cli.models.postprocess import postprocess
     from binpick_cli.models.preprocess import letterbox, to_tensor_layout
     from binpick_cli.stages import infer as infer_stage
@@ -105,13 +113,26 @@ def latency(repeats: int, frames: list[np.ndarray], model_path: Path | None) -> 
     res: dict = {"params": {n: count_params(net) for n, (net, _) in vs.items()},
                  "gflops_640": {n: round(gflops(net, 640), 3) for n, (net, _) in vs.items()}}
     trained = infer_stage.load_model(model_path) if model_path and model_path.is_file() else None
+    layout = memory_format_for("cpu")
+    plain = ExportModule(vs["multitask"][0]).eval()  # as built: BatchNorm unfolded, PyTorch's default layout
     for size in (640, 320):
-        x = torch.from_numpy(np.stack([to_tensor_layout(letterbox(frames[0], size)[0])]))
+        x = torch.from_numpy(np.stack([to_tensor_layout(letterbox(frames[0], size)[0])])).contiguous(
+            memory_format=layout)
+        x_plain = x.contiguous()
         with torch.inference_mode():
             seg, pose = vs["seg_only"][1], vs["pose_only"][1]
             fwd_rounds: dict = {}
             fwd = _interleaved_ms({**{name: (lambda e=exp: e(x)) for name, (_, exp) in vs.items()},
                                    "sequential_seg_then_pose": lambda: (seg(x), pose(x))}, repeats, fwd_rounds)
+            # baseline: the net as built (how infer ran it before for_inference), in rounds of its own
+            # with the multi-task net, in alternating order: run between the variants, it slowed down
+            # whichever ran next
+            plain_rounds: dict = {}
+            fwd_plain = _interleaved_ms({"multitask": lambda: vs["multitask"][1](x),
+                                         "multitask_unfolded_contiguous": lambda: plain(x_plain)}, repeats,
+                                        plain_rounds, alternate=True)
+            fwd["multitask_in_baseline_rounds"] = fwd_plain["multitask"]
+            fwd["multitask_unfolded_contiguous"] = fwd_plain["multitask_unfolded_contiguous"]
         # full infer: the same realistic detections for every variant (from the trained model where
         # shipped, else from the untrained multi-task net at a threshold that keeps ~20 per frame)
         if trained is not None and trained.input_size != size:
@@ -150,7 +171,7 @@ def latency(repeats: int, frames: list[np.ndarray], model_path: Path | None) -> 
                 def one(name=name, exp=exp):
                     for img, xt, lb, pred, proto, conf in per_frame:
                         sq, lb2 = letterbox(img, size)
-                        exp(torch.from_numpy(to_tensor_layout(sq)[None]))
+                        exp(torch.from_numpy(to_tensor_layout(sq)[None]).contiguous(memory_format=layout))
                         n = post(pred, proto, lb2, conf, name == "seg_only", name == "pose_only")
                         if name == "multitask":
                             n_det.append(n)
@@ -159,7 +180,7 @@ def latency(repeats: int, frames: list[np.ndarray], model_path: Path | None) -> 
             def seq():
                 for img, xt, lb, pred, proto, conf in per_frame:
                     sq, lb2 = letterbox(img, size)
-                    t = torch.from_numpy(to_tensor_layout(sq)[None])
+                    t = torch.from_numpy(to_tensor_layout(sq)[None]).contiguous(memory_format=layout)
                     vs["seg_only"][1](t)
                     post(pred, proto, lb2, conf, True, False)
                     vs["pose_only"][1](t)
@@ -173,13 +194,17 @@ def latency(repeats: int, frames: list[np.ndarray], model_path: Path | None) -> 
             "forward_multitask_vs_sequential": round(fwd["multitask"] / fwd["sequential_seg_then_pose"], 3),
             "forward_multitask_vs_seg_only": round(fwd["multitask"] / fwd["seg_only"], 3),
             "infer_multitask_vs_sequential": round(full["multitask"] / full["sequential_seg_then_pose"], 3),
-            "infer_multitask_vs_seg_only": round(full["multitask"] / full["seg_only"], 3)}
+            "infer_multitask_vs_seg_only": round(full["multitask"] / full["seg_only"], 3),
+            "forward_multitask_vs_unfolded_contiguous":
+                round(fwd_plain["multitask"] / fwd_plain["multitask_unfolded_contiguous"], 3)}
         # the same ratios round by round: the goal's verdict wants their spread, not only a ratio of medians
         res[f"paired_ratios_{size}"] = {
             "forward_multitask_vs_sequential": paired_ratio(fwd_rounds, "multitask", "sequential_seg_then_pose"),
             "forward_multitask_vs_seg_only": paired_ratio(fwd_rounds, "multitask", "seg_only"),
             "infer_multitask_vs_sequential": paired_ratio(full_rounds, "multitask", "sequential_seg_then_pose"),
-            "infer_multitask_vs_seg_only": paired_ratio(full_rounds, "multitask", "seg_only")}
+            "infer_multitask_vs_seg_only": paired_ratio(full_rounds, "multitask", "seg_only"),
+            "forward_multitask_vs_unfolded_contiguous":
+                paired_ratio(plain_rounds, "multitask", "multitask_unfolded_contiguous")}
         res[f"detections_per_frame_{size}"] = round(float(np.mean(n_det)), 1) if n_det else 0
         res[f"anchors_{size}"] = A
     res["detections_from"] = str(model_path) if trained is not None else "untrained net, top 20 scores"
@@ -211,8 +236,9 @@ def throughput(dataset: Path, batch: int = 16) -> dict:
     """Training images/s at 320 with the defaults (data loaded in the training process on the
     CPU, decoded samples cached in RAM, bfloat16 autocast where this CPU has it natively) and, as
     baselines measured in the same run: one loader process; no sample cache; no cache and float32
-    (amp off: the defaults before bfloat16 and the cache). They alternate twice so the machine's
-    drift hits all alike."""
+    (amp off: the defaults before bfloat16 and the cache). Two rounds, the second in reverse
+    order, so the machine's drift hits all alike and no variant always runs first; the best of
+    each variant's two runs is reported, and every run in runs_images_per_s."""
     import torch
 
     from binpick_cli.stages import train as train_stage
@@ -222,8 +248,9 @@ def throughput(dataset: Path, batch: int = 16) -> dict:
                 "no_cache": (auto, True, "off"), "float32_no_cache": (auto, False, "off")}
     runs: dict[str, list[float]] = {k: [] for k in variants}
     timed = 0
-    for _ in range(2):
-        for name, (w, amp, cache) in variants.items():
+    order = list(variants.items())
+    for r in range(2):
+        for name, (w, amp, cache) in (order[::-1] if r % 2 else order):  # each variant early once, late once
             ips, n = _throughput_once(dataset, batch, w, amp=amp, cache=cache)
             runs[name].append(ips)
             timed = n
@@ -237,13 +264,14 @@ def throughput(dataset: Path, batch: int = 16) -> dict:
             "images_per_s_320_batch16_float32_no_cache": round(best["float32_no_cache"], 2),
             "default_vs_float32_no_cache": round(best["default"] / best["float32_no_cache"], 3),
             "no_cache_vs_float32_no_cache": round(best["no_cache"] / best["float32_no_cache"], 3),
+            "runs_images_per_s": {k: [round(v, 2) for v in vs] for k, vs in runs.items()},
             "default_autocast": str(dtype).removeprefix("torch.") if dtype is not None else "float32",
             "default_cache": train_stage.use_cache("auto", train_stage.load_train_set(dataset, check_images=False)),
             "cpu_capabilities": {k: bool(v) for k, v in torch.cpu.get_capabilities().items()
                                  if k in ("avx512_bf16", "amx_bf16")} if hasattr(torch.cpu, "get_capabilities") else {},
             "default_workers": auto, "steps_timed": timed,
             "note": "epochs 2-3 of 3, whole (epoch ends included), on 640x480 frames with 8-20 parts, "
-                    "augmentation on; best of two runs each, alternating"}
+                    "augmentation on; best of two runs each, the second round in reverse order"}
 
 
 def _with_sigma(val: Path, dst: Path, sigma_of_k) -> Path:
