@@ -31,7 +31,8 @@ repeated; the scene build every family shares is also timed alone, and each fami
 it reported beside; so is Algorithm 2 alone, rank_grasps.instance_scores: family instance's scores
 and verdicts without the scene, grasp frames and checks, since the issue names collision checks
 for family surface only), and one forward pass of the default multi-task network (scale n, the dataset's 2
-classes / 4 keypoints, random weights, eval, torch.no_grad, batch 1, 3x320x320, torch's default
+classes / 4 keypoints, random weights, as infer runs a network on a CPU: models.net.for_inference,
+BatchNorm folded and channels-last; torch.no_grad, batch 1, 3x320x320, torch's default
 thread count; rank-grasps' compiled kernels use numba's, as many as there are cores), median of
 --forward-repeats timed passes after warm-up, measured right before each family (and before the
 scene and Algorithm 2 timings), so each ratio is against the forward of the same minutes (this
@@ -393,21 +394,24 @@ def quality(ds: Path, poses_path: Path, judge_feasible: int) -> dict:
 
 # -- speed --------------------------------------------------------------------------------------------------
 def forward_net(nc: int, k: int):
-    """The default multi-task network (random weights, seed 0, eval) the speed goals compare with."""
+    """The default multi-task network (random weights, seed 0) the speed goals compare with, as
+    infer runs it on a CPU (models.net.for_inference: BatchNorm folded, channels-last)."""
     import torch
 
     from binpick_cli.models.config import NetConfig
-    from binpick_cli.models.net import MultiTaskNet
+    from binpick_cli.models.net import MultiTaskNet, for_inference
 
     torch.manual_seed(0)
-    return MultiTaskNet(NetConfig(num_classes=nc, num_keypoints=k)).eval()
+    return for_inference(MultiTaskNet(NetConfig(num_classes=nc, num_keypoints=k)), "cpu")
 
 
 def forward_samples(net, repeats: int, warmup: int = 5) -> list[float]:
     """ms per forward pass of `net` (forward_net) at 320 px, batch 1 (after warm-up)."""
     import torch
 
-    x = torch.rand(1, 3, 320, 320)
+    from binpick_cli.models.net import memory_format_for
+
+    x = torch.rand(1, 3, 320, 320).contiguous(memory_format=memory_format_for("cpu"))
     ts = []
     with torch.no_grad():
         for _ in range(warmup):
