@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import dataclasses
 import difflib
+import re
 import typing
 from pathlib import Path
 from typing import Any, Iterable
@@ -16,6 +17,9 @@ import yaml
 
 from binpick_cli.errors import InputError
 from binpick_cli.formats.document import read_document
+
+
+_EXPONENT = re.compile(r"[-+]?(\d+\.?\d*|\.\d+)[eE][-+]?\d+")
 
 
 def _type_name(tp: Any) -> str:
@@ -52,6 +56,8 @@ def _coerce(value: Any, tp: Any, where: str, source: str | None) -> Any:
             raise fail("an integer")
         return value
     if tp is float:
+        if isinstance(value, str) and _EXPONENT.fullmatch(value.strip()):
+            return float(value)  # YAML 1.1 (PyYAML) reads 1e-3 and 5E6, which lack a dot, as strings
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             raise fail("a number")
         return float(value)
