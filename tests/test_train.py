@@ -243,6 +243,78 @@ def test_loss_threshold_and_max_steps_stop_early(tiny_usb_dataset, tmp_path):
     assert res.stop_reason == "epochs" and res.epochs_done == 1
 
 
+@pytest.mark.parametrize("schedule", ["linear", "cosine"])
+def test_a_time_budget_refits_the_decay_without_a_jump(schedule):
+    p = stage.Params(epochs=10, lr=0.01, lrf=0.01, warmup_epochs=0, schedule=schedule, time_budget_s=100)
+    spe, plan = 10, stage.Plan(10)
+    # 2 epochs took 40 s: the 60 s left fit 3 more at 20 s each
+    new = stage.refit_plan(p, plan, 2, spe, 40.0)
+    assert (new.epochs, new.anchor_step) == (5, 20)
+    assert stage.lr_at(p, 20, spe, new) == pytest.approx(stage.lr_at(p, 20, spe, plan))  # no jump
+    assert stage.lr_at(p, 50, spe, new)[0] == pytest.approx(p.lr * p.lrf)  # the decay ends with the plan
+    lrs = [stage.lr_at(p, s, spe, new)[0] for s in range(20, 51)]
+    assert all(a > b for a, b in zip(lrs, lrs[1:]))
+    if schedule == "linear":
+        assert lrs[15] == pytest.approx((lrs[0] + lrs[-1]) / 2)
+    # a plan that still fits stays as it is (and a never refitted one is the plain schedule)
+    assert stage.refit_plan(p, plan, 2, spe, 20.0) is plan
+    assert [stage.lr_at(p, s, spe, plan) for s in (0, 37, 99)] == [stage.lr_at(p, s, spe) for s in (0, 37, 99)]
+    # never fewer epochs than done, never more than `epochs`
+    assert stage.refit_plan(p, plan, 2, spe, 500.0).epochs == 2
+    assert stage.refit_plan(p, stage.Plan(4, 10, 0.9), 2, spe, 2.0).epochs == 10
+
+
+def _step_clock(monkeypatch, start: int = 0):
+    """train._now reads one second per training step done (set by the returned progress callback)."""
+    clock = {"t": float(start)}
+    monkeypatch.setattr(stage, "_now", lambda: clock["t"])
+
+    def progress(done, total):
+        clock["t"] = float(done)
+    return clock, progress
+
+
+def test_a_time_budget_fits_the_epochs_and_ends_the_decay_in_it(tiny_usb_dataset, tmp_path, monkeypatch):
+    # 3 steps an epoch, one "second" each: after epoch 1 the 10 s budget fits 3 epochs of the 6
+    p = tiny(epochs=6, time_budget_s=10, lrf=0.01)
+    _, progress = _step_clock(monkeypatch)
+    out = tmp_path / "b"
+    res = stage.run(tiny_usb_dataset, out, p, seed=0, progress=progress)
+    assert res.stop_reason == "time_budget" and res.epochs_done == 3
+    rows = list(csv.DictReader(open(out / "results.csv")))
+    assert [int(r["epochs_planned"]) for r in rows] == [3, 3, 3]
+    plan = stage.Plan(3, 3, stage._decay(p, stage.Plan(6), 3, 3))
+    assert float(rows[-1]["lr"]) == pytest.approx(stage.lr_at(p, 8, 3, plan)[1], rel=1e-5)
+    assert float(rows[-1]["lr"]) < 0.5 * stage.lr_at(p, 8, 3)[1]  # far lower than the 6-epoch decay's at step 9
+    assert json.loads((out / "meta.json").read_text())["stop_reason"] == "time_budget"
+    assert ckpt_fmt.load(out / "last.pt").train["plan"][0] == 3
+
+
+def test_a_time_budget_run_resumes_with_its_plan(tiny_usb_dataset, tmp_path, monkeypatch):
+    p = tiny(epochs=6, time_budget_s=10, save_every_steps=1)
+    _, progress = _step_clock(monkeypatch)
+    ref = tmp_path / "ref"
+    stage.run(tiny_usb_dataset, ref, p, seed=3, progress=progress)
+    clock, progress = _step_clock(monkeypatch)
+    out = tmp_path / "run"
+
+    def killer(done, total):
+        progress(done, total)
+        if done == 5:  # mid-epoch 2, after the refit at epoch 1's end; step 4 is the last saved
+            raise Kill
+
+    with pytest.raises(Kill):
+        stage.run(tiny_usb_dataset, out, p, seed=3, progress=killer)
+    state = ckpt_fmt.load(stage.partial_dir(out) / "last.pt").train
+    assert state["plan"][0] == 3 and state["budget_spent_s"] == 4.0
+    clock["t"] = 4.0  # the resumed process starts where the saved state was
+    res = stage.run(tiny_usb_dataset, out, p, seed=3, resume=True, progress=progress)
+    assert res.stop_reason == "time_budget" and res.epochs_done == 3
+    a, b = weights(ref / "last.pt"), weights(out / "last.pt")
+    for k in a:
+        torch.testing.assert_close(a[k], b[k], rtol=1e-5, atol=1e-6, msg=k)
+
+
 def test_nan_loss_stops_and_keeps_the_last_good_checkpoint(tiny_usb_dataset, tmp_path, monkeypatch):
     from binpick_cli.models import loss as loss_mod
 
@@ -302,14 +374,16 @@ def test_ddp_two_cpu_processes_on_gloo(tiny_usb_dataset, tmp_path):
     out = tmp_path / "run"
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2", "--master_port", "29531",
-           "-m", "binpick_cli", "train", str(tiny_usb_dataset), "-o", str(out), "--imgsz", "64", "--epochs", "1",
-           "--batch-size", "4", "--set", "workers=0", "-q"]
+           "-m", "binpick_cli", "train", str(tiny_usb_dataset), "-o", str(out), "--imgsz", "64", "--epochs", "2",
+           "--batch-size", "4", "--set", "workers=0", "--set", "time_budget_s=1e6", "-q"]
     r = subprocess.run(cmd, env=env, cwd=REPO, capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr[-3000:]
     meta = json.loads((out / "meta.json").read_text())
-    assert meta["world_size"] == 2
+    assert meta["world_size"] == 2 and meta["stop_reason"] == "epochs"
     last = ckpt_fmt.load(out / "last.pt")
-    assert last.train["epoch"] == 1
+    assert last.train["epoch"] == 2
+    # the budget's plan, refitted by rank 0 at epoch 1's end and followed by both ranks
+    assert [r["epochs_planned"] for r in csv.DictReader(open(out / "results.csv"))] == ["2", "2"]
 
 
 def test_seg_only_and_keypointless_categories_give_loadable_checkpoints(tiny_usb_dataset, tmp_path):

@@ -4,6 +4,8 @@ Paper 000 §3.1 defaults: Adam, lr 0.002, no pretrained weights, loss eq. 1 with
 stop when the epoch's mean L_all falls below `loss_threshold` (Algorithm 1) or at `epochs`, or
 early when the validation fitness has not improved for `patience` epochs, or at `max_steps` /
 `max_time_s` (checked at epoch ends). Linear warm-up then a linear (or cosine) decay to lr * lrf,
+over `epochs` or, with `time_budget_s`, over as many of them as the budget fits (Plan: refitted at
+every epoch's end from the epochs' measured cost, the decay re-anchored where the lr then is),
 EMA weights, mixed precision (float16 on CUDA, bfloat16 for the network on a CPU with native
 bfloat16, see autocast_dtype), gradient-norm clipping. The keypoint loss uses Ultralytics' OKS
 sigma 1/K (see loss_sigmas), mixed with a share `kpt_loss_fine_weight` of the same loss at the
@@ -95,6 +97,7 @@ class Params:
     in_channels: int = 3
     max_steps: int = 0
     max_time_s: float = 0.0
+    time_budget_s: float = 0.0
     cache: str = "auto"
 
     def __post_init__(self) -> None:
@@ -135,7 +138,7 @@ class Params:
         if self.workers < -1:
             raise ValueError(f"workers: expected -1 (auto), 0 (load in the training process) or a count, "
                              f"got {self.workers}")
-        for name in ("max_steps", "save_every_steps", "patience", "max_time_s", "loss_threshold",
+        for name in ("max_steps", "save_every_steps", "patience", "max_time_s", "time_budget_s", "loss_threshold",
                      "warmup_epochs", "weight_decay", "kpt_loss_sigma", "lambda_box", "lambda_cls", "lambda_dfl",
                      "lambda_kpt", "lambda_kobj", "lambda_seg"):
             if getattr(self, name) < 0:
@@ -450,19 +453,57 @@ def _collate(batch):
     return collate(batch)
 
 
+def _now() -> float:
+    """The clock time_budget_s is measured with (s; a function of its own so tests can drive it)."""
+    return time.perf_counter()
+
+
 def epoch_order(seed: int, epoch: int, n: int) -> np.ndarray:
     return np.random.default_rng([seed, epoch, 1]).permutation(n)
 
 
-def lr_at(p: Params, step: float, steps_per_epoch: int) -> tuple[float, float]:
-    """(lr factor of the weights' lr, bias lr) at a global step; warm-up is linear from 0 (bias
-    from warmup_bias_lr), then linear or cosine decay from lr to lr * lrf over the epochs."""
-    total = p.epochs * steps_per_epoch
-    x = step / max(total, 1)
+@dataclasses.dataclass(frozen=True)
+class Plan:
+    """The epochs the lr decays over: `epochs` of Params, or (time_budget_s) as many as the budget
+    fits, refitted at epoch ends. A refit at global step anchor_step, where the decay's factor was
+    anchor_factor, restarts the decay there from that factor, so the lr never jumps."""
+    epochs: int
+    anchor_step: int = 0
+    anchor_factor: float = 1.0
+
+
+def _decay(p: Params, plan: Plan, step: float, steps_per_epoch: int) -> float:
+    """The decay's factor of lr (1 -> lrf) at a global step, warm-up aside."""
+    total = plan.epochs * steps_per_epoch
+    if plan.anchor_step == 0:  # never refitted: from 1 at step 0
+        x = step / max(total, 1)
+        if p.schedule == "cosine":
+            return ((1 - math.cos(x * math.pi)) / 2) * (p.lrf - 1) + 1
+        return (1 - x) * (1.0 - p.lrf) + p.lrf
+    x = min((step - plan.anchor_step) / max(total - plan.anchor_step, 1), 1.0)
     if p.schedule == "cosine":
-        f = ((1 - math.cos(x * math.pi)) / 2) * (p.lrf - 1) + 1
-    else:
-        f = (1 - x) * (1.0 - p.lrf) + p.lrf
+        return p.lrf + (plan.anchor_factor - p.lrf) * (1 + math.cos(x * math.pi)) / 2
+    return plan.anchor_factor + (p.lrf - plan.anchor_factor) * x
+
+
+def refit_plan(p: Params, plan: Plan, epochs_done: int, steps_per_epoch: int, elapsed_s: float) -> Plan:
+    """The plan after `epochs_done` epochs took `elapsed_s` (training, validation and checkpoints,
+    from the first epoch's start; the sample cache's filling before it is not counted): as many epochs as the rest of time_budget_s fits at their mean cost so
+    far, at least those done, at most `epochs`."""
+    per_epoch = elapsed_s / max(epochs_done, 1)
+    left = max(p.time_budget_s - elapsed_s, 0.0)
+    epochs = min(max(epochs_done + int(left // max(per_epoch, 1e-9)), epochs_done), p.epochs)
+    if epochs == plan.epochs:
+        return plan
+    step = epochs_done * steps_per_epoch
+    return Plan(epochs, step, _decay(p, plan, step, steps_per_epoch))
+
+
+def lr_at(p: Params, step: float, steps_per_epoch: int, plan: Plan | None = None) -> tuple[float, float]:
+    """(lr factor of the weights' lr, bias lr) at a global step; warm-up is linear from 0 (bias
+    from warmup_bias_lr), then linear or cosine decay from lr to lr * lrf over the plan's epochs
+    (default: Params.epochs)."""
+    f = _decay(p, plan or Plan(p.epochs), step, steps_per_epoch)
     warm = max(round(p.warmup_epochs * steps_per_epoch), 0)
     if warm and step < warm:
         a = step / warm
@@ -679,6 +720,7 @@ def compute(train_set: TrainSet, val_set: TrainSet | None, p: Params, work_dir: 
     ema = _EMA(model, p.ema_decay, p.ema_tau_steps)
     start_epoch, start_step, history = 0, 0, []
     best_fitness, best_epoch = -math.inf, -1
+    plan, spent_s = Plan(p.epochs), 0.0  # spent_s: time_budget_s used before this process (resume)
     if resume is not None:
         model.load_state_dict(resume["model"])
         ema.module.load_state_dict(resume["ema"])
@@ -687,6 +729,9 @@ def compute(train_set: TrainSet, val_set: TrainSet | None, p: Params, work_dir: 
         start_epoch, start_step = int(resume["epoch"]), int(resume["step"])
         history = list(resume["history"])
         best_fitness, best_epoch = float(resume["best_fitness"]), int(resume["best_epoch"])
+        if resume.get("plan"):
+            epochs_, step_, factor_ = resume["plan"]
+            plan, spent_s = Plan(int(epochs_), int(step_), float(factor_)), float(resume["budget_spent_s"])
     net = model
     if world > 1:
         net = torch.nn.parallel.DistributedDataParallel(model, device_ids=[dev.index] if dev.type == "cuda" else None)
@@ -711,9 +756,10 @@ def compute(train_set: TrainSet, val_set: TrainSet | None, p: Params, work_dir: 
     per_rank_bs = max(p.batch_size // world, 1)
     per_rank_n = math.ceil(n / world)
     steps_per_epoch = math.ceil(per_rank_n / per_rank_bs)
-    total_steps = p.epochs * steps_per_epoch
-    if p.max_steps:
-        total_steps = min(total_steps, p.max_steps)
+
+    def total_steps() -> int:
+        return min(plan.epochs * steps_per_epoch, p.max_steps or math.inf)
+
     csv_path = work_dir / "results.csv"
     stop_reason = "epochs"  # also when resuming a run whose epochs are all done
     steps_done = start_epoch * steps_per_epoch + start_step
@@ -726,6 +772,7 @@ def compute(train_set: TrainSet, val_set: TrainSet | None, p: Params, work_dir: 
                  "ema_updates": ema.updates, "optimizer": optimizer.state_dict(), "scaler": scaler.state_dict(),
                  "epoch": epoch, "step": step, "history": history, "best_fitness": best_fitness,
                  "best_epoch": best_epoch, "params": _resume_key(p), "seed": seed,
+                 "plan": [plan.epochs, plan.anchor_step, plan.anchor_factor], "budget_spent_s": spent(),
                  # the epoch's running sums so far, so a resumed epoch logs the same means
                  "partial_sums": partial}
         ckpt_fmt.save(work_dir / "last.pt", _checkpoint(ema.module, train_set, cfg, p, state))
@@ -738,7 +785,14 @@ def compute(train_set: TrainSet, val_set: TrainSet | None, p: Params, work_dir: 
     if resume is not None and resume.get("scaler"):
         scaler.load_state_dict(resume["scaler"])
     t_start = time.perf_counter()
-    for epoch in range(start_epoch, p.epochs):
+    t_budget = _now()
+
+    def spent() -> float:
+        return spent_s + _now() - t_budget
+
+    epoch = start_epoch - 1
+    while epoch + 1 < plan.epochs:
+        epoch += 1
         # every rank gets ceil(n / world) samples (the order wrapped around, as DistributedSampler
         # does), so all ranks run the same number of steps and no collective waits forever
         order = epoch_order(seed, epoch, n)
@@ -761,7 +815,7 @@ def compute(train_set: TrainSet, val_set: TrainSet | None, p: Params, work_dir: 
             counted = prev["counted"]
         for bi, (imgs, targets) in enumerate(loader, start=first):
             step = epoch * steps_per_epoch + bi
-            lr_w, lr_b = lr_at(p, step, steps_per_epoch)
+            lr_w, lr_b = lr_at(p, step, steps_per_epoch, plan)
             for g in optimizer.param_groups:
                 g["lr"] = lr_b if g.get("kind") == "bias" else lr_w
             imgs = imgs.to(dev, non_blocking=True)
@@ -794,7 +848,7 @@ def compute(train_set: TrainSet, val_set: TrainSet | None, p: Params, work_dir: 
             images_seen += imgs.shape[0]
             steps_done = step + 1
             if progress and not rank:
-                progress(steps_done, total_steps)
+                progress(steps_done, total_steps())
             if p.save_every_steps and (bi + 1) % p.save_every_steps == 0 and bi + 1 < len(batches):
                 save_last(epoch, bi + 1, {"sums": dict(sums), "counted": counted})
             if p.max_steps and steps_done >= p.max_steps:
@@ -810,8 +864,18 @@ def compute(train_set: TrainSet, val_set: TrainSet | None, p: Params, work_dir: 
             row[f"train/{k}"] = sums[k] / max(counted, 1)
         row["train/images_per_s"] = images_seen / max(elapsed, 1e-9)
         stop_reason = None
-        if steps_done >= p.epochs * steps_per_epoch:
-            pass  # every epoch ran: "epochs", even when a limit was reached in the last one
+        if p.time_budget_s and epoch + 1 < plan.epochs and not (p.max_steps and steps_done >= p.max_steps):
+            plan = refit_plan(p, plan, epoch + 1, steps_per_epoch, spent())
+            if world > 1:  # rank 0 decides (clocks differ): all ranks follow
+                t = torch.tensor([plan.epochs, plan.anchor_step, plan.anchor_factor], dtype=torch.float64)
+                dist.broadcast(t, 0)
+                plan = Plan(int(t[0]), int(t[1]), float(t[2]))
+        if p.time_budget_s:
+            row["epochs_planned"] = plan.epochs
+        if steps_done >= plan.epochs * steps_per_epoch:
+            # every planned epoch ran: "epochs" (or "time_budget" when the budget fitted fewer),
+            # even when a limit was reached in the last one
+            stop_reason = "time_budget" if plan.epochs < p.epochs else None
         elif p.max_steps and steps_done >= p.max_steps:
             stop_reason = "max_steps"
         elif p.max_time_s and time.perf_counter() - t_start >= p.max_time_s:
@@ -823,7 +887,7 @@ def compute(train_set: TrainSet, val_set: TrainSet | None, p: Params, work_dir: 
             dist.broadcast(t, 0)
             stop_reason = STOP_REASONS[int(t[0])] if int(t[0]) >= 0 else None
         # the last epoch is always validated, so a run that stops early still has a best.pt
-        validated = val_set is not None and ((epoch + 1) % p.val_every_epochs == 0 or epoch + 1 == p.epochs
+        validated = val_set is not None and ((epoch + 1) % p.val_every_epochs == 0 or epoch + 1 == plan.epochs
                                              or stop_reason is not None)
         if validated and not rank:
             row.update(_validate(ema.module, val_set, p, dev, criterion, seed))
@@ -846,9 +910,9 @@ def compute(train_set: TrainSet, val_set: TrainSet | None, p: Params, work_dir: 
             stop_reason = "patience"
         if not rank:  # the CSV first: a kill after last.pt must not lose this row
             _write_csv(csv_path, history)
-        if stop_reason or epoch + 1 == p.epochs or (epoch + 1) % p.save_period_epochs == 0:
+        if stop_reason or epoch + 1 == plan.epochs or (epoch + 1) % p.save_period_epochs == 0:
             save_last(epoch + 1, 0)
-        log(f"epoch {epoch + 1}/{p.epochs}: loss {row['train/total']:.4f} "
+        log(f"epoch {epoch + 1}/{plan.epochs}: loss {row['train/total']:.4f} "
             + " ".join(f"{k[6:]} {v:.3f}" for k, v in row.items() if k.startswith("train/") and k[6:] in LOSS_PARTS)
             + "".join(f", {k[4:]} {v:.3f}" for k, v in row.items() if k.endswith("_mAP50"))
             + f", {row['train/images_per_s']:.1f} img/s")
@@ -862,11 +926,13 @@ def compute(train_set: TrainSet, val_set: TrainSet | None, p: Params, work_dir: 
                        best_epoch=best_epoch, best_fitness=best_fitness)
 
 
-STOP_REASONS = ("epochs", "max_steps", "max_time", "loss_threshold", "patience")
+STOP_REASONS = ("epochs", "max_steps", "max_time", "loss_threshold", "patience", "time_budget")
 
 
 RESULT_FREE = ("workers", "cache")  # execution details: no result depends on them (not in meta.json)
-RESUME_FREE = (*RESULT_FREE, "max_time_s")  # change no step's result: a resumed run may set them anew
+# change no step's result: a resumed run may set them anew (time_budget_s refits the plan from the
+# next epoch's end on; the plan so far is in last.pt)
+RESUME_FREE = (*RESULT_FREE, "max_time_s", "time_budget_s")
 
 
 def _resume_key(p: Params | dict) -> dict:
