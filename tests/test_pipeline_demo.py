@@ -25,7 +25,7 @@ pytestmark = pytest.mark.skipif(shutil.which("make") is None, reason="needs GNU 
 # a few frames, a one-epoch model at 64 px and one short episode: every stage runs, in about a minute
 SHRINK = {
     "render-dataset.yaml": {"num_images": 6, "preview_images": 2, "min_objects": 4, "max_objects": 6},
-    "train.yaml": {"input_size": 64, "epochs": 1, "batch_size": 2, "time_budget_s": 0.0},
+    "train.yaml": {"input_size": 64, "epochs": 1, "batch_size": 2, "max_time_s": 0.0},
     # a useless model must not make the episode long: 2 parts, at most 3 attempts
     "simulate-pick.yaml": {"episodes": 1, "parts_per_bin": [2, 2], "max_attempts": 3},
     "report.yaml": {"preview_images": 2, "grasp_images": 2},

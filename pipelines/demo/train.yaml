@@ -4,4 +4,4 @@ input_size: 320
 epochs: 100
 batch_size: 16
 patience: 20
-time_budget_s: 1800      # half an hour at most: on a slow machine fewer epochs, the lr decay fitted to them
+max_time_s: 1800         # a bound for a slow machine: half an hour
