@@ -161,6 +161,18 @@ def test_bfloat16_training_runs_the_network_in_bf16_and_the_loss_in_float32(tiny
     assert any(not torch.equal(w_bf[k], w_fp[k]) for k in w_fp)
 
 
+def test_the_log_says_which_precision_the_run_used(tiny_usb_dataset, tmp_path, monkeypatch):
+    cases = ((torch.bfloat16, True, "mixed precision: bfloat16 autocast on cpu"),
+             (None, True, "mixed precision: none on this cpu"), (None, False, None))
+    for i, (dtype, amp, said) in enumerate(cases):
+        monkeypatch.setattr(stage, "autocast_dtype", lambda a, d, dtype=dtype: dtype if a else None)
+        lines: list[str] = []
+        stage.run(tiny_usb_dataset, tmp_path / f"run{i}", tiny(epochs=1, max_steps=1, amp=amp), seed=0,
+                  log=lines.append)
+        got = [m for m in lines if m.startswith("mixed precision")]
+        assert got == ([] if said is None else [got[0]]) and (said is None or got[0].startswith(said)), lines
+
+
 def test_a_loader_process_changes_no_result(tiny_usb_dataset, tmp_path):
     # augmentation is keyed by (seed, epoch, position): where a sample is prepared cannot matter
     stage.run(tiny_usb_dataset, tmp_path / "in_process", tiny(epochs=1, workers=0), seed=1)

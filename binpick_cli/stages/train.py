@@ -740,6 +740,8 @@ def compute(train_set: TrainSet, val_set: TrainSet | None, p: Params, work_dir: 
     scaler = torch.amp.GradScaler("cuda", enabled=use_scaler)
     if amp_dtype is not None and not rank:
         log(f"mixed precision: {str(amp_dtype).removeprefix('torch.')} autocast on {dev.type}")
+    elif p.amp and not rank:  # asked for, not available: say so, the run is about half as fast
+        log(f"mixed precision: none on this {dev.type} (no native bfloat16 on a CPU), training in float32")
     cache = None
     if use_cache(p.cache, train_set):
         # filled before the loop, so loader processes inherit it (copy-on-write) instead of each
