@@ -276,9 +276,9 @@ def test_a_time_budget_refits_the_decay_without_a_jump(schedule):
     assert stage.refit_plan(p, stage.Plan(4, 10, 0.9), 2, spe, 2.0).epochs == 10
 
 
-def _step_clock(monkeypatch, start: int = 0):
+def _step_clock(monkeypatch):
     """train._now reads one second per training step done (set by the returned progress callback)."""
-    clock = {"t": float(start)}
+    clock = {"t": 0.0}
     monkeypatch.setattr(stage, "_now", lambda: clock["t"])
 
     def progress(done, total):
@@ -297,7 +297,7 @@ def test_a_time_budget_fits_the_epochs_and_ends_the_decay_in_it(tiny_usb_dataset
     assert [int(r["epochs_planned"]) for r in rows] == [3, 3, 3]
     plan = stage.Plan(3, 3, stage._decay(p, stage.Plan(6), 3, 3))
     assert float(rows[-1]["lr"]) == pytest.approx(stage.lr_at(p, 8, 3, plan)[1], rel=1e-5)
-    assert float(rows[-1]["lr"]) < 0.5 * stage.lr_at(p, 8, 3)[1]  # far lower than the 6-epoch decay's at step 9
+    assert float(rows[-1]["lr"]) < 0.5 * stage.lr_at(p, 8, 3)[1]  # far lower than the 6-epoch decay at the same step
     assert json.loads((out / "meta.json").read_text())["stop_reason"] == "time_budget"
     assert ckpt_fmt.load(out / "last.pt").train["plan"][0] == 3
 
