@@ -16,10 +16,11 @@ a split folder with train/ and val/ (annotate-convert --split). Defaults
 follow paper 000: Adam, lr 0.002, input 640, no pretrained weights; stops at
 --epochs, below loss_threshold, or after `patience` epochs without a better
 validation fitness. `--set time_budget_s=3600` fits the epochs (and the lr
-decay) to a time budget, refitted after every epoch. RUN_DIR gets last.pt (with what --resume needs),
-best.pt, results.csv (every loss part and validation metric per epoch) and
-results.png. Until the run ends it lives in RUN_DIR.partial; `--resume`
-continues an interrupted run with identical results.
+decay) to a time budget, refitted after every epoch. RUN_DIR gets last.pt
+(with what --resume needs), best.pt, results.csv (every loss part and
+validation metric per epoch) and results.png. Until the run ends it lives in
+RUN_DIR.partial; `--resume` continues an interrupted run with identical
+results (under a time budget, later refits follow the resumed run's clock).
 
 On a CPU with native bfloat16 (AVX512-BF16, AMX) the network trains in
 bfloat16 autocast, the loss in float32 (`--set amp=false`: float32); CUDA
