@@ -475,7 +475,10 @@ class Plan:
 def _decay(p: Params, plan: Plan, step: float, steps_per_epoch: int) -> float:
     """The decay's factor of lr (1 -> lrf) at a global step, warm-up aside."""
     total = plan.epochs * steps_per_epoch
-    if plan.anchor_step == 0:  # never refitted: from 1 at step 0
+    # never refitted: the schedule from 1 at step 0, in the arithmetic it always had (the general
+    # form below with anchor 1 equals it only to rounding, and runs without a budget keep their
+    # weights bit for bit)
+    if plan.anchor_step == 0:
         x = step / max(total, 1)
         if p.schedule == "cosine":
             return ((1 - math.cos(x * math.pi)) / 2) * (p.lrf - 1) + 1
@@ -488,8 +491,9 @@ def _decay(p: Params, plan: Plan, step: float, steps_per_epoch: int) -> float:
 
 def refit_plan(p: Params, plan: Plan, epochs_done: int, steps_per_epoch: int, elapsed_s: float) -> Plan:
     """The plan after `epochs_done` epochs took `elapsed_s` (training, validation and checkpoints,
-    from the first epoch's start; the sample cache's filling before it is not counted): as many epochs as the rest of time_budget_s fits at their mean cost so
-    far, at least those done, at most `epochs`."""
+    from the first epoch's start; the sample cache's filling before it is not counted): as many
+    epochs as the rest of time_budget_s fits at their mean cost so far, at least those done, at
+    most `epochs`."""
     per_epoch = elapsed_s / max(epochs_done, 1)
     left = max(p.time_budget_s - elapsed_s, 0.0)
     epochs = min(max(epochs_done + int(left // max(per_epoch, 1e-9)), epochs_done), p.epochs)
@@ -764,6 +768,11 @@ def compute(train_set: TrainSet, val_set: TrainSet | None, p: Params, work_dir: 
 
     csv_path = work_dir / "results.csv"
     stop_reason = "epochs"  # also when resuming a run whose epochs are all done
+    t_budget = _now()  # time_budget_s counts from here: after the cache's filling
+
+    def spent() -> float:
+        return spent_s + _now() - t_budget
+
     steps_done = start_epoch * steps_per_epoch + start_step
 
     def save_last(epoch: int, step: int, partial: dict | None = None) -> None:
@@ -787,11 +796,6 @@ def compute(train_set: TrainSet, val_set: TrainSet | None, p: Params, work_dir: 
     if resume is not None and resume.get("scaler"):
         scaler.load_state_dict(resume["scaler"])
     t_start = time.perf_counter()
-    t_budget = _now()
-
-    def spent() -> float:
-        return spent_s + _now() - t_budget
-
     epoch = start_epoch - 1
     while epoch + 1 < plan.epochs:
         epoch += 1
